@@ -1,0 +1,37 @@
+"""Agents that choose goal cells: DPS-max (learned), ADT-greedy, coverage patrol, random."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from csweep_mj.agents.adt_greedy import AdtGreedyAgent
+from csweep_mj.agents.base import Agent
+from csweep_mj.agents.coverage import CoverageAgent
+from csweep_mj.agents.random_agent import RandomAgent
+from csweep_mj.core.world import SweepWorld
+
+BASELINES = {
+    AdtGreedyAgent.name: AdtGreedyAgent,
+    CoverageAgent.name: CoverageAgent,
+    RandomAgent.name: RandomAgent,
+}
+AGENT_NAMES = tuple(BASELINES)
+
+
+def make_agent(name: str, world: SweepWorld, seed: int, policy: Path | None = None) -> Agent:
+    """Builds an agent by name for ``world``.
+
+    Args:
+        name: one of ``AGENT_NAMES``.
+        world: the world it will act in.
+        seed: seed of the agent's own randomness.
+        policy: checkpoint file (learned agents only).
+
+    Raises:
+        ValueError: unknown name, or a policy given to an agent that takes none.
+    """
+    if name not in BASELINES:
+        raise ValueError(f"unknown agent {name!r} (choose {', '.join(AGENT_NAMES)})")
+    if policy is not None:
+        raise ValueError(f"agent {name} takes no --policy")
+    return BASELINES[name](world, seed)

@@ -1,0 +1,316 @@
+"""Event processes of continual area sweeping, in whole seconds (paper sections II and V-A).
+
+Kinds:
+    binomial: at each second, a location produces one event with probability ``p``
+        (``p`` drawn uniformly in [1/50, 1/10] per location); long-run rate ``p`` per second.
+    periodic: a location produces an event every ``T`` seconds (``T`` an integer drawn uniformly
+        in [10, 50] per location, phase uniform in [0, T)); long-run rate ``1/T``.
+    person: a random walker on free cells (one 4-neighbour move per second, uniformly among the
+        free neighbours) leaves an event at its cell with probability 0.3 each second; rate 0.3.
+
+Common rules:
+    * A per-cell bound ``B`` (``None`` = unbounded): an event that would make a cell hold more
+      than ``B`` pending (undetected) events does not occur at all.
+    * Optional lifetime: a pending event vanishes ``lifetime_s`` seconds after it occurred.
+    * Location processes use 5 locations drawn per *instance* (the instance seed fixes places,
+      probabilities, periods and phases); the *run* seed drives the random draws of a run.
+    * Order within second ``t``: events of second ``t`` occur first (the person moves first, then
+      may leave an event), then expired events vanish, then the robot observes the cell it is in
+      at ``t`` and detects every pending event there.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+
+from csweep_mj.core.metrics import MetricsLedger
+
+N_LOCATIONS = 5
+"""Event locations per instance, as in the paper."""
+
+
+class EventKind(StrEnum):
+    """The event processes of the paper."""
+
+    BINOMIAL = "binomial"
+    PERIODIC = "periodic"
+    PERSON = "person"
+
+
+class EventSpecError(ValueError):
+    """An event specification that cannot be used."""
+
+
+@dataclass(frozen=True)
+class EventSpec:
+    """What events an instance has.
+
+    Attributes:
+        kind: which process.
+        bound: most pending events per cell; None for unbounded.
+        instance: the instance seed (places and parameters of the locations).
+        lifetime_s: seconds after which an undetected event vanishes; None for never.
+        n_locations: number of event locations (location processes).
+        binomial_p_range: range of the per-second probability of a binomial location.
+        period_range_s: range of the period of a periodic location, in whole seconds.
+        person_event_prob: per-second probability that the person leaves an event.
+    """
+
+    kind: EventKind
+    bound: int | None
+    instance: int
+    lifetime_s: float | None = None
+    n_locations: int = N_LOCATIONS
+    binomial_p_range: tuple[float, float] = (1 / 50, 1 / 10)
+    period_range_s: tuple[int, int] = (10, 50)
+    person_event_prob: float = 0.3
+
+    def __post_init__(self) -> None:
+        try:
+            object.__setattr__(self, "kind", EventKind(self.kind))
+        except ValueError:
+            kinds = ", ".join(k.value for k in EventKind)
+            raise EventSpecError(f"unknown event kind {self.kind!r} (choose {kinds})") from None
+        if self.bound is not None and self.bound < 1:
+            raise EventSpecError(f"bound must be at least 1 (or unbounded), got {self.bound}")
+        if self.lifetime_s is not None and self.lifetime_s <= 0:
+            raise EventSpecError(f"lifetime must be positive, got {self.lifetime_s}")
+        if self.instance < 0:
+            raise EventSpecError(f"instance must be a non-negative integer, got {self.instance}")
+        if self.n_locations < 1:
+            raise EventSpecError(f"need at least one event location, got {self.n_locations}")
+
+
+@dataclass(frozen=True)
+class EventLocation:
+    """One place where events appear.
+
+    Attributes:
+        cell: flat cell index.
+        rate_per_s: the location's long-run event rate (before the bound).
+        probability: per-second probability (binomial), else 0.
+        period_s: period in seconds (periodic), else 0.
+        phase_s: an event occurs at every second ``t >= 1`` with ``t % period_s == phase_s``.
+    """
+
+    cell: int
+    rate_per_s: float
+    probability: float = 0.0
+    period_s: int = 0
+    phase_s: int = 0
+
+
+def draw_locations(spec: EventSpec, free_cells: np.ndarray) -> tuple[EventLocation, ...]:
+    """The instance's event locations: distinct free cells and their parameters.
+
+    Args:
+        spec: the event specification (its ``instance`` seeds the draw).
+        free_cells: (n_free,) flat indices of the cells events may appear in.
+
+    Returns:
+        The locations, or an empty tuple for the person process (it has no fixed locations).
+    """
+    if spec.kind is EventKind.PERSON:
+        return ()
+    if free_cells.size < spec.n_locations:
+        raise EventSpecError(
+            f"need {spec.n_locations} free cells for event locations, the map has {free_cells.size}"
+        )
+    rng = np.random.default_rng([spec.instance, 0x5EED])
+    cells = rng.choice(free_cells, size=spec.n_locations, replace=False)
+    locations = []
+    for cell in cells:
+        if spec.kind is EventKind.BINOMIAL:
+            p = float(rng.uniform(*spec.binomial_p_range))
+            locations.append(EventLocation(cell=int(cell), rate_per_s=p, probability=p))
+        else:
+            low, high = spec.period_range_s
+            period = int(rng.integers(low, high + 1))
+            phase = int(rng.integers(0, period))
+            locations.append(
+                EventLocation(
+                    cell=int(cell), rate_per_s=1.0 / period, period_s=period, phase_s=phase
+                )
+            )
+    return tuple(locations)
+
+
+def dps_upper_bound(spec: EventSpec, locations: tuple[EventLocation, ...]) -> float:
+    """Long-run upper bound on detections per second: the sum of the event rates.
+
+    No policy detects more events than occur, and events occur at most at these rates (a bound
+    or a lifetime only removes events), so DPS converges to at most this value.
+    """
+    if spec.kind is EventKind.PERSON:
+        return spec.person_event_prob
+    return float(sum(loc.rate_per_s for loc in locations))
+
+
+class EventField:
+    """The pending events of one run and the processes that make them.
+
+    Args:
+        spec: the event specification.
+        locations: the instance's locations (``draw_locations``).
+        neighbours: (H*W, 4) int64 free 4-neighbours of each cell, -1 padded (for the person).
+        free_cells: (n_free,) flat indices of free cells.
+        rng: the run's random generator.
+        ledger: where occurrences and detections are counted.
+    """
+
+    def __init__(
+        self,
+        spec: EventSpec,
+        locations: tuple[EventLocation, ...],
+        neighbours: np.ndarray,
+        free_cells: np.ndarray,
+        rng: np.random.Generator,
+        ledger: MetricsLedger,
+    ) -> None:
+        self.spec = spec
+        self.locations = locations
+        self._neighbours = neighbours
+        self._n_neighbours = (neighbours >= 0).sum(axis=1)
+        self._rng = rng
+        self.ledger = ledger
+        self._bound = spec.bound if spec.bound is not None else np.iinfo(np.int64).max
+        self._pending: dict[int, deque[int]] = {}
+        self._loc_cells = [loc.cell for loc in locations]
+        self._loc_of_cell = np.full(neighbours.shape[0], -1, dtype=np.int64)
+        self._loc_of_cell[self._loc_cells] = np.arange(len(locations))
+        self._loc_queues: list[deque[int]] = [deque() for _ in locations]
+        self._pending.update(zip(self._loc_cells, self._loc_queues, strict=True))
+        self._loc_p = np.array([loc.probability for loc in locations], dtype=np.float64)
+        self.person_cell = -1
+        if spec.kind is EventKind.PERSON:
+            self.person_cell = int(rng.choice(free_cells))
+
+    @property
+    def pending_count(self) -> int:
+        """Events that occurred and are neither detected nor vanished."""
+        return sum(len(q) for q in self._pending.values())
+
+    def pending_times(self, cell: int) -> list[int]:
+        """Occurrence times of the events pending at ``cell``, oldest first."""
+        return list(self._pending.get(cell, ()))
+
+    def pending_cells(self) -> dict[int, int]:
+        """Cell -> number of pending events there."""
+        return {cell: len(q) for cell, q in self._pending.items() if q}
+
+    def advance(self, robot_cells: np.ndarray, t0_s: int) -> list[int]:
+        """Runs seconds ``t0_s + 1 .. t0_s + L``, the robot at ``robot_cells[k]`` at ``t0_s+k+1``.
+
+        Args:
+            robot_cells: (L,) cells the robot observes, one per second.
+            t0_s: the time before the first of these seconds.
+
+        Returns:
+            The cell of each event detected (one entry per event).
+        """
+        if self.spec.kind is EventKind.PERSON:
+            return self._advance_person(robot_cells, t0_s)
+        return self._advance_locations(robot_cells, t0_s)
+
+    # -- location processes -------------------------------------------------------------------
+
+    def _candidate_times(self, t0_s: int, n_s: int) -> dict[int, list[int]]:
+        """Location index -> the seconds in (t0, t0 + n] at which an event would occur."""
+        out: dict[int, list[int]] = {}
+        if self.spec.kind is EventKind.BINOMIAL:
+            hits = self._rng.random((n_s, self._loc_p.size)) < self._loc_p
+            steps, locs = np.nonzero(hits)
+            for k, i in zip(steps.tolist(), locs.tolist(), strict=True):
+                out.setdefault(i, []).append(t0_s + 1 + k)
+            return out
+        end = t0_s + n_s
+        for i, loc in enumerate(self.locations):
+            first = t0_s + 1 + (loc.phase_s - (t0_s + 1)) % loc.period_s
+            if first <= end:
+                out[i] = list(range(first, end + 1, loc.period_s))
+        return out
+
+    def _advance_locations(self, robot_cells: np.ndarray, t0_s: int) -> list[int]:
+        n_s = int(robot_cells.size)
+        candidates = self._candidate_times(t0_s, n_s)
+        # Location index -> seconds at which the robot observes that location's cell.
+        visit_steps = np.flatnonzero(self._loc_of_cell[robot_cells] >= 0)
+        visits: dict[int, list[int]] = {}
+        for k in visit_steps.tolist():
+            visits.setdefault(int(self._loc_of_cell[robot_cells[k]]), []).append(t0_s + 1 + k)
+        active = candidates.keys() | visits.keys()
+        lifetime = self.spec.lifetime_s
+        if lifetime is not None:
+            active |= {i for i, queue in enumerate(self._loc_queues) if queue}
+        detected: list[int] = []
+        for i in sorted(active):
+            cell = self._loc_cells[i]
+            queue = self._loc_queues[i]
+            seen = visits.get(i, ())
+            vi = 0
+            for t in candidates.get(i, ()):
+                while vi < len(seen) and seen[vi] < t:
+                    self._observe(cell, queue, seen[vi], detected)
+                    vi += 1
+                self._occur(queue, t)
+            for v in seen[vi:]:
+                self._observe(cell, queue, v, detected)
+            if lifetime is not None:
+                self._expire(queue, t0_s + n_s)
+        return detected
+
+    # -- person process -----------------------------------------------------------------------
+
+    def _advance_person(self, robot_cells: np.ndarray, t0_s: int) -> list[int]:
+        n_s = int(robot_cells.size)
+        moves = self._rng.random(n_s)
+        leaves = self._rng.random(n_s) < self.spec.person_event_prob
+        detected: list[int] = []
+        cell = self.person_cell
+        for k in range(n_s):
+            t = t0_s + 1 + k
+            n_nb = self._n_neighbours[cell]
+            if n_nb:
+                cell = int(self._neighbours[cell, int(moves[k] * n_nb)])
+            if leaves[k]:
+                self._occur(self._pending.setdefault(cell, deque()), t)
+            robot = int(robot_cells[k])
+            queue = self._pending.get(robot)
+            if queue:
+                self._observe(robot, queue, t, detected)
+        self.person_cell = cell
+        if self.spec.lifetime_s is not None:
+            self._expire_all(t0_s + n_s)
+        return detected
+
+    # -- shared bookkeeping -------------------------------------------------------------------
+
+    def _occur(self, queue: deque[int], t: int) -> None:
+        if self.spec.lifetime_s is not None:
+            self._expire(queue, t)
+        if len(queue) < self._bound:
+            queue.append(t)
+            self.ledger.occurred(t)
+
+    def _observe(self, cell: int, queue: deque[int], t: int, detected: list[int]) -> None:
+        if self.spec.lifetime_s is not None:
+            self._expire(queue, t)
+        while queue:
+            self.ledger.detected(queue.popleft(), t)
+            detected.append(cell)
+
+    def _expire(self, queue: deque[int], t: int) -> None:
+        lifetime = self.spec.lifetime_s
+        assert lifetime is not None
+        while queue and queue[0] + lifetime <= t:
+            occurred = queue.popleft()
+            self.ledger.vanished(occurred, occurred + lifetime)
+
+    def _expire_all(self, t: int) -> None:
+        for queue in self._pending.values():
+            if queue:
+                self._expire(queue, t)

@@ -1,0 +1,304 @@
+"""The gridworld continual-area-sweeping Semi-MDP (paper sections IV-A, IV-B and V-A)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from csweep_mj.core.events import (
+    EventField,
+    EventKind,
+    EventSpec,
+    dps_upper_bound,
+    draw_locations,
+)
+from csweep_mj.core.grid_map import MOVES_4, GridMap, GridPathTable, ShortestPaths, load_grid_map
+from csweep_mj.core.metrics import MetricsLedger
+from csweep_mj.core.world import OBSTACLE_CHANNEL, ROBOT_CHANNEL, UNCERTAINTY_CHANNEL
+from csweep_mj.paths import GRIDS_DIR
+
+DEFAULT_MAP = GRIDS_DIR / "house20.txt"
+PERSON_CHANNEL = 3
+
+
+@dataclass(frozen=True)
+class GridWorldConfig:
+    """Settings of the gridworld that are not part of the event instance.
+
+    Attributes:
+        alpha_per_s: rate in ``exp(-alpha * t_d)`` of the uncertainty channel (a typical
+            location's event rate: the paper's 1/10 to 1/50 per second average about 1/20).
+        person_channel: add the person's cell as a fourth observation channel (person events).
+    """
+
+    alpha_per_s: float = 0.05
+    person_channel: bool = False
+
+
+def telescoping_reward(n: int, phi_n: float, t_n: float, phi_prev: float, t_prev: float) -> float:
+    """The paper's Proposition reward for decision step ``n`` (1-based).
+
+    ``r_1 = 0`` and ``r_n = n * phi_n / t_n - (n - 1) * phi_{n-1} / t_{n-1}``, so the rewards of
+    steps 1..n sum to ``n * phi_n / t_n - phi_1 / t_1`` and their average tends to DPS.
+    """
+    if n <= 1:
+        return 0.0
+    return n * phi_n / t_n - (n - 1) * phi_prev / t_prev
+
+
+class GridWorld(gym.Env):
+    """A robot sweeps a 2D grid for events whose places and rates it does not know.
+
+    ## Action
+    ``Discrete(H * W)``: the flat index of the goal cell. The robot follows a shortest
+    4-connected path at one cell per second and detects every pending event in every cell it
+    enters, the goal included. Choosing its own cell waits one second there. A wall cell is not a
+    valid goal (``info["action_mask"]``); if given, the robot waits one second and
+    ``info["invalid_action"]`` is True.
+
+    ## Observation
+    ``Box(0, 1, (C, H, W), float32)``: obstacles, robot one-hot, ``exp(-alpha * t_d)`` with
+    ``t_d`` the seconds since each cell was last seen (0 for never seen), and with
+    ``person_channel`` the person's cell one-hot.
+
+    ## Reward
+    The telescoping reward of the paper's Proposition with ``phi_n`` = detections since reset
+    and ``t_n`` = seconds since reset, so the average reward tends to detections per second.
+    ``info["detections"]`` and ``info["duration_s"]`` give the SMDP pieces directly.
+
+    ## Episode
+    Continual: never terminates. ``set_time_limit`` truncates at a time in seconds (the last
+    step is cut short there, the robot stopping midway).
+
+    Args:
+        grid_map: the static map.
+        events: the event instance.
+        config: other settings (fresh defaults when None).
+        render_mode: "ansi" or None.
+    """
+
+    metadata = {"render_modes": ["ansi"]}  # noqa: RUF012 (Gymnasium's convention)
+
+    def __init__(
+        self,
+        grid_map: GridMap,
+        events: EventSpec,
+        config: GridWorldConfig | None = None,
+        render_mode: str | None = None,
+    ) -> None:
+        self.grid_map = grid_map
+        self.event_spec = events
+        self.config = config if config is not None else GridWorldConfig()
+        if events.kind is not EventKind.PERSON and self.config.person_channel:
+            raise ValueError("the person channel needs person events")
+        self.render_mode = render_mode
+        height, width = grid_map.shape
+        self._free = grid_map.free_cells
+        self._free.setflags(write=False)
+        self._paths = ShortestPaths(grid_map)
+        self._neighbours = _neighbour_table(grid_map.blocked)
+        self.locations = draw_locations(events, self._free)
+        self.dps_upper_bound = dps_upper_bound(events, self.locations)
+        self._mask = (~grid_map.blocked).ravel()
+        self._mask.setflags(write=False)
+        n_channels = 4 if self.config.person_channel else 3
+        self.observation_space = spaces.Box(0.0, 1.0, (n_channels, height, width), np.float32)
+        self.action_space = spaces.Discrete(height * width)
+        self._obs_template = np.zeros(self.observation_space.shape, dtype=np.float32)
+        self._obs_template[OBSTACLE_CHANNEL] = grid_map.blocked
+        self._scratch = np.empty(grid_map.shape, dtype=np.float64)
+        self.time_limit_s = np.inf
+        self.metrics = MetricsLedger()
+        self._reset_state(start_cell=int(self._free[0]))
+
+    # -- world interface ----------------------------------------------------------------------
+
+    @property
+    def grid_shape(self) -> tuple[int, int]:
+        """(H, W)."""
+        return self.grid_map.shape
+
+    @property
+    def free_cells(self) -> np.ndarray:
+        """(n_free,) int64 flat indices of the free cells."""
+        return self._free
+
+    @property
+    def time_s(self) -> float:
+        """Seconds since reset."""
+        return float(self._t)
+
+    @property
+    def robot_cell(self) -> int:
+        """The robot's cell."""
+        return self._robot
+
+    @property
+    def shortest_paths(self) -> ShortestPaths:
+        """The map's precomputed shortest paths."""
+        return self._paths
+
+    def path_table(self, src_cell: int) -> GridPathTable:
+        """Shortest paths from ``src_cell`` to every free cell."""
+        return self._paths.table(src_cell)
+
+    def set_time_limit(self, time_limit_s: float) -> None:
+        """Truncates the run at ``time_limit_s`` seconds since reset (``inf`` for none)."""
+        self.time_limit_s = float(time_limit_s)
+
+    # -- Gymnasium API ------------------------------------------------------------------------
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Starts a run: no pending events, nothing seen but the start cell.
+
+        Options:
+            start_cell: the robot's start cell (default: a free cell drawn from the seed).
+            time_limit_s: see ``set_time_limit`` (default: none).
+        """
+        super().reset(seed=seed)
+        options = options or {}
+        start = options.get("start_cell")
+        if start is None:
+            start = int(self.np_random.choice(self._free))
+        elif not (0 <= int(start) < self._mask.size and self._mask[int(start)]):
+            raise ValueError(f"start cell {start} is not a free cell")
+        self.time_limit_s = float(options.get("time_limit_s", np.inf))
+        self._reset_state(int(start))
+        return self._observation(), self._info(np.array([self._robot]), np.zeros(1), [], 0, False)
+
+    def _reset_state(self, start_cell: int) -> None:
+        self._t = 0
+        self._robot = start_cell
+        self._n = 0
+        self._phi = 0
+        self._prev_phi = 0
+        self._prev_t = 1.0
+        self._last_seen = np.full(self.grid_map.shape, -np.inf)
+        self._last_seen.flat[start_cell] = 0.0
+        self.metrics = MetricsLedger()
+        self.events = EventField(
+            self.event_spec,
+            self.locations,
+            self._neighbours,
+            self._free,
+            self.np_random,
+            self.metrics,
+        )
+
+    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Drives to the goal cell ``action`` (see the class docstring)."""
+        goal = int(action)
+        if not 0 <= goal < self._mask.size:
+            raise ValueError(f"action {action} is outside the grid of {self._mask.size} cells")
+        invalid = not self._mask[goal]
+        path = self._paths.path(self._robot, self._robot if invalid else goal)
+        room_s = self.time_limit_s - self._t
+        if path.size > room_s:
+            path = path[: max(int(room_s), 0)]
+        t0 = self._t
+        detected = self.events.advance(path, t0) if path.size else []
+        times = np.arange(t0 + 1, t0 + 1 + path.size, dtype=np.float64)
+        self._last_seen.flat[path] = times
+        if path.size:
+            self._robot = int(path[-1])
+        self._t = t0 + int(path.size)
+        self._n += 1
+        self._phi += len(detected)
+        reward = telescoping_reward(self._n, self._phi, self._t, self._prev_phi, self._prev_t)
+        self._prev_phi, self._prev_t = self._phi, float(self._t)
+        truncated = self._t >= self.time_limit_s
+        info = self._info(path, times, detected, path.size, invalid)
+        return self._observation(), reward, False, truncated, info
+
+    def _observation(self) -> np.ndarray:
+        obs = self._obs_template.copy()
+        np.subtract(self._last_seen, self._t, out=self._scratch)
+        self._scratch *= self.config.alpha_per_s
+        np.exp(self._scratch, out=self._scratch)
+        obs[UNCERTAINTY_CHANNEL] = self._scratch
+        obs[ROBOT_CHANNEL].flat[self._robot] = 1.0
+        if self.config.person_channel:
+            obs[PERSON_CHANNEL].flat[self.events.person_cell] = 1.0
+        return obs
+
+    def _info(
+        self,
+        seen: np.ndarray,
+        seen_times: np.ndarray,
+        detected: list[int],
+        duration_s: float,
+        invalid: bool,
+    ) -> dict[str, Any]:
+        return {
+            "action_mask": self._mask.copy(),
+            "robot_cell": self._robot,
+            "time_s": float(self._t),
+            "duration_s": float(duration_s),
+            "detections": len(detected),
+            "detections_total": self._phi,
+            "seen_cells": np.asarray(seen, dtype=np.int64),
+            "seen_times_s": seen_times,
+            "detected_cells": np.asarray(detected, dtype=np.int64),
+            "invalid_action": invalid,
+        }
+
+    def render(self) -> str | None:
+        """ASCII picture: ``#`` wall, ``R`` robot, ``P`` person, digits = pending events."""
+        if self.render_mode != "ansi":
+            return None
+        chars = np.where(self.grid_map.blocked, "#", ".").astype("<U1")
+        for cell, count in self.events.pending_cells().items():
+            chars.flat[cell] = str(min(count, 9))
+        if self.events.person_cell >= 0:
+            chars.flat[self.events.person_cell] = "P"
+        chars.flat[self._robot] = "R"
+        return "\n".join("".join(row) for row in chars) + "\n"
+
+
+def _neighbour_table(blocked: np.ndarray) -> np.ndarray:
+    """(H*W, 4) int64: each cell's free 4-neighbours packed first, then -1."""
+    height, width = blocked.shape
+    table = np.full((blocked.size, 4), -1, dtype=np.int64)
+    for cell in np.flatnonzero(~blocked):
+        row, col = divmod(int(cell), width)
+        k = 0
+        for d_row, d_col in MOVES_4:
+            r2, c2 = row + d_row, col + d_col
+            if 0 <= r2 < height and 0 <= c2 < width and not blocked[r2, c2]:
+                table[cell, k] = r2 * width + c2
+                k += 1
+    return table
+
+
+def make_gridworld(
+    events: str | EventKind,
+    bound: int | None,
+    instance: int,
+    *,
+    alpha_per_s: float = GridWorldConfig.alpha_per_s,
+    person_channel: bool = False,
+    lifetime_s: float | None = None,
+    map_path: str | Path | None = None,
+) -> GridWorld:
+    """Builds a gridworld from plain arguments (the CLI's and the trainers' entry point).
+
+    Args:
+        events: "binomial", "periodic" or "person".
+        bound: most pending events per cell (None: unbounded).
+        instance: instance seed.
+        alpha_per_s: uncertainty-channel rate.
+        person_channel: add the person channel (person events only).
+        lifetime_s: optional event lifetime.
+        map_path: map file (default ``assets/grids/house20.txt``).
+    """
+    grid_map = load_grid_map(map_path if map_path is not None else DEFAULT_MAP)
+    spec = EventSpec(kind=events, bound=bound, instance=instance, lifetime_s=lifetime_s)
+    config = GridWorldConfig(alpha_per_s=alpha_per_s, person_channel=person_channel)
+    return GridWorld(grid_map, spec, config)

@@ -1,0 +1,79 @@
+"""The world interface every agent relies on, shared by the gridworld and the MuJoCo house.
+
+A *world* is a Gymnasium environment whose action is a goal cell (a flat index into an ``(H, W)``
+grid) and whose step runs until the robot reaches that cell (or stops trying). Agents never look
+inside a world beyond what is listed here, so every agent runs in both worlds.
+
+Observation:
+    ``(C, H, W)`` float32: channel 0 obstacles (1 = blocked), channel 1 the robot's cell (one-hot),
+    channel 2 ``exp(-alpha * t_d)`` with ``t_d`` the seconds since the cell was last seen (0 for a
+    cell never seen), then any extra channels (e.g. the person's cell).
+
+Info keys (``reset`` and ``step``):
+    action_mask (H*W,) bool: the cells that are valid goals now.
+    robot_cell int: the robot's cell after the step.
+    time_s float: seconds since reset (``t_n``).
+    duration_s float: seconds this step took (0 at reset).
+    detections int: events detected during this step.
+    detections_total int: events detected since reset (``phi_n``).
+    seen_cells (k,) int64: cells observed during the step, in order, each at most once (its
+        last sighting).
+    seen_times_s (k,) float64: when each of ``seen_cells`` was observed (seconds since reset).
+    detected_cells (d,) int64: the cell of each event detected during the step.
+    invalid_action bool: the action was not a valid goal (the robot waited one second instead).
+
+Reset options: ``time_limit_s`` truncates the run at that time (the last step is cut short);
+``set_time_limit`` changes it during a run; ``metrics`` (a ``MetricsLedger``) measures ADT and DPS
+and ``dps_upper_bound`` is the instance's long-run bound on DPS.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+OBSTACLE_CHANNEL = 0
+ROBOT_CHANNEL = 1
+UNCERTAINTY_CHANNEL = 2
+
+
+@runtime_checkable
+class SweepWorld(Protocol):
+    """What an agent may ask of a world besides the Gymnasium API."""
+
+    @property
+    def grid_shape(self) -> tuple[int, int]:
+        """(H, W) of the grid the actions index."""
+        ...
+
+    @property
+    def free_cells(self) -> np.ndarray:
+        """(n_free,) int64: flat indices of the cells that are goals, in row-major order."""
+        ...
+
+    @property
+    def time_s(self) -> float:
+        """Seconds since reset."""
+        ...
+
+    def path_table(self, src_cell: int) -> PathTable:
+        """Planned paths from ``src_cell`` to every free cell, as the world will drive them."""
+        ...
+
+
+class PathTable(Protocol):
+    """Planned paths from one cell to every free cell (targets in ``free_cells`` order).
+
+    Attributes:
+        cells: (n_free, max_len) integer, the cells the robot passes through on each path,
+            padded with -1; the last cell of each path is its target. A path to the source cell
+            itself is ``[src]`` (the robot waits there).
+        arrival_s: (n_free, max_len) float64, seconds after departure when each cell is reached
+            (0 where padded).
+        duration_s: (n_free,) float64, seconds each path takes.
+    """
+
+    cells: np.ndarray
+    arrival_s: np.ndarray
+    duration_s: np.ndarray

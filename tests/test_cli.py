@@ -1,0 +1,77 @@
+"""The csweep command: JSON output, determinism, and one-line errors for bad input."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from csweep_mj.cli import main
+
+EVAL = ["grid", "eval", "--agent", "adt-greedy", "--events", "binomial", "--bound", "1",
+        "--instance", "0", "--seed", "0", "--steps", "3000", "--warmup", "300", "--json"]
+KEYS = {"agent", "events", "bound", "instance", "seed", "dps", "adt", "dps_upper_bound",
+        "events_total", "detections", "sim_time_s", "decisions"}
+
+
+def run_cli(args):
+    return subprocess.run([sys.executable, "-m", "csweep_mj.cli", *args],
+                          capture_output=True, text=True, check=False)
+
+
+def test_grid_eval_json_has_the_keys_and_is_byte_for_byte_repeatable():
+    first, second = run_cli(EVAL), run_cli(EVAL)
+    assert first.returncode == 0, first.stderr
+    assert first.stdout == second.stdout
+    result = json.loads(first.stdout)
+    assert result.keys() >= KEYS
+    assert result["sim_time_s"] == 3000 and 0 < result["dps"] <= result["dps_upper_bound"]
+
+
+def test_unbounded_events_print_null_bound(capsys):
+    assert main([*EVAL[:7], "inf", *EVAL[8:]]) == 0
+    assert json.loads(capsys.readouterr().out)["bound"] is None
+
+
+@pytest.mark.parametrize(
+    ("change", "fragment"),
+    [
+        ({"--agent": "oracle"}, "unknown agent"),
+        ({"--events": "poisson"}, "invalid choice"),
+        ({"--bound": "0"}, "at least 1"),
+        ({"--steps": "0"}, "positive integer"),
+        ({"--instance": "one"}, "not an integer"),
+        ({"--warmup": "-5"}, "non-negative"),
+    ],
+)
+def test_bad_flags_give_one_line_and_exit_2(change, fragment, capsys):
+    args = list(EVAL)
+    for flag, value in change.items():
+        args[args.index(flag) + 1] = value
+    with pytest.raises(SystemExit) as exc:
+        code = main(args)
+        raise SystemExit(code)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and fragment in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    ("text", "fragment"),
+    [
+        ("#####\n#..#\n#####\n", "ragged row"),
+        ("####\n####\n", "no free cell"),
+        ("#####\n#.#.#\n#####\n", "unreachable"),
+    ],
+)
+def test_bad_map_files_give_one_line_and_exit_2(tmp_path, text, fragment):
+    path = tmp_path / "map.txt"
+    path.write_text(text)
+    done = run_cli([*EVAL, "--map", str(path)])
+    assert done.returncode == 2 and done.stdout == ""
+    assert done.stderr.count("\n") == 1 and fragment in done.stderr
+
+
+def test_missing_map_file_gives_one_line(tmp_path):
+    done = run_cli([*EVAL, "--map", str(tmp_path / "nope.txt")])
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "cannot read" in done.stderr
