@@ -14,13 +14,14 @@ Common rules:
     * Optional lifetime: a pending event vanishes ``lifetime_s`` seconds after it occurred.
     * Location processes use 5 locations drawn per *instance* (the instance seed fixes places,
       probabilities, periods and phases); the *run* seed drives the random draws of a run.
-    * Order within second ``t``: events of second ``t`` occur first (the person moves first, then
-      may leave an event), then expired events vanish, then the robot observes the cell it is in
-      at ``t`` and detects every pending event there.
+    * Order within second ``t``: expired events vanish first, then the events of second ``t``
+      occur (the person moves, then may leave an event), then the robot observes the cell it is
+      in at ``t`` and detects every pending event there.
 """
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 from enum import StrEnum
@@ -31,6 +32,8 @@ from csweep_mj.core.metrics import MetricsLedger
 
 N_LOCATIONS = 5
 """Event locations per instance, as in the paper."""
+_BLOCKED = np.iinfo(np.int64).max
+"""Next-event time of a location whose cell is full until the robot looks."""
 
 
 class EventKind(StrEnum):
@@ -180,11 +183,10 @@ class EventField:
         self._bound = spec.bound if spec.bound is not None else np.iinfo(np.int64).max
         self._pending: dict[int, deque[int]] = {}
         self._loc_cells = [loc.cell for loc in locations]
-        self._loc_of_cell = np.full(neighbours.shape[0], -1, dtype=np.int64)
-        self._loc_of_cell[self._loc_cells] = np.arange(len(locations))
+        self._loc_index = {cell: i for i, cell in enumerate(self._loc_cells)}
         self._loc_queues: list[deque[int]] = [deque() for _ in locations]
         self._pending.update(zip(self._loc_cells, self._loc_queues, strict=True))
-        self._loc_p = np.array([loc.probability for loc in locations], dtype=np.float64)
+        self._next_s = [self._first_candidate(i, 1) for i in range(len(locations))]
         self.person_cell = -1
         if spec.kind is EventKind.PERSON:
             self.person_cell = int(rng.choice(free_cells))
@@ -218,50 +220,65 @@ class EventField:
 
     # -- location processes -------------------------------------------------------------------
 
-    def _candidate_times(self, t0_s: int, n_s: int) -> dict[int, list[int]]:
-        """Location index -> the seconds in (t0, t0 + n] at which an event would occur."""
-        out: dict[int, list[int]] = {}
-        if self.spec.kind is EventKind.BINOMIAL:
-            hits = self._rng.random((n_s, self._loc_p.size)) < self._loc_p
-            steps, locs = np.nonzero(hits)
-            for k, i in zip(steps.tolist(), locs.tolist(), strict=True):
-                out.setdefault(i, []).append(t0_s + 1 + k)
-            return out
-        end = t0_s + n_s
-        for i, loc in enumerate(self.locations):
-            first = t0_s + 1 + (loc.phase_s - (t0_s + 1)) % loc.period_s
-            if first <= end:
-                out[i] = list(range(first, end + 1, loc.period_s))
-        return out
+    def _first_candidate(self, i: int, t: int) -> int:
+        """The first second ``>= t`` at which location ``i`` would produce an event.
+
+        Periodic: the next second on its schedule. Binomial: ``t - 1 + Geometric(p)``, a fresh
+        draw; since Bernoulli trials are memoryless, redrawing from any second on gives the same
+        process as one trial per second, while only the seconds that matter cost work.
+        """
+        loc = self.locations[i]
+        if self.spec.kind is EventKind.PERIODIC:
+            return t + (loc.phase_s - t) % loc.period_s
+        return t - 1 + int(self._rng.geometric(loc.probability))
 
     def _advance_locations(self, robot_cells: np.ndarray, t0_s: int) -> list[int]:
-        n_s = int(robot_cells.size)
-        candidates = self._candidate_times(t0_s, n_s)
+        t_end = t0_s + int(robot_cells.size)
         # Location index -> seconds at which the robot observes that location's cell.
-        visit_steps = np.flatnonzero(self._loc_of_cell[robot_cells] >= 0)
         visits: dict[int, list[int]] = {}
-        for k in visit_steps.tolist():
-            visits.setdefault(int(self._loc_of_cell[robot_cells[k]]), []).append(t0_s + 1 + k)
-        active = candidates.keys() | visits.keys()
-        lifetime = self.spec.lifetime_s
-        if lifetime is not None:
-            active |= {i for i, queue in enumerate(self._loc_queues) if queue}
+        cells = robot_cells.tolist()
+        if not self._loc_index.keys().isdisjoint(cells):
+            for k, cell in enumerate(cells):
+                i = self._loc_index.get(cell)
+                if i is not None:
+                    visits.setdefault(i, []).append(t0_s + 1 + k)
         detected: list[int] = []
-        for i in sorted(active):
-            cell = self._loc_cells[i]
-            queue = self._loc_queues[i]
-            seen = visits.get(i, ())
-            vi = 0
-            for t in candidates.get(i, ()):
-                while vi < len(seen) and seen[vi] < t:
-                    self._observe(cell, queue, seen[vi], detected)
-                    vi += 1
-                self._occur(queue, t)
-            for v in seen[vi:]:
-                self._observe(cell, queue, v, detected)
-            if lifetime is not None:
-                self._expire(queue, t0_s + n_s)
+        for i, next_s in enumerate(self._next_s):
+            if next_s <= t_end or i in visits:
+                self._next_s[i] = self._run_location(i, visits.get(i, []), t_end, detected)
         return detected
+
+    def _run_location(self, i: int, visits: list[int], t_end: int, detected: list[int]) -> int:
+        """Occurrences and observations of location ``i`` up to ``t_end``; returns its next event.
+
+        A full cell cannot take an event until the robot looks (or, with a lifetime, until its
+        oldest event vanishes), so its next event is ``_BLOCKED`` until then.
+        """
+        queue = self._loc_queues[i]
+        cell = self._loc_cells[i]
+        lifetime = self.spec.lifetime_s
+        t = self._next_s[i]
+        for limit, observe in [*((v, True) for v in visits), (t_end, False)]:
+            while t <= limit:
+                if lifetime is not None:
+                    self._expire(queue, t)
+                if len(queue) < self._bound:
+                    queue.append(t)
+                    self.ledger.occurred(t)
+                    t = self._first_candidate(i, t + 1)
+                elif lifetime is not None and queue[0] + lifetime <= limit:
+                    t = self._first_candidate(i, max(t + 1, math.ceil(queue[0] + lifetime)))
+                elif lifetime is not None:
+                    t = self._first_candidate(i, limit + 1)
+                else:
+                    t = _BLOCKED
+            if observe:
+                self._observe(cell, queue, limit, detected)
+                if t == _BLOCKED:
+                    t = self._first_candidate(i, limit + 1)
+        if lifetime is not None:
+            self._expire(queue, t_end)
+        return t
 
     # -- person process -----------------------------------------------------------------------
 

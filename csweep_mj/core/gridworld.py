@@ -111,7 +111,6 @@ class GridWorld(gym.Env):
         self.action_space = spaces.Discrete(height * width)
         self._obs_template = np.zeros(self.observation_space.shape, dtype=np.float32)
         self._obs_template[OBSTACLE_CHANNEL] = grid_map.blocked
-        self._scratch = np.empty(grid_map.shape, dtype=np.float64)
         self.time_limit_s = np.inf
         self.metrics = MetricsLedger()
         self._reset_state(start_cell=int(self._free[0]))
@@ -219,10 +218,10 @@ class GridWorld(gym.Env):
 
     def _observation(self) -> np.ndarray:
         obs = self._obs_template.copy()
-        np.subtract(self._last_seen, self._t, out=self._scratch)
-        self._scratch *= self.config.alpha_per_s
-        np.exp(self._scratch, out=self._scratch)
-        obs[UNCERTAINTY_CHANNEL] = self._scratch
+        uncertainty = obs[UNCERTAINTY_CHANNEL]
+        np.subtract(self._last_seen, self._t, out=uncertainty, casting="same_kind")
+        uncertainty *= self.config.alpha_per_s
+        np.exp(uncertainty, out=uncertainty)
         obs[ROBOT_CHANNEL].flat[self._robot] = 1.0
         if self.config.person_channel:
             obs[PERSON_CHANNEL].flat[self.events.person_cell] = 1.0
