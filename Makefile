@@ -20,7 +20,7 @@ demo: $(STAMP)
 	$(BIN)/csweep demo
 
 test: $(STAMP)
-	$(BIN)/ruff check csweep_mj tests eval
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)

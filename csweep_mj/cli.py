@@ -164,7 +164,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from csweep_mj.core.gridworld import make_gridworld
     from csweep_mj.evaluation import evaluate
 
-    print(f"{'events':<9}{'bound':>6}{'inst':>5}  {'agent':<11}{'DPS':>8}{'bound':>8}{'ADT s':>9}")
+    print(f"{'events':<9}{'bound':>6}{'inst':>5}  {'agent':<11}{'DPS':>8}{'DPS max':>8}{'ADT s':>9}")
     for events in ("binomial", "periodic"):
         for instance in range(args.instances):
             for name in AGENT_NAMES:
