@@ -19,7 +19,7 @@ from typing import Any, NoReturn
 from csweep_mj import __version__
 
 EXIT_USAGE = 2
-BENCH_MODULES = ("grid",)
+BENCH_MODULES = ("grid", "planner")
 
 
 class UsageError(ValueError):
