@@ -19,7 +19,7 @@ from typing import Any, NoReturn
 from csweep_mj import __version__
 
 EXIT_USAGE = 2
-BENCH_MODULES = ("grid", "planner")
+BENCH_MODULES = ("grid", "planner", "physics")
 
 
 class UsageError(ValueError):
