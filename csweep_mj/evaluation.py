@@ -49,7 +49,13 @@ def _drive(world: Any, agent: Agent, obs: Any, info: dict[str, Any]) -> tuple[An
 
 
 def evaluate(
-    world: Any, agent: Agent, *, seed: int, steps_s: float, warmup_s: float = 0.0
+    world: Any,
+    agent: Agent,
+    *,
+    seed: int,
+    steps_s: float,
+    warmup_s: float = 0.0,
+    options: dict[str, Any] | None = None,
 ) -> RunMeasure:
     """Runs ``agent`` in ``world`` for ``warmup_s`` then measures ``steps_s`` simulated seconds.
 
@@ -63,12 +69,14 @@ def evaluate(
         seed: the run seed given to ``world.reset``.
         steps_s: simulated seconds measured (> 0).
         warmup_s: simulated seconds run first, not measured (>= 0).
+        options: further reset options of the world (e.g. a start position).
     """
     if not steps_s > 0:
         raise ValueError(f"--steps must be positive, got {steps_s}")
     if warmup_s < 0:
         raise ValueError(f"--warmup must not be negative, got {warmup_s}")
-    obs, info = world.reset(seed=seed, options={"time_limit_s": warmup_s or steps_s})
+    reset_options = {**(options or {}), "time_limit_s": warmup_s or steps_s}
+    obs, info = world.reset(seed=seed, options=reset_options)
     agent.reset(obs, info)
     if warmup_s > 0:
         obs, info, _ = _drive(world, agent, obs, info)

@@ -8,8 +8,13 @@ from gymnasium.utils.env_checker import check_env
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from csweep_mj.core.gridworld import GridWorld, make_gridworld, telescoping_reward
-from csweep_mj.core.world import OBSTACLE_CHANNEL, ROBOT_CHANNEL, UNCERTAINTY_CHANNEL
+from csweep_mj.core.gridworld import GridWorld, make_gridworld
+from csweep_mj.core.world import (
+    OBSTACLE_CHANNEL,
+    ROBOT_CHANNEL,
+    UNCERTAINTY_CHANNEL,
+    telescoping_reward,
+)
 
 WORLDS = [
     ("binomial", 1, False),

@@ -159,7 +159,8 @@ class EventField:
     Args:
         spec: the event specification.
         locations: the instance's locations (``draw_locations``).
-        neighbours: (H*W, 4) int64 free 4-neighbours of each cell, -1 padded (for the person).
+        neighbours: (H*W, 4) int64 free 4-neighbours of each cell, packed first, -1 padded;
+            needed by the person process only (None otherwise).
         free_cells: (n_free,) flat indices of free cells.
         rng: the run's random generator.
         ledger: where occurrences and detections are counted.
@@ -169,7 +170,7 @@ class EventField:
         self,
         spec: EventSpec,
         locations: tuple[EventLocation, ...],
-        neighbours: np.ndarray,
+        neighbours: np.ndarray | None,
         free_cells: np.ndarray,
         rng: np.random.Generator,
         ledger: MetricsLedger,
@@ -177,7 +178,6 @@ class EventField:
         self.spec = spec
         self.locations = locations
         self._neighbours = neighbours
-        self._n_neighbours = (neighbours >= 0).sum(axis=1)
         self._rng = rng
         self.ledger = ledger
         self._bound = spec.bound if spec.bound is not None else np.iinfo(np.int64).max
@@ -189,6 +189,9 @@ class EventField:
         self._next_s = [self._first_candidate(i, 1) for i in range(len(locations))]
         self.person_cell = -1
         if spec.kind is EventKind.PERSON:
+            if neighbours is None:
+                raise EventSpecError("person events need the map's neighbour table")
+            self._n_neighbours = (neighbours >= 0).sum(axis=1)
             self.person_cell = int(rng.choice(free_cells))
 
     @property
@@ -223,12 +226,13 @@ class EventField:
     def _first_candidate(self, i: int, t: int) -> int:
         """The first second ``>= t`` at which location ``i`` would produce an event.
 
-        Periodic: the next second on its schedule. Binomial: ``t - 1 + Geometric(p)``, a fresh
-        draw; since Bernoulli trials are memoryless, redrawing from any second on gives the same
-        process as one trial per second, while only the seconds that matter cost work.
+        Periodic (``period_s > 0``): the next second on its schedule. Binomial:
+        ``t - 1 + Geometric(p)``, a fresh draw; since Bernoulli trials are memoryless, redrawing
+        from any second on gives the same process as one trial per second, while only the
+        seconds that matter cost work.
         """
         loc = self.locations[i]
-        if self.spec.kind is EventKind.PERIODIC:
+        if loc.period_s > 0:
             return t + (loc.phase_s - t) % loc.period_s
         return t - 1 + int(self._rng.geometric(loc.probability))
 
@@ -242,10 +246,23 @@ class EventField:
                 i = self._loc_index.get(cell)
                 if i is not None:
                     visits.setdefault(i, []).append(t0_s + 1 + k)
+        return self.advance_visits(visits, t_end)
+
+    def advance_visits(self, visits: dict[int, list[int]], t_end_s: int) -> list[int]:
+        """Runs the location processes up to ``t_end_s`` with the robot's sightings given.
+
+        Args:
+            visits: location index -> the seconds (ascending, ``<= t_end_s``, after the last
+                call's ``t_end_s``) at which the robot observes that location.
+            t_end_s: the last second to run.
+
+        Returns:
+            The cell of each event detected (one entry per event).
+        """
         detected: list[int] = []
         for i, next_s in enumerate(self._next_s):
-            if next_s <= t_end or i in visits:
-                self._next_s[i] = self._run_location(i, visits.get(i, []), t_end, detected)
+            if next_s <= t_end_s or i in visits:
+                self._next_s[i] = self._run_location(i, visits.get(i, []), t_end_s, detected)
         return detected
 
     def _run_location(self, i: int, visits: list[int], t_end: int, detected: list[int]) -> int:

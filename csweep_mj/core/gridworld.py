@@ -19,7 +19,12 @@ from csweep_mj.core.events import (
 )
 from csweep_mj.core.grid_map import MOVES_4, GridMap, GridPathTable, ShortestPaths, load_grid_map
 from csweep_mj.core.metrics import MetricsLedger
-from csweep_mj.core.world import OBSTACLE_CHANNEL, ROBOT_CHANNEL, UNCERTAINTY_CHANNEL
+from csweep_mj.core.world import (
+    OBSTACLE_CHANNEL,
+    ROBOT_CHANNEL,
+    UNCERTAINTY_CHANNEL,
+    telescoping_reward,
+)
 from csweep_mj.paths import GRIDS_DIR
 
 DEFAULT_MAP = GRIDS_DIR / "house20.txt"
@@ -38,17 +43,6 @@ class GridWorldConfig:
 
     alpha_per_s: float = 0.05
     person_channel: bool = False
-
-
-def telescoping_reward(n: int, phi_n: float, t_n: float, phi_prev: float, t_prev: float) -> float:
-    """The paper's Proposition reward for decision step ``n`` (1-based).
-
-    ``r_1 = 0`` and ``r_n = n * phi_n / t_n - (n - 1) * phi_{n-1} / t_{n-1}``, so the rewards of
-    steps 1..n sum to ``n * phi_n / t_n - phi_1 / t_1`` and their average tends to DPS.
-    """
-    if n <= 1:
-        return 0.0
-    return n * phi_n / t_n - (n - 1) * phi_prev / t_prev
 
 
 class GridWorld(gym.Env):

@@ -38,6 +38,17 @@ ROBOT_CHANNEL = 1
 UNCERTAINTY_CHANNEL = 2
 
 
+def telescoping_reward(n: int, phi_n: float, t_n: float, phi_prev: float, t_prev: float) -> float:
+    """The paper's Proposition reward for decision step ``n`` (1-based).
+
+    ``r_1 = 0`` and ``r_n = n * phi_n / t_n - (n - 1) * phi_{n-1} / t_{n-1}``, so the rewards of
+    steps 1..n sum to ``n * phi_n / t_n - phi_1 / t_1`` and their average tends to DPS.
+    """
+    if n <= 1:
+        return 0.0
+    return n * phi_n / t_n - (n - 1) * phi_prev / t_prev
+
+
 @runtime_checkable
 class SweepWorld(Protocol):
     """What an agent may ask of a world besides the Gymnasium API."""

@@ -166,6 +166,18 @@ class RobotPhysics:
         left, right = data.qvel[self._wheel_dof_adrs]
         return float(left), float(right)
 
+    def place(self, data: mujoco.MjData, x_m: float, y_m: float, yaw_rad: float) -> None:
+        """Put the robot at rest at ``(x_m, y_m)`` facing ``yaw_rad``, wheels on the floor.
+
+        For the start of a run only (the robot is never moved this way while it drives); call
+        ``mj_forward`` afterwards.
+        """
+        adr = self._qpos_adr
+        data.qpos[adr : adr + 3] = (x_m, y_m, self.model.qpos0[adr + 2])
+        data.qpos[adr + 3 : adr + 7] = (math.cos(yaw_rad / 2), 0.0, 0.0, math.sin(yaw_rad / 2))
+        data.qvel[:] = 0.0
+        data.ctrl[self._actuator_ids] = 0.0
+
     def set_wheel_speeds(self, data: mujoco.MjData, left_radps: float, right_radps: float) -> None:
         """Command the wheel speeds, clipped to the actuators' ctrlrange."""
         data.ctrl[self._actuator_ids] = np.clip(
