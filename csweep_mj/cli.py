@@ -7,6 +7,8 @@ one line on stderr and exit code 2; set ``CSWEEP_DEBUG=1`` to see the traceback 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import importlib
 import json
 import math
@@ -19,7 +21,7 @@ from typing import Any, NoReturn
 from csweep_mj import __version__
 
 EXIT_USAGE = 2
-BENCH_MODULES = ("grid", "planner", "physics")
+BENCH_MODULES = ("grid", "planner", "physics", "house", "costmap", "record")
 
 
 class UsageError(ValueError):
@@ -131,6 +133,166 @@ def _cmd_grid_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- house ------------------------------------------------------------------------------------
+
+
+def _pose(text: str) -> tuple[float, float, float]:
+    """``X,Y,YAW`` with X, Y in metres and YAW in degrees, to (x_m, y_m, yaw_rad)."""
+    parts = text.split(",")
+    try:
+        x_m, y_m, yaw_deg = (float(p) for p in parts)
+    except ValueError:
+        message = f"expected X,Y,YAW (metres, degrees), got {text!r}"
+        raise argparse.ArgumentTypeError(message) from None
+    if not all(math.isfinite(v) for v in (x_m, y_m, yaw_deg)):
+        raise argparse.ArgumentTypeError(f"pose must be finite, got {text!r}")
+    return x_m, y_m, math.radians(yaw_deg)
+
+
+def _xy(text: str) -> tuple[float, float]:
+    """``X,Y`` in metres."""
+    try:
+        x_m, y_m = (float(p) for p in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y in metres, got {text!r}") from None
+    return x_m, y_m
+
+
+def _add_scene_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scene", type=Path, required=True, help="house or scene MJCF file")
+    p.add_argument("--cubicle", type=_pose, default=None, help="X,Y,YAW (m, m, degrees)")
+
+
+def _load_scene(args: argparse.Namespace) -> Any:
+    from csweep_mj.sim.scene import load_scene
+
+    return load_scene(args.scene, cubicle_pose=args.cubicle)
+
+
+def _cmd_house_eval(args: argparse.Namespace) -> int:
+    if args.image is not None:
+        from csweep_mj.record.render import choose_gl_backend
+
+        choose_gl_backend()  # before mujoco is imported
+    from csweep_mj.agents import make_agent
+    from csweep_mj.evaluation import evaluate
+    from csweep_mj.sim.house_env import HouseWorld
+
+    scene = _load_scene(args)
+    world = HouseWorld(scene, event_instance=args.seed)
+    agent = make_agent(args.agent, world, seed=args.seed, policy=args.policy)
+    options = {"start_xy_m": args.start} if args.start is not None else None
+    record = args.record
+    if record is None and args.image is not None:
+        record = args.image.with_suffix(".mcap")
+    with contextlib.ExitStack() as stack:
+        if record is not None:
+            world.observer = stack.enter_context(_house_recording(args, scene, record))
+        measure = evaluate(
+            world, agent, seed=args.seed, steps_s=args.duration_s, warmup_s=args.warmup_s,
+            options=options,
+        )
+    if record is not None:
+        print(f"recorded {record}", file=sys.stderr)
+    if args.image is not None:
+        from csweep_mj.record.reader import read_recording
+        from csweep_mj.record.render import render_recording, write_png
+
+        write_png(args.image, render_recording(read_recording(record)))
+        print(f"wrote {args.image}", file=sys.stderr)
+    result = {
+        "agent": args.agent,
+        "scene": args.scene.name,
+        "cubicle": None if args.cubicle is None else list(args.cubicle),
+        "seed": args.seed,
+        **measure.as_dict(),
+        "distance_m": world.distance_m,
+        "failures": world.failures,
+        "collisions": world.collisions,
+    }
+    _print_result(result, args.json)
+    return 0
+
+
+@contextlib.contextmanager
+def _house_recording(args: argparse.Namespace, scene: Any, path: Path) -> Any:
+    """An open recording of the run, closed (with its index) however the run ends."""
+    from csweep_mj.record.house_recording import POSE_RATE_HZ, HouseRecorder
+    from csweep_mj.record.writer import RecorderConfig, RunMetadata, RunRecorder
+    from csweep_mj.sim.scene import cubicle_pose
+
+    pose = cubicle_pose(scene)
+    metadata = RunMetadata(
+        scene_file=str(args.scene),
+        scene_xml=scene.mjcf_xml,
+        cubicle_pose=tuple(pose) if pose is not None else (math.nan, math.nan, math.nan),
+        policy=args.agent if args.policy is None else f"{args.agent}:{args.policy}",
+        policy_card=_policy_card(args.policy),
+        seed=args.seed,
+        command_line=" ".join(["csweep", *sys.argv[1:]]),
+    )
+    rate_hz = POSE_RATE_HZ if args.pose_rate_hz is None else args.pose_rate_hz
+    config = RecorderConfig(pose_rate_hz=rate_hz)
+    with RunRecorder(path, metadata, config) as recorder:
+        yield HouseRecorder(recorder)
+
+
+def _policy_card(policy: Path | None) -> str:
+    """The model card beside a checkpoint (``NAME.md``), or an empty string."""
+    if policy is None:
+        return ""
+    card = policy.with_suffix(".md")
+    return card.read_text() if card.is_file() else ""
+
+
+def _cmd_costmap(args: argparse.Namespace) -> int:
+    from csweep_mj.sim.costmap import CostmapRasterizer, write_costmap
+
+    scene = _load_scene(args)
+    costmap = CostmapRasterizer(scene.model, scene.data).rasterize(scene.data)
+    write_costmap(costmap, args.out, args.png)
+    height, width = costmap.shape
+    blocked = int(costmap.grid.sum())
+    print(
+        f"{args.out}: {height}x{width} cells of {costmap.resolution_m:g} m, origin "
+        f"({costmap.origin_xy_m[0]:g}, {costmap.origin_xy_m[1]:g}) m, {blocked} obstacle cells"
+    )
+    return 0
+
+
+# -- recordings -------------------------------------------------------------------------------
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    from csweep_mj.record.reader import read_recording
+    from csweep_mj.record.render import (
+        RenderConfig,
+        choose_gl_backend,
+        render_recording,
+        write_png,
+        write_video,
+    )
+
+    choose_gl_backend()
+    recording = read_recording(args.recording)
+    config = RenderConfig(width_px=args.size_px, height_px=args.size_px)
+    image = render_recording(recording, from_s=args.from_s, to_s=args.to_s, config=config)
+    write_png(args.out, image)
+    print(f"wrote {args.out}")
+    if args.video is not None:
+        write_video(recording, args.video, from_s=args.from_s, to_s=args.to_s, config=config)
+        print(f"wrote {args.video}")
+    return 0
+
+
+def _cmd_recover(args: argparse.Namespace) -> int:
+    from csweep_mj.record.recover import recover
+
+    summary = recover(args.input, args.output)
+    print(json.dumps(dataclasses.asdict(summary), sort_keys=True, default=str))
+    return 0
+
+
 # -- bench, demo ------------------------------------------------------------------------------
 
 
@@ -164,7 +326,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from csweep_mj.core.gridworld import make_gridworld
     from csweep_mj.evaluation import evaluate
 
-    print(f"{'events':<9}{'bound':>6}{'inst':>5}  {'agent':<11}{'DPS':>8}{'DPS max':>8}{'ADT s':>9}")
+    header = f"{'events':<9}{'bound':>6}{'inst':>5}  {'agent':<11}{'DPS':>8}{'DPS max':>8}"
+    print(f"{header}{'ADT s':>9}")
     for events in ("binomial", "periodic"):
         for instance in range(args.instances):
             for name in AGENT_NAMES:
@@ -200,6 +363,44 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--policy", type=Path, default=None, help="checkpoint (dps-max)")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.set_defaults(func=_cmd_grid_eval)
+
+    house = commands.add_parser("house", help="the MuJoCo house")
+    house_commands = house.add_subparsers(dest="house_command", required=True, parser_class=_Parser)
+    hev = house_commands.add_parser("eval", help="evaluate an agent in a house scene")
+    hev.add_argument("--agent", required=True, help="coverage, random (adt-greedy, dps-max)")
+    _add_scene_args(hev)
+    hev.add_argument("--duration-s", type=_positive_int, required=True, help="simulated seconds")
+    hev.add_argument("--warmup-s", type=_non_negative_int, default=0, help="seconds run first")
+    hev.add_argument("--seed", type=_int, default=0, help="run seed")
+    hev.add_argument("--start", type=_xy, default=None, help="robot start X,Y (m)")
+    hev.add_argument("--policy", type=Path, default=None, help="checkpoint (dps-max)")
+    hev.add_argument("--json", action="store_true", help="print one JSON object")
+    hev.add_argument("--record", type=Path, default=None, help="write an MCAP recording")
+    hev.add_argument("--image", type=Path, default=None, help="write a top-down path image")
+    hev.add_argument(
+        "--pose-rate-hz", type=float, default=None, help="recorded robot poses per second (5)"
+    )
+    hev.set_defaults(func=_cmd_house_eval)
+
+    cost = commands.add_parser("costmap", help="rasterise a scene to an occupancy grid")
+    _add_scene_args(cost)
+    cost.add_argument("--out", type=Path, required=True, help="output .npy (uint8, 1 = obstacle)")
+    cost.add_argument("--png", type=Path, default=None, help="also write a picture (north up)")
+    cost.set_defaults(func=_cmd_costmap)
+
+    render = commands.add_parser("render", help="draw a recording top-down (PNG, optional MP4)")
+    render.add_argument("recording", type=Path, help="an MCAP recording")
+    render.add_argument("--out", type=Path, required=True, help="output PNG")
+    render.add_argument("--from-s", type=float, default=None, help="start of the window (s)")
+    render.add_argument("--to-s", type=float, default=None, help="end of the window (s)")
+    render.add_argument("--size", dest="size_px", type=_positive_int, default=1024, help="pixels")
+    render.add_argument("--video", type=Path, default=None, help="also write an MP4 of the run")
+    render.set_defaults(func=_cmd_render)
+
+    rec = commands.add_parser("recover", help="rewrite a killed run's recording, indexed")
+    rec.add_argument("input", type=Path, help="the damaged or unfinished MCAP")
+    rec.add_argument("output", type=Path, help="the new MCAP to write")
+    rec.set_defaults(func=_cmd_recover)
 
     bench = commands.add_parser("bench", help="benchmarks (ratios against in-run references)")
     bench.add_argument("--json", action="store_true")

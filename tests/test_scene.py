@@ -318,7 +318,15 @@ def test_infinite_floor_takes_the_bounding_box_of_the_static_geoms(tmp_path):
     extent = scene.floor_extent_m
     assert (extent.x_min_m, extent.x_max_m) == pytest.approx((-4.0, 3.1))
     assert (extent.y_min_m, extent.y_max_m) == pytest.approx((-3.0, 5.0))
-    assert scene.robot.pose(scene.data)[:2] == pytest.approx((-0.45, 1.0))  # the extent's centre
+    # The extent's centre (-0.45, 1.0) is free: the start is the centre of a cell touching it.
+    assert scene.robot.pose(scene.data)[:2] == pytest.approx((-0.45, 1.0), abs=0.051)
+
+
+def test_default_start_avoids_a_wall_at_the_floors_centre():
+    scene = load_scene(OTHER_HOUSE)  # a wall runs through the centre of its floor
+    x_m, y_m, _ = scene.robot.pose(scene.data)
+    assert math.hypot(x_m - 40.0, y_m + 10.0) < 1.0
+    assert not scene.robot.is_colliding(scene.data)
 
 
 def test_empty_room_sources_follow_the_cubicle_only_when_declared_on_it():

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -188,6 +189,8 @@ class EventField:
         self._pending.update(zip(self._loc_cells, self._loc_queues, strict=True))
         self._next_s = [self._first_candidate(i, 1) for i in range(len(locations))]
         self.person_cell = -1
+        self.detection_listener: Callable[[int, int, int], None] | None = None
+        """Called as ``listener(cell, occurred_s, seen_s)`` for each detection (recordings)."""
         if spec.kind is EventKind.PERSON:
             if neighbours is None:
                 raise EventSpecError("person events need the map's neighbour table")
@@ -334,8 +337,11 @@ class EventField:
         if self.spec.lifetime_s is not None:
             self._expire(queue, t)
         while queue:
-            self.ledger.detected(queue.popleft(), t)
+            occurred = queue.popleft()
+            self.ledger.detected(occurred, t)
             detected.append(cell)
+            if self.detection_listener is not None:
+                self.detection_listener(cell, occurred, t)
 
     def _expire(self, queue: deque[int], t: int) -> None:
         lifetime = self.spec.lifetime_s

@@ -97,6 +97,7 @@ class RobotPhysics:
         self.geom_ids = np.flatnonzero(model.body_rootid[model.geom_bodyid] == self.body_id)
         self._is_robot_geom = np.zeros(model.ngeom, dtype=bool)
         self._is_robot_geom[self.geom_ids] = True
+        self._robot_geom_set = frozenset(self.geom_ids.tolist())
         self.floor_height_m = float(model.geom_pos[self.floor_geom_id, 2])
 
         wheel_bodies = [
@@ -207,7 +208,11 @@ class RobotPhysics:
 
     def is_colliding(self, data: mujoco.MjData) -> bool:
         """Whether a contact of the last step joins the robot and a geom other than the floor."""
-        return self._contacts_with_obstacles(data)[0].size > 0
+        robot, floor = self._robot_geom_set, self.floor_geom_id
+        for g1, g2 in data.contact.geom[: data.ncon].tolist():
+            if (g1 in robot) != (g2 in robot) and floor not in (g1, g2):
+                return True
+        return False
 
 
 def yaw_of_quat(quat: np.ndarray) -> float:

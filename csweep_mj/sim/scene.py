@@ -161,6 +161,7 @@ class Scene:
         cubicle_added: whether the loader added the project's cubicle (the file had none).
         config: the configuration it was composed with.
         source_declarations: the event sources the file declares, in site order.
+        mjcf_xml: the composed model as one self-contained MJCF document (for recordings).
     """
 
     path: Path
@@ -174,6 +175,7 @@ class Scene:
     cubicle_added: bool
     config: SceneConfig
     source_declarations: tuple[EventSourceDeclaration, ...]
+    mjcf_xml: str = ""
 
 
 def scene_files() -> list[Path]:
@@ -197,7 +199,8 @@ def load_scene(
             project's cubicle added when the scene has none; None keeps the file's cubicle where
             it is (and adds none).
         start_xy_m: the robot's start position; None takes the ``robot_start`` site, else the
-            centre of the floor.
+            free spot (clear of obstacles by the costmap's inflation radius) nearest the centre
+            of the floor.
         start_yaw_rad: the robot's start heading; None takes the ``robot_start`` site's yaw when
             the position comes from that site, else 0.
         config: composition settings; the defaults when None.
@@ -240,6 +243,7 @@ def load_scene(
     with _quiet_empty_prefix_warning():
         _attach_robot(spec, start, float(bare_model.geom_pos[floor_id, 2]))
         model = _mujoco_call(path, "does not compile with the robot", spec.compile)
+        mjcf_xml = spec.to_xml()
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     cubicle_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, CUBICLE_BODY)
@@ -255,6 +259,7 @@ def load_scene(
         cubicle_added=cubicle_added,
         config=config,
         source_declarations=_source_declarations(model, data, cubicle_id, path),
+        mjcf_xml=mjcf_xml,
     )
     _check_robot_start(scene, start)
     if scene.cubicle_body_id is not None:
@@ -471,11 +476,27 @@ def _start_pose(
         site_yaw = math.atan2(data.site_xmat[site_id, 3], data.site_xmat[site_id, 0])
         yaw = site_yaw if start_yaw_rad is None else start_yaw_rad
         return Pose2D(float(x_m), float(y_m), float(yaw))
-    return Pose2D(
-        0.5 * (extent.x_min_m + extent.x_max_m),
-        0.5 * (extent.y_min_m + extent.y_max_m),
-        float(start_yaw_rad or 0.0),
-    )
+    x_m, y_m = _free_spot_near_centre(model, data, extent)
+    return Pose2D(x_m, y_m, float(start_yaw_rad or 0.0))
+
+
+def _free_spot_near_centre(
+    model: mujoco.MjModel, data: mujoco.MjData, extent: FloorExtent
+) -> tuple[float, float]:
+    """The free costmap cell (inflated for the robot) nearest the floor's centre, in metres."""
+    from csweep_mj.sim.costmap import CostmapRasterizer
+
+    costmap = CostmapRasterizer(model, data).rasterize(data)
+    free_rows, free_cols = np.nonzero(~costmap.inflated())
+    centre_x = 0.5 * (extent.x_min_m + extent.x_max_m)
+    centre_y = 0.5 * (extent.y_min_m + extent.y_max_m)
+    if free_rows.size == 0:
+        return centre_x, centre_y
+    res = costmap.resolution_m
+    xs = costmap.origin_xy_m[0] + (free_cols + 0.5) * res
+    ys = costmap.origin_xy_m[1] + (free_rows + 0.5) * res
+    k = int(np.argmin((xs - centre_x) ** 2 + (ys - centre_y) ** 2))
+    return float(xs[k]), float(ys[k])
 
 
 def _world_aabbs(

@@ -1,0 +1,117 @@
+"""Records a house run: the bridge between ``HouseWorld``'s observer hooks and ``RunRecorder``."""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+import mujoco
+import numpy as np
+
+from csweep_mj.record.writer import (
+    EventSource,
+    RunRecorder,
+    SceneBox,
+    SceneCylinder,
+    ScenePrimitive,
+    SceneSphere,
+)
+
+if TYPE_CHECKING:
+    from csweep_mj.sim.house_env import HouseWorld
+
+_GEOM = mujoco.mjtGeom
+POSE_RATE_HZ = 5.0
+"""Recorded robot poses per simulated second: smooth in Foxglove, within 10% of the run's cost."""
+
+
+def scene_primitives(world: HouseWorld) -> list[ScenePrimitive]:
+    """The house's static obstacles and the cubicle as boxes, cylinders and spheres.
+
+    Geoms of other types (meshes, capsules, ellipsoids) are drawn by their bounding box.
+    """
+    scene = world.scene
+    model, data = scene.model, scene.data
+    cubicle = set(scene.cubicle_geom_ids.tolist())
+    out: list[ScenePrimitive] = []
+    for geom in [*scene.static_geom_ids.tolist(), *sorted(cubicle)]:
+        entity = "cubicle" if geom in cubicle else "house"
+        centre = tuple(float(v) for v in data.geom_xpos[geom])
+        rot = data.geom_xmat[geom].reshape(3, 3)
+        yaw = math.atan2(rot[1, 0], rot[0, 0])
+        rgba = tuple(float(v) for v in model.geom_rgba[geom])
+        size = model.geom_size[geom]
+        kind = model.geom_type[geom]
+        if kind == _GEOM.mjGEOM_CYLINDER:
+            out.append(SceneCylinder(entity, centre, float(size[0]), 2 * float(size[1]), rgba))
+        elif kind == _GEOM.mjGEOM_SPHERE:
+            out.append(SceneSphere(entity, centre, float(size[0]), rgba))
+        else:
+            half = size if kind == _GEOM.mjGEOM_BOX else model.geom_aabb[geom, 3:]
+            full = tuple(2 * float(v) for v in half)
+            out.append(SceneBox(entity, centre, full, yaw, rgba))
+    return out
+
+
+class HouseRecorder:
+    """Logs a house run to an open ``RunRecorder`` (set it as ``world.observer``).
+
+    Args:
+        recorder: the open recorder.
+    """
+
+    def __init__(self, recorder: RunRecorder) -> None:
+        self.recorder = recorder
+        self._n_detections = 0
+        self._sources_xy = np.zeros((0, 2))
+
+    def on_reset(self, world: HouseWorld) -> None:
+        """Logs the costmap, the scene and the sources at the start of the run."""
+        costmap = world.costmap
+        t_s = world.time_s
+        self.recorder.log_costmap(t_s, costmap.grid, costmap.origin_xy_m, costmap.resolution_m)
+        self._sources_xy = world.source_positions_m
+        sources = [
+            EventSource(i, float(x), float(y), label=f"{loc.rate_per_s:.3g}/s")
+            for i, ((x, y), loc) in enumerate(zip(self._sources_xy, world.locations, strict=True))
+        ]
+        self.recorder.log_scene(t_s, scene_primitives(world), sources)
+        self.recorder.log_pose(t_s, *world.robot_xy_yaw())
+
+    def on_tick(self, t_s: float, pose: tuple[float, float, float]) -> None:
+        """Logs the pose (the recorder keeps its own rate)."""
+        self.recorder.log_pose(t_s, *pose)
+
+    def on_decision(
+        self,
+        t_s: float,
+        goal_cell: int,
+        goal_xy_m: tuple[float, float],
+        plan_xy_m: np.ndarray | None,
+    ) -> None:
+        """Logs the goal and, when the robot drives, its plan."""
+        self.recorder.log_goal(t_s, goal_cell, goal_xy_m, None)
+        if plan_xy_m is not None:
+            self.recorder.log_plan(t_s, plan_xy_m)
+
+    def on_detection(self, t_s: float, source: int, occurred_s: float) -> None:
+        """Logs one detected event."""
+        self.recorder.log_detection(
+            t_s,
+            event_id=self._n_detections,
+            source_id=source,
+            occurred_s=occurred_s,
+            xy_m=self._sources_xy[source],
+        )
+        self._n_detections += 1
+
+    def on_step(self, world: HouseWorld, info: dict[str, Any]) -> None:
+        """Logs the metrics so far at the end of each decision."""
+        t_s = world.time_s
+        adt = world.metrics.adt(t_s)
+        self.recorder.log_metrics(
+            t_s,
+            dps=world.metrics.dps(t_s) if t_s > world.metrics.start_s else 0.0,
+            adt_s=None if math.isnan(adt) else adt,
+            detections_total=int(info["detections_total"]),
+        )

@@ -1,0 +1,515 @@
+"""The MuJoCo house as a continual-area-sweeping Semi-MDP (the paper's section V-C, in MuJoCo).
+
+Same world interface as the gridworld (``csweep_mj.core.world``), on the house's costmap grid
+(300 x 300 cells of 0.1 m for the shipped 30 m house).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any, Protocol
+
+import cv2
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from csweep_mj.core.events import EventField, EventKind, EventLocation, EventSpec, draw_locations
+from csweep_mj.core.metrics import MetricsLedger
+from csweep_mj.core.world import (
+    OBSTACLE_CHANNEL,
+    ROBOT_CHANNEL,
+    UNCERTAINTY_CHANNEL,
+    telescoping_reward,
+)
+from csweep_mj.sim.costmap import Costmap, CostmapConfig, CostmapRasterizer
+from csweep_mj.sim.planner import NoPathError, astar, distance_field_m, smooth_path
+from csweep_mj.sim.pure_pursuit import PursuitConfig, PursuitStatus, pursuit_step
+from csweep_mj.sim.scene import Pose2D, Scene, check_robot, event_sources, set_cubicle_pose
+
+
+class RunObserver(Protocol):
+    """What a recording needs to hear from a house run (all times in simulated seconds)."""
+
+    def on_reset(self, world: HouseWorld) -> None:
+        """A run starts (costmap, scene and sources are final for it)."""
+        ...
+
+    def on_tick(self, t_s: float, pose: tuple[float, float, float]) -> None:
+        """The robot is at ``pose`` after a control period."""
+        ...
+
+    def on_decision(self, t_s: float, goal_cell: int, goal_xy_m: tuple[float, float],
+                    plan_xy_m: np.ndarray | None) -> None:
+        """A goal was chosen (and planned, unless the robot waits)."""
+        ...
+
+    def on_detection(self, t_s: float, source: int, occurred_s: float) -> None:
+        """An event of source ``source`` that occurred at ``occurred_s`` was detected."""
+        ...
+
+    def on_step(self, world: HouseWorld, info: dict[str, Any]) -> None:
+        """A decision ended."""
+        ...
+
+
+class HouseError(ValueError):
+    """A request the house cannot carry out (a start off the free space, an unknown source)."""
+
+
+@dataclass(frozen=True)
+class HouseConfig:
+    """Settings of the house world.
+
+    Attributes:
+        alpha_per_s: rate in the ``exp(-alpha * t_d)`` channel (house sources fire every 10-60 s).
+        detection_radius_m: a pending event is detected when the robot's base passes this close.
+        control_period_s: pure pursuit runs at this period (10 Hz, as a ROS controller would).
+        stall_window_s: a drive fails when the robot gains less than ``stall_progress_m`` of
+            path progress over this long.
+        stall_progress_m: see ``stall_window_s``.
+        timeout_factor: a drive fails after this many times its nominal duration ...
+        timeout_margin_s: ... plus this margin.
+        goal_stride_m: spacing of the goal lattice offered to planning baselines (``free_cells``).
+        bound: most pending events per source (the paper's realistic setting: 1).
+        drawn_events: event kind drawn per seed on free cells when the scene declares no source.
+        costmap: costmap settings (resolution, height band, inflation).
+        pursuit: controller settings (the wheel geometry is replaced by the robot's own).
+    """
+
+    alpha_per_s: float = 0.02
+    detection_radius_m: float = 2.0
+    control_period_s: float = 0.1
+    stall_window_s: float = 8.0
+    stall_progress_m: float = 0.2
+    timeout_factor: float = 3.0
+    timeout_margin_s: float = 20.0
+    goal_stride_m: float = 1.0
+    bound: int | None = 1
+    drawn_events: str = "periodic"
+    costmap: CostmapConfig = field(default_factory=CostmapConfig)
+    pursuit: PursuitConfig = field(default_factory=PursuitConfig)
+
+
+class HouseWorld(gym.Env):
+    """A wheeled robot sweeps a MuJoCo house for events, driving under physics.
+
+    ## Action
+    ``Discrete(H * W)`` over the costmap: the goal cell. The robot plans an 8-connected A* path
+    on the inflated costmap, smooths it, and drives it with regulated pure pursuit, wheel
+    velocities only, until it arrives within the goal tolerance, or fails: no progress for
+    ``stall_window_s``, or a time-out (it stops where it is, as the paper's Gazebo robot does).
+    Valid goals (``info["action_mask"]``) are the free cells of the inflated costmap reachable
+    from the robot; another goal, or the robot's own cell, waits one second.
+
+    ## Observation
+    ``Box(0, 1, (3, H, W), float32)``: the costmap (the cubicle where it is now), the robot's
+    cell, and ``exp(-alpha * t_d)`` with ``t_d`` the seconds since each cell was last within
+    ``detection_radius_m`` of the robot (0 for never).
+
+    ## Reward
+    The telescoping reward of the paper's Proposition (as in the gridworld), with
+    ``info["detections"]`` and ``info["duration_s"]`` (simulated seconds) for the SMDP-rate form.
+
+    ## Events
+    The scene's declared sources (periodic or random, fixed or on the cubicle), or, when it
+    declares none, ``drawn_events`` sources drawn on free cells from the run seed. Events occur in
+    whole simulated seconds; each second the robot sees every cell within the radius.
+
+    Args:
+        scene: a loaded scene (``load_scene``); the world owns it from now on.
+        config: settings (fresh defaults when None).
+        event_instance: seed of drawn sources (scenes without declared sources).
+    """
+
+    metadata = {"render_modes": []}  # noqa: RUF012 (Gymnasium's convention)
+
+    def __init__(
+        self, scene: Scene, config: HouseConfig | None = None, event_instance: int = 0
+    ) -> None:
+        self.scene = scene
+        self.config = config if config is not None else HouseConfig()
+        robot = scene.robot
+        self._pursuit = replace(
+            self.config.pursuit,
+            wheel_radius_m=robot.wheel_radius_m,
+            track_width_m=robot.track_width_m,
+            max_wheel_speed_radps=robot.max_wheel_speed_radps,
+        )
+        model = scene.model
+        self._substeps = max(1, round(self.config.control_period_s / model.opt.timestep))
+        self._ticks_per_s = round(1.0 / (self._substeps * model.opt.timestep))
+        if not math.isclose(self._ticks_per_s * self._substeps * model.opt.timestep, 1.0):
+            raise HouseError("the control period must divide one second into whole ticks")
+        self._rasterizer = CostmapRasterizer(model, scene.data, self.config.costmap)
+        self._event_instance = event_instance
+        height, width = self._rasterizer.shape
+        self.observation_space = spaces.Box(0.0, 1.0, (3, height, width), np.float32)
+        self.action_space = spaces.Discrete(height * width)
+        radius_cells = self.config.detection_radius_m / self.config.costmap.resolution_m
+        r = math.floor(radius_cells)
+        dy, dx = np.mgrid[-r : r + 1, -r : r + 1]
+        self._disk = (dx * dx + dy * dy) <= radius_cells * radius_cells
+        self._disk_r = r
+        self.metrics = MetricsLedger()
+        self.time_limit_s = math.inf
+        self._ticks = 0
+        self.observer: RunObserver | None = None
+        self._rebuild_maps()
+
+    # -- maps ---------------------------------------------------------------------------------
+
+    def _rebuild_maps(self) -> None:
+        """Re-rasterises the costmap (after the cubicle moved) and everything derived from it."""
+        mujoco.mj_kinematics(self.scene.model, self.scene.data)
+        self.costmap: Costmap = self._rasterizer.rasterize(self.scene.data)
+        self._inflated = self.costmap.inflated()
+        self._clearance_m = distance_field_m(
+            self.costmap.grid.astype(bool), self.costmap.resolution_m
+        )
+        free = (~self._inflated).astype(np.uint8)
+        _, self._components = cv2.connectedComponents(free, connectivity=4)
+        self._obs_template = np.zeros(self.observation_space.shape, dtype=np.float32)
+        self._obs_template[OBSTACLE_CHANNEL] = self.costmap.grid
+
+    @property
+    def grid_shape(self) -> tuple[int, int]:
+        """(H, W) of the costmap."""
+        return self.costmap.shape
+
+    @property
+    def free_cells(self) -> np.ndarray:
+        """(n,) flat indices of the goal lattice (every ``goal_stride_m``) reachable now."""
+        height, width = self.grid_shape
+        stride = max(1, round(self.config.goal_stride_m / self.costmap.resolution_m))
+        lattice = np.zeros((height, width), dtype=bool)
+        lattice[stride // 2 :: stride, stride // 2 :: stride] = True
+        return np.flatnonzero((lattice & self._reachable_mask()).ravel())
+
+    @property
+    def time_s(self) -> float:
+        """Simulated seconds since reset (counted in control ticks, so it carries no drift)."""
+        return self._ticks / self._ticks_per_s
+
+    def set_time_limit(self, time_limit_s: float) -> None:
+        """Truncates the run at ``time_limit_s`` simulated seconds since reset."""
+        self.time_limit_s = float(time_limit_s)
+
+    @property
+    def source_positions_m(self) -> np.ndarray:
+        """(n, 2) world x, y of this run's event sources (after ``reset``)."""
+        return self._location_xy.copy()
+
+    def robot_xy_yaw(self) -> tuple[float, float, float]:
+        """The robot's planar pose now."""
+        return self.scene.robot.pose(self.scene.data)
+
+    def cell_of(self, x_m: float, y_m: float) -> int:
+        """Flat costmap index of the cell holding world point ``(x_m, y_m)``."""
+        row, col = self.costmap.world_to_cell(x_m, y_m)
+        return row * self.grid_shape[1] + col
+
+    def _reachable_mask(self) -> np.ndarray:
+        """(H, W) bool: free inflated cells connected to the robot's (planning) cell."""
+        row, col = divmod(self._planning_cell(), self.grid_shape[1])
+        return self._components == self._components[row, col]
+
+    def _planning_cell(self) -> int:
+        """The robot's cell, or the nearest free inflated cell when it stands in the margin."""
+        x_m, y_m, _ = self.robot_xy_yaw()
+        row, col = self.costmap.world_to_cell(x_m, y_m)
+        if not self._inflated[row, col]:
+            return row * self.grid_shape[1] + col
+        rows, cols = np.nonzero(~self._inflated)
+        k = int(np.argmin((rows - row) ** 2 + (cols - col) ** 2))
+        return int(rows[k]) * self.grid_shape[1] + int(cols[k])
+
+    def move_cubicle(self, pose: Pose2D | tuple[float, float, float]) -> None:
+        """Moves the cubicle (and its sources) between runs, and re-rasterises the costmap."""
+        set_cubicle_pose(self.scene, pose)
+        self._rebuild_maps()
+
+    # -- events -------------------------------------------------------------------------------
+
+    def _event_locations(self) -> tuple[EventSpec, tuple[EventLocation, ...], np.ndarray]:
+        """The run's event spec, its locations and their (n, 2) world positions."""
+        declared = event_sources(self.scene)
+        bound = self.config.bound
+        if not declared:
+            kind = EventKind(self.config.drawn_events)
+            if kind is EventKind.PERSON:
+                raise HouseError("person events are not available in the house")
+            spec = EventSpec(kind, bound, self._event_instance)
+            free = np.flatnonzero(self._reachable_mask().ravel())
+            locations = draw_locations(spec, free)
+            width = self.grid_shape[1]
+            xy = np.array(
+                [self.costmap.cell_to_world(*divmod(loc.cell, width)) for loc in locations]
+            )
+            return spec, locations, xy
+        spec = EventSpec(EventKind.PERIODIC, bound, self._event_instance)
+        locations = []
+        for source in declared:
+            cell = self.cell_of(*source.position_m[:2])
+            if source.period_s is not None:
+                period = max(1, round(source.period_s))
+                locations.append(
+                    EventLocation(cell=cell, rate_per_s=1.0 / period, period_s=period)
+                )
+            else:
+                rate = float(source.rate_per_s)
+                if not 0 < rate <= 1:
+                    raise HouseError(f"source {source.name}: rate must be in (0, 1] per second")
+                locations.append(EventLocation(cell=cell, rate_per_s=rate, probability=rate))
+        xy = np.array([s.position_m[:2] for s in declared])
+        return spec, tuple(locations), xy
+
+    # -- Gymnasium API ------------------------------------------------------------------------
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Starts a run: the robot at rest on a seeded free cell (or ``options["start_xy_m"]``).
+
+        Options:
+            start_xy_m: (x, y) start position; it must lie on a reachable free cell.
+            start_cell: flat index of the start cell (alternative to ``start_xy_m``).
+            time_limit_s: see ``set_time_limit``.
+        """
+        super().reset(seed=seed)
+        options = options or {}
+        data, model = self.scene.data, self.scene.model
+        mujoco.mj_resetData(model, data)
+        mujoco.mj_kinematics(model, data)
+        free = np.flatnonzero(~self._inflated.ravel())
+        width = self.grid_shape[1]
+        if "start_xy_m" in options:
+            x_m, y_m = (float(v) for v in options["start_xy_m"])
+            row, col = self.costmap.world_to_cell(x_m, y_m)
+            if self._inflated[row, col]:
+                raise HouseError(
+                    f"start ({x_m:g}, {y_m:g}) m is not on free space (too close to an obstacle)"
+                )
+        else:
+            start = options.get("start_cell")
+            if start is None:
+                start = int(self.np_random.choice(free))
+            elif self._inflated.ravel()[int(start)]:
+                raise HouseError(f"start cell {start} is not free")
+            x_m, y_m = self.costmap.cell_to_world(*divmod(int(start), width))
+        yaw = float(self.np_random.uniform(-math.pi, math.pi))
+        self.scene.robot.place(data, x_m, y_m, yaw)
+        mujoco.mj_forward(model, data)
+        self._last_xy = (x_m, y_m)
+        self.time_limit_s = float(options.get("time_limit_s", math.inf))
+        self.metrics = MetricsLedger()
+        spec, self.locations, self._location_xy = self._event_locations()
+        self.event_spec = spec
+        self.dps_upper_bound = float(sum(loc.rate_per_s for loc in self.locations))
+        self.events = EventField(spec, self.locations, None, free, self.np_random, self.metrics)
+        if self.observer is not None:
+            source_of_cell = {loc.cell: i for i, loc in enumerate(self.locations)}
+            observer = self.observer
+
+            def on_detection(cell: int, occurred_s: int, seen_s: int) -> None:
+                observer.on_detection(float(seen_s), source_of_cell[cell], float(occurred_s))
+
+            self.events.detection_listener = on_detection
+        self._last_seen = np.full(self.grid_shape, -np.inf)
+        self._ticks = 0
+        self._event_second = 0
+        self._n = 0
+        self._phi = 0
+        self._prev = (0.0, 1.0)
+        self.distance_m = 0.0
+        self.failures = 0
+        self.collisions = 0
+        self._colliding = False
+        self._mask = self._reachable_mask().ravel()
+        if self.observer is not None:
+            self.observer.on_reset(self)
+        visits = self._sight(0)
+        detected = self.events.advance_visits(visits, 0)
+        return self._observation(), self._info(0.0, detected, -1.0, invalid=False, status="reset")
+
+    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Plans to the goal cell ``action`` and drives there under physics."""
+        goal = int(action)
+        if not 0 <= goal < self.action_space.n:
+            raise ValueError(f"action {action} is outside the grid of {self.action_space.n} cells")
+        t0 = self.time_s
+        start = self._planning_cell()
+        invalid = not self._mask[goal]
+        detected: list[int] = []
+        self.plan_xy_m = None
+        if invalid or goal == start:
+            if self.observer is not None:
+                xy = self.costmap.cell_to_world(*divmod(goal, self.grid_shape[1]))
+                self.observer.on_decision(t0, goal, xy, None)
+            status = self._wait(1.0, detected)
+        else:
+            status = self._drive(start, goal, detected)
+        duration = self.time_s - t0
+        self._n += 1
+        self._phi += len(detected)
+        t_n = self.time_s
+        phi_prev, t_prev = self._prev
+        reward = telescoping_reward(self._n, self._phi, t_n, phi_prev, t_prev)
+        self._prev = (self._phi, t_n)
+        self._mask = self._reachable_mask().ravel()
+        truncated = self.time_s >= self.time_limit_s - 1e-9
+        info = self._info(duration, detected, t0, invalid=invalid, status=status)
+        if self.observer is not None:
+            self.observer.on_step(self, info)
+        return self._observation(), reward, False, truncated, info
+
+    # -- driving ------------------------------------------------------------------------------
+
+    def _plan(self, start: int, goal: int) -> np.ndarray:
+        """(m, 2) smoothed waypoints in metres from the robot to ``goal``."""
+        width = self.grid_shape[1]
+        path = astar(self._inflated, divmod(start, width), divmod(goal, width))
+        cells = smooth_path(self._inflated, path.cells)
+        res = self.costmap.resolution_m
+        ox, oy = self.costmap.origin_xy_m
+        xy = np.column_stack([ox + (cells[:, 1] + 0.5) * res, oy + (cells[:, 0] + 0.5) * res])
+        x_m, y_m, _ = self.robot_xy_yaw()
+        xy[0] = (x_m, y_m)
+        return xy
+
+    def _drive(self, start: int, goal: int, detected: list[int]) -> str:
+        try:
+            waypoints = self._plan(start, goal)
+        except NoPathError:
+            return self._wait(1.0, detected)
+        self.plan_xy_m = waypoints
+        if self.observer is not None:
+            goal_xy = self.costmap.cell_to_world(*divmod(goal, self.grid_shape[1]))
+            self.observer.on_decision(self.time_s, goal, goal_xy, waypoints)
+        segment_m = np.linalg.norm(np.diff(waypoints, axis=0), axis=1)
+        # Path length from each waypoint to the end (for the stall check).
+        to_end_m = np.concatenate([np.cumsum(segment_m[::-1])[::-1], [0.0]]).tolist()
+        end_xy = waypoints.tolist()
+        nominal_s = to_end_m[0] / self._pursuit.max_linear_speed_mps
+        cfg = self.config
+        deadline = self.time_s + cfg.timeout_factor * nominal_s + cfg.timeout_margin_s
+        t_start = self.time_s
+        progress = 0
+        best_remaining = math.inf
+        last_gain_s = self.time_s
+        robot, data = self.scene.robot, self.scene.data
+        status = "timeout"
+        pose = robot.pose(data)
+        while self.time_s < min(deadline, self.time_limit_s) - 1e-9:
+            left, right = robot.wheel_speeds(data)
+            speed = 0.5 * (left + right) * robot.wheel_radius_m
+            row, col = self.costmap.world_to_cell(pose[0], pose[1])
+            cmd = pursuit_step(
+                pose, waypoints, progress, speed, float(self._clearance_m[row, col]), self._pursuit
+            )
+            if cmd.status is PursuitStatus.ARRIVED:
+                status = "arrived"
+                break
+            progress = cmd.progress_index
+            robot.set_wheel_speeds(data, cmd.left_wheel_radps, cmd.right_wheel_radps)
+            pose = self._tick(detected)
+            nxt = min(progress + 1, len(end_xy) - 1)
+            x_m, y_m = end_xy[nxt]
+            remaining = math.hypot(pose[0] - x_m, pose[1] - y_m) + to_end_m[nxt]
+            if remaining < best_remaining - self.config.stall_progress_m:
+                best_remaining = remaining
+                last_gain_s = self.time_s
+            elif self.time_s - last_gain_s > self.config.stall_window_s:
+                status = "stalled"
+                break
+        else:
+            if self.time_s >= self.time_limit_s - 1e-9:
+                status = "time-limit"
+        robot.set_wheel_speeds(data, 0.0, 0.0)
+        if status in ("timeout", "stalled"):
+            self.failures += 1
+        if self.time_s == t_start:  # already at the goal: a decision takes at least one tick
+            self._wait(self.config.control_period_s, detected)
+        return status
+
+    def _wait(self, seconds: float, detected: list[int]) -> str:
+        self.scene.robot.set_wheel_speeds(self.scene.data, 0.0, 0.0)
+        end = min(self.time_s + seconds, self.time_limit_s)
+        while self.time_s < end - 1e-9:
+            self._tick(detected)
+        return "waited"
+
+    def _tick(self, detected: list[int]) -> tuple[float, float, float]:
+        """One control period of physics, then the once-a-second sighting and health checks.
+
+        Returns:
+            The robot's pose after it.
+        """
+        data = self.scene.data
+        x0, y0 = self._last_xy
+        mujoco.mj_step(self.scene.model, data, nstep=self._substeps)
+        self._ticks += 1
+        pose = self.robot_xy_yaw()
+        self._last_xy = pose[:2]
+        self.distance_m += math.hypot(pose[0] - x0, pose[1] - y0)
+        if self.observer is not None:
+            self.observer.on_tick(self.time_s, pose)
+        colliding = self.scene.robot.is_colliding(data)
+        self.collisions += colliding and not self._colliding
+        self._colliding = colliding
+        second = self._ticks // self._ticks_per_s
+        if second > self._event_second:
+            check_robot(self.scene)
+            self._event_second = second
+            detected.extend(self.events.advance_visits(self._sight(second), second))
+        return pose
+
+    def _sight(self, second: int) -> dict[int, list[int]]:
+        """Marks what the robot sees now; returns the sources it sees, as visits at ``second``."""
+        x_m, y_m, _ = self.robot_xy_yaw()
+        row, col = self.costmap.world_to_cell(x_m, y_m)
+        r = self._disk_r
+        height, width = self.grid_shape
+        r0, r1 = max(row - r, 0), min(row + r + 1, height)
+        c0, c1 = max(col - r, 0), min(col + r + 1, width)
+        disk = self._disk[r0 - row + r : r1 - row + r, c0 - col + r : c1 - col + r]
+        self._last_seen[r0:r1, c0:c1][disk] = self.time_s
+        d2 = np.sum((self._location_xy - (x_m, y_m)) ** 2, axis=1)
+        seen = np.flatnonzero(d2 <= self.config.detection_radius_m**2)
+        return {int(i): [second] for i in seen}
+
+    # -- observation and info -----------------------------------------------------------------
+
+    def _observation(self) -> np.ndarray:
+        obs = self._obs_template.copy()
+        uncertainty = obs[UNCERTAINTY_CHANNEL]
+        np.subtract(self._last_seen, self.time_s, out=uncertainty, casting="same_kind")
+        uncertainty *= self.config.alpha_per_s
+        np.exp(uncertainty, out=uncertainty)
+        x_m, y_m, _ = self.robot_xy_yaw()
+        obs[ROBOT_CHANNEL].flat[self.cell_of(x_m, y_m)] = 1.0
+        return obs
+
+    def _info(
+        self, duration_s: float, detected: list[int], t0_s: float, *, invalid: bool, status: str
+    ) -> dict[str, Any]:
+        seen = np.flatnonzero(self._last_seen.ravel() > t0_s)
+        x_m, y_m, _ = self.robot_xy_yaw()
+        return {
+            "action_mask": self._mask.copy(),
+            "robot_cell": self.cell_of(x_m, y_m),
+            "time_s": self.time_s,
+            "duration_s": float(duration_s),
+            "detections": len(detected),
+            "detections_total": self._phi,
+            "seen_cells": seen,
+            "seen_times_s": self._last_seen.ravel()[seen],
+            "detected_cells": np.asarray(detected, dtype=np.int64),
+            "invalid_action": invalid,
+            "status": status,
+            "distance_m": self.distance_m,
+            "failures": self.failures,
+            "collisions": self.collisions,
+        }
