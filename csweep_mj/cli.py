@@ -174,13 +174,13 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
         from csweep_mj.record.render import choose_gl_backend
 
         choose_gl_backend()  # before mujoco is imported
-    from csweep_mj.agents import make_agent
     from csweep_mj.evaluation import evaluate
+    from csweep_mj.sim.decision_grid import make_house_agent
     from csweep_mj.sim.house_env import HouseWorld
 
     scene = _load_scene(args)
     world = HouseWorld(scene, event_instance=args.seed)
-    agent = make_agent(args.agent, world, seed=args.seed, policy=args.policy)
+    agent = make_house_agent(args.agent, world, seed=args.seed, policy=args.policy)
     options = {"start_xy_m": args.start} if args.start is not None else None
     record = args.record
     if record is None and args.image is not None:
@@ -367,7 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
     house = commands.add_parser("house", help="the MuJoCo house")
     house_commands = house.add_subparsers(dest="house_command", required=True, parser_class=_Parser)
     hev = house_commands.add_parser("eval", help="evaluate an agent in a house scene")
-    hev.add_argument("--agent", required=True, help="coverage, random (adt-greedy, dps-max)")
+    hev.add_argument("--agent", required=True, help="adt-greedy, coverage, random, dps-max")
     _add_scene_args(hev)
     hev.add_argument("--duration-s", type=_positive_int, required=True, help="simulated seconds")
     hev.add_argument("--warmup-s", type=_non_negative_int, default=0, help="seconds run first")

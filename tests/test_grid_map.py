@@ -50,7 +50,7 @@ def test_map_hash_depends_on_content_only():
 
 def test_precomputed_paths_are_shortest_4_connected_and_free():
     grid = load_grid_map(DEFAULT_MAP)
-    paths = ShortestPaths(grid)
+    paths = ShortestPaths.of_grid(grid)
     width = grid.shape[1]
     rng = np.random.default_rng(1)
     for src, dst in rng.choice(grid.free_cells, size=(200, 2)).tolist():
@@ -67,6 +67,6 @@ def test_precomputed_paths_are_shortest_4_connected_and_free():
 def test_path_to_own_cell_is_a_one_second_wait():
     grid = load_grid_map(DEFAULT_MAP)
     cell = int(grid.free_cells[10])
-    table = ShortestPaths(grid).table(cell)
+    table = ShortestPaths.of_grid(grid).table(cell)
     j = int(np.searchsorted(grid.free_cells, cell))
     assert table.cells[j, 0] == cell and table.lengths[j] == 1 and table.duration_s[j] == 1.0

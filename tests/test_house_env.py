@@ -1,5 +1,6 @@
 """The MuJoCo house world: driving, detection, cubicle moves, the CLI, bad input."""
 
+import itertools
 import json
 import math
 import subprocess
@@ -9,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from csweep_mj.agents import make_agent
 from csweep_mj.core.world import UNCERTAINTY_CHANNEL
 from csweep_mj.evaluation import evaluate
+from csweep_mj.sim.decision_grid import make_house_agent
 from csweep_mj.sim.house_env import HouseError, HouseWorld
 from csweep_mj.sim.scene import SCENES_DIR, load_scene
 
@@ -24,7 +25,7 @@ def house(path=SCENES_DIR / "house_default.xml", **kwargs):
 
 def test_coverage_drives_through_the_doorways_of_a_house_it_never_saw():
     world = house(OTHER_HOUSE)
-    agent = make_agent("coverage", world, seed=0)
+    agent = make_house_agent("coverage", world, seed=0)
     obs, info = world.reset(seed=0, options={"start_xy_m": (35.0, -8.0)})
     agent.reset(obs, info)
     rooms = {"west": (35.0, -8.0), "north-east": (42.0, -7.5), "south-east": (41.0, -13.0)}
@@ -93,7 +94,7 @@ def test_moving_the_cubicle_changes_the_costmap_only_where_it_was_and_is():
 def test_same_seed_gives_the_same_house_run():
     def run():
         world = house()
-        agent = make_agent("random", world, seed=3)
+        agent = make_house_agent("random", world, seed=3)
         m = evaluate(world, agent, seed=3, steps_s=60)
         return m, world.robot_xy_yaw()
 
@@ -147,3 +148,34 @@ def test_bad_house_input_gives_one_line_and_exit_2(tmp_path, args, fragment):
     done = run_cli(cli)
     assert done.returncode == 2 and done.stdout == ""
     assert done.stderr.count("\n") == 1 and fragment in done.stderr, done.stderr
+
+
+def test_coarse_grid_paths_are_collision_free_and_timed_at_cruise_speed():
+    from csweep_mj.sim.decision_grid import CoarseWorld
+    from csweep_mj.sim.planner import line_of_sight
+
+    world = house()
+    world.reset(seed=0)
+    coarse = CoarseWorld(world, stride_m=1.0)
+    assert coarse.grid_shape == (30, 30) and 400 < coarse.free_cells.size < 900
+    inflated = world.inflated_costmap()
+    width = world.grid_shape[1]
+    src = int(coarse.free_cells[0])
+    table = coarse.path_table(src)
+    for j in range(0, coarse.free_cells.size, 37):
+        cells = table.cells[j, : table.lengths[j]]
+        fine = [divmod(coarse.fine_cell(int(b)), width) for b in [src, *cells.tolist()]]
+        hops = list(itertools.pairwise(fine))
+        assert all(line_of_sight(inflated, a, b) for a, b in hops)
+        metres = sum(0.1 * np.hypot(a[0] - b[0], a[1] - b[1]) for a, b in hops)
+        if cells.size and cells[-1] != src:
+            assert table.duration_s[j] == pytest.approx(metres / world.cruise_speed_mps)
+
+
+def test_adt_greedy_detects_more_than_random_in_the_house():
+    def dps(name):
+        world = house()
+        agent = make_house_agent(name, world, seed=0)
+        return evaluate(world, agent, seed=0, steps_s=900).dps
+
+    assert dps("adt-greedy") > dps("random")

@@ -10,7 +10,7 @@ Cells are addressed by flat index ``row * W + col``.
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -151,14 +151,14 @@ def _check_connected(blocked: np.ndarray, name: str) -> None:
 
 @dataclass(frozen=True)
 class GridPathTable:
-    """Shortest paths from one cell to every free cell (targets in ``free_cells`` order).
+    """Shortest paths from one cell to every node (targets in node order).
 
     Attributes:
-        cells: (n_free, max_len) int32, cells entered along each path, padded with -1; the last
-            valid entry is the target. The path to the source itself is ``[src]`` (wait 1 s).
-        lengths: (n_free,) int32, the number of cells entered (= seconds, at 1 cell per second).
-        arrival_s: (n_free, max_len) float64, seconds after departure each cell is entered (0 pad).
-        duration_s: (n_free,) float64, seconds each path takes.
+        cells: (n, max_len) int32, cells entered along each path, padded with -1; the last
+            valid entry is the target. The path to the source itself is ``[src]`` (a wait).
+        lengths: (n,) int32, the number of cells entered (0 for an unreachable target).
+        arrival_s: (n, max_len) float64, seconds after departure each cell is entered (0 pad).
+        duration_s: (n,) float64, seconds each path takes (inf for an unreachable target).
     """
 
     cells: np.ndarray
@@ -167,38 +167,38 @@ class GridPathTable:
     duration_s: np.ndarray
 
 
-@dataclass
 class ShortestPaths:
-    """All-pairs 4-connected shortest paths of a static map, computed once.
+    """All-pairs shortest paths over a graph whose nodes are grid cells, computed once.
 
-    ``dist`` and ``predecessors`` come from one call of scipy's compiled BFS; the per-source path
-    tables are built on first use and cached, so a decision step is a table lookup.
+    ``dist`` and the predecessors come from one call of scipy's compiled Dijkstra; the
+    per-source path tables are built on first use and cached, so a decision is a table lookup.
+
+    Args:
+        graph: (n, n) sparse matrix of edge durations in seconds between nodes.
+        node_cells: (n,) flat cell index of each node, ascending.
+        wait_s: duration of the "path" from a node to itself (the robot waits there).
     """
 
-    grid_map: GridMap
-    dist: np.ndarray = field(init=False)
-    _pred: np.ndarray = field(init=False, repr=False)
-    _dense: np.ndarray = field(init=False, repr=False)
-    _free: np.ndarray = field(init=False, repr=False)
-    _tables: dict[int, GridPathTable] = field(init=False, repr=False, default_factory=dict)
-
-    def __post_init__(self) -> None:
-        blocked = self.grid_map.blocked
-        self._free = np.flatnonzero(~blocked)
-        self._dense = np.full(blocked.size, -1, dtype=np.int64)
-        self._dense[self._free] = np.arange(self._free.size)
-        dist, pred = shortest_path(
-            adjacency_4(blocked), method="D", unweighted=True, return_predecessors=True
-        )
-        self.dist = dist.astype(np.int32)
+    def __init__(self, graph: csr_matrix, node_cells: np.ndarray, wait_s: float = 1.0) -> None:
+        self._free = np.asarray(node_cells, dtype=np.int64)
+        self._dense = {int(cell): i for i, cell in enumerate(self._free.tolist())}
+        self._wait_s = float(wait_s)
+        dist, pred = shortest_path(graph, method="D", return_predecessors=True)
+        self.dist = dist
         self._pred = pred.astype(np.int32)
+        self._tables: dict[int, GridPathTable] = {}
 
-    def distance(self, src_cell: int, dst_cell: int) -> int:
-        """Number of moves between two free cells."""
-        return int(self.dist[self._dense[src_cell], self._dense[dst_cell]])
+    @classmethod
+    def of_grid(cls, grid_map: GridMap) -> ShortestPaths:
+        """4-connected moves at one cell per second between the free cells of ``grid_map``."""
+        return cls(adjacency_4(grid_map.blocked), grid_map.free_cells, wait_s=1.0)
+
+    def distance(self, src_cell: int, dst_cell: int) -> float:
+        """Seconds of the shortest path between two nodes' cells (inf when unreachable)."""
+        return float(self.dist[self._dense[src_cell], self._dense[dst_cell]])
 
     def table(self, src_cell: int) -> GridPathTable:
-        """The (cached) paths from ``src_cell`` to every free cell."""
+        """The (cached) paths from ``src_cell`` to every node."""
         cached = self._tables.get(src_cell)
         if cached is not None:
             return cached
@@ -213,29 +213,29 @@ class ShortestPaths:
         return table.cells[j, : table.lengths[j]]
 
     def _build_table(self, src_cell: int) -> GridPathTable:
-        s = int(self._dense[src_cell])
-        if s < 0:
-            raise ValueError(f"cell {src_cell} is not free")
+        s = self._dense.get(int(src_cell))
+        if s is None:
+            raise ValueError(f"cell {src_cell} is not a node of the path graph")
         dist_row = self.dist[s]
         pred_row = self._pred[s]
         n = self._free.size
         paths: list[list[int]] = [[] for _ in range(n)]
-        for j in np.argsort(dist_row, kind="stable"):
-            if j == s:
-                continue
-            paths[j] = [*paths[pred_row[j]], int(self._free[j])]
-        paths[s] = [int(src_cell)]
+        for j in np.argsort(dist_row, kind="stable").tolist():
+            if j != s and np.isfinite(dist_row[j]):
+                paths[j] = [*paths[pred_row[j]], j]
+        paths[s] = [s]
         lengths = np.array([len(p) for p in paths], dtype=np.int32)
         max_len = int(lengths.max())
-        cells = np.full((n, max_len), -1, dtype=np.int32)
+        nodes = np.full((n, max_len), -1, dtype=np.int64)
         for j, p in enumerate(paths):
-            cells[j, : len(p)] = p
-        steps = np.arange(1, max_len + 1, dtype=np.float64)
-        arrival = np.where(cells >= 0, steps[None, :], 0.0)
-        for array in (cells, lengths, arrival):
+            nodes[j, : len(p)] = p
+        valid = nodes >= 0
+        cells = np.where(valid, self._free[nodes], -1).astype(np.int32)
+        arrival = np.where(valid, dist_row[nodes], 0.0)
+        arrival[s, 0] = self._wait_s
+        duration = np.where(lengths > 0, arrival[np.arange(n), np.maximum(lengths - 1, 0)], np.inf)
+        for array in (cells, lengths, arrival, duration):
             array.setflags(write=False)
-        duration = lengths.astype(np.float64)
-        duration.setflags(write=False)
         return GridPathTable(cells=cells, lengths=lengths, arrival_s=arrival, duration_s=duration)
 
 

@@ -94,7 +94,7 @@ class GridWorld(gym.Env):
         height, width = grid_map.shape
         self._free = grid_map.free_cells
         self._free.setflags(write=False)
-        self._paths = ShortestPaths(grid_map)
+        self._paths = ShortestPaths.of_grid(grid_map)
         self._neighbours = _neighbour_table(grid_map.blocked)
         self.locations = draw_locations(events, self._free)
         self.dps_upper_bound = dps_upper_bound(events, self.locations)

@@ -72,7 +72,6 @@ class HouseConfig:
         stall_progress_m: see ``stall_window_s``.
         timeout_factor: a drive fails after this many times its nominal duration ...
         timeout_margin_s: ... plus this margin.
-        goal_stride_m: spacing of the goal lattice offered to planning baselines (``free_cells``).
         bound: most pending events per source (the paper's realistic setting: 1).
         drawn_events: event kind drawn per seed on free cells when the scene declares no source.
         costmap: costmap settings (resolution, height band, inflation).
@@ -86,7 +85,6 @@ class HouseConfig:
     stall_progress_m: float = 0.2
     timeout_factor: float = 3.0
     timeout_margin_s: float = 20.0
-    goal_stride_m: float = 1.0
     bound: int | None = 1
     drawn_events: str = "periodic"
     costmap: CostmapConfig = field(default_factory=CostmapConfig)
@@ -157,6 +155,8 @@ class HouseWorld(gym.Env):
         self.time_limit_s = math.inf
         self._ticks = 0
         self.observer: RunObserver | None = None
+        self.costmap_version = -1
+        """Counts re-rasterisations (agents rebuild what they derived from the costmap)."""
         self._rebuild_maps()
 
     # -- maps ---------------------------------------------------------------------------------
@@ -165,6 +165,7 @@ class HouseWorld(gym.Env):
         """Re-rasterises the costmap (after the cubicle moved) and everything derived from it."""
         mujoco.mj_kinematics(self.scene.model, self.scene.data)
         self.costmap: Costmap = self._rasterizer.rasterize(self.scene.data)
+        self.costmap_version += 1
         self._inflated = self.costmap.inflated()
         self._clearance_m = distance_field_m(
             self.costmap.grid.astype(bool), self.costmap.resolution_m
@@ -181,12 +182,21 @@ class HouseWorld(gym.Env):
 
     @property
     def free_cells(self) -> np.ndarray:
-        """(n,) flat indices of the goal lattice (every ``goal_stride_m``) reachable now."""
-        height, width = self.grid_shape
-        stride = max(1, round(self.config.goal_stride_m / self.costmap.resolution_m))
-        lattice = np.zeros((height, width), dtype=bool)
-        lattice[stride // 2 :: stride, stride // 2 :: stride] = True
-        return np.flatnonzero((lattice & self._reachable_mask()).ravel())
+        """(n,) flat indices of the valid goals now: free inflated cells reachable by the robot."""
+        return np.flatnonzero(self._reachable_mask().ravel())
+
+    def goal_mask(self) -> np.ndarray:
+        """(H*W,) bool: the valid goals now (as ``info["action_mask"]``)."""
+        return self._reachable_mask().ravel()
+
+    def inflated_costmap(self) -> np.ndarray:
+        """(H, W) bool: obstacles grown by the robot's radius (what the planner avoids)."""
+        return self._inflated.copy()
+
+    @property
+    def cruise_speed_mps(self) -> float:
+        """The controller's speed on a straight, clear path."""
+        return self._pursuit.max_linear_speed_mps
 
     @property
     def time_s(self) -> float:
