@@ -321,10 +321,21 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    """The README's main job: baselines on the gridworld, paired on the same instances and seeds."""
+    """The README's main job: a recorded house run, then the baselines on the gridworld."""
     from csweep_mj.agents import AGENT_NAMES, make_agent
     from csweep_mj.core.gridworld import make_gridworld
     from csweep_mj.evaluation import evaluate
+    from csweep_mj.paths import RECORDINGS_DIR, SCENES_DIR
+
+    stem = RECORDINGS_DIR / "demo_house"
+    house = build_parser().parse_args([
+        "house", "eval", "--agent", "adt-greedy", "--scene", str(SCENES_DIR / "house_default.xml"),
+        "--duration-s", str(args.house_s), "--seed", "0",
+        "--record", f"{stem}.mcap", "--image", f"{stem}.png",
+    ])
+    print(f"house: ADT-greedy on house_default.xml for {args.house_s} simulated seconds")
+    _cmd_house_eval(house)
+    print(f"open {stem}.mcap in Foxglove; the path image is {stem}.png\n")
 
     header = f"{'events':<9}{'bound':>6}{'inst':>5}  {'agent':<11}{'DPS':>8}{'DPS max':>8}"
     print(f"{header}{'ADT s':>9}")
@@ -408,7 +419,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--only", nargs="*", default=[], help="row-name prefixes to run")
     bench.set_defaults(func=_cmd_bench)
 
-    demo = commands.add_parser("demo", help="the main job: baselines on the gridworld")
+    demo = commands.add_parser("demo", help="the main job: a recorded house run, grid baselines")
+    demo.add_argument("--house-s", type=_positive_int, default=300, help="house run length (s)")
     demo.add_argument("--instances", type=_positive_int, default=2)
     demo.add_argument("--steps", type=_positive_int, default=20_000)
     demo.add_argument("--warmup", type=_non_negative_int, default=2_000)

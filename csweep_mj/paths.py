@@ -6,3 +6,5 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 ASSETS_DIR = REPO_ROOT / "assets"
 GRIDS_DIR = ASSETS_DIR / "grids"
 POLICIES_DIR = REPO_ROOT / "policies"
+RECORDINGS_DIR = REPO_ROOT / "recordings"
+SCENES_DIR = ASSETS_DIR / "scenes"

@@ -33,7 +33,7 @@ from typing import NamedTuple, TypeVar
 import mujoco
 import numpy as np
 
-from csweep_mj.paths import ASSETS_DIR
+from csweep_mj.paths import ASSETS_DIR, SCENES_DIR
 from csweep_mj.sim.robot import (
     FLOOR_GEOM,
     ROBOT_BODY,
@@ -44,7 +44,6 @@ from csweep_mj.sim.robot import (
     yaw_of_quat,
 )
 
-SCENES_DIR = ASSETS_DIR / "scenes"
 ROBOT_XML = ASSETS_DIR / "robot" / "robot.xml"
 CUBICLE_XML = ASSETS_DIR / "cubicle" / "cubicle.xml"
 CUBICLE_BODY = "cubicle"
