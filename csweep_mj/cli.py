@@ -86,12 +86,14 @@ def _print_result(result: dict[str, Any], as_json: bool) -> None:
 # -- grid -------------------------------------------------------------------------------------
 
 
-def _add_grid_world_args(p: argparse.ArgumentParser) -> None:
+def _add_grid_world_args(
+    p: argparse.ArgumentParser, instance: Callable[[str], Any], instance_help: str
+) -> None:
     from csweep_mj.core.events import EventKind
 
     p.add_argument("--events", required=True, choices=[k.value for k in EventKind])
     p.add_argument("--bound", required=True, type=_bound, help="per-cell bound (1-6, or inf)")
-    p.add_argument("--instance", required=True, type=_non_negative_int, help="instance seed")
+    p.add_argument("--instance", required=True, type=instance, help=instance_help)
     p.add_argument("--map", type=Path, default=None, help="map file (default: house20)")
     p.add_argument("--alpha", type=float, default=None, help="uncertainty rate alpha (1/s)")
     p.add_argument("--lifetime-s", type=float, default=None, help="events vanish after this")
@@ -130,6 +132,62 @@ def _cmd_grid_eval(args: argparse.Namespace) -> int:
         **measure.as_dict(),
     }
     _print_result(result, args.json)
+    return 0
+
+
+def _instances(text: str) -> list[int]:
+    """One instance seed, or several separated by commas (trained together)."""
+    values = [_non_negative_int(part) for part in text.split(",")]
+    if len(set(values)) != len(values):
+        raise argparse.ArgumentTypeError(f"instances repeat: {text!r}")
+    return values
+
+
+def _cmd_grid_train(args: argparse.Namespace) -> int:
+    from csweep_mj.agents.r_learning import ConsoleProgress, RLearningConfig, WorldSpec, train_many
+    from csweep_mj.core.gridworld import GridWorldConfig
+
+    if len(args.instance) > 1 and "{instance}" not in args.out:
+        raise UsageError("several instances need an --out containing {instance}")
+    configs, outs = [], []
+    for instance in args.instance:
+        world = WorldSpec(
+            events=args.events,
+            bound=args.bound,
+            instance=instance,
+            alpha_per_s=args.alpha if args.alpha is not None else GridWorldConfig.alpha_per_s,
+            person_channel=args.person_channel,
+            lifetime_s=args.lifetime_s,
+            map_path=None if args.map is None else str(args.map),
+        )
+        world.make()  # a bad map or event spec fails here, before any training
+        overrides = {
+            key: value
+            for key, value in (
+                ("max_steps", args.max_steps),
+                ("eval_interval_steps", args.eval_interval),
+                ("patience", args.patience),
+                ("threads", args.threads),
+            )
+            if value is not None
+        }
+        configs.append(
+            RLearningConfig(
+                world=world, reward=args.reward, seed=args.seed, device=args.device, **overrides
+            )
+        )
+        outs.append(Path(args.out.format(instance=instance, events=args.events, bound=args.bound)))
+    progress = ConsoleProgress(total_steps=configs[0].max_steps)
+    command = " ".join(["csweep", *sys.argv[1:]])
+    try:
+        results = train_many(configs, outs, command=command, progress=progress)
+    finally:
+        progress.close()
+    for result in results:
+        print(
+            f"{result.policy_path}: best DPS {result.best_dps:.4f} at step {result.best_step} "
+            f"of {result.steps}{' (stopped early)' if result.stopped_early else ''}"
+        )
     return 0
 
 
@@ -367,7 +425,7 @@ def build_parser() -> argparse.ArgumentParser:
     grid_commands = grid.add_subparsers(dest="grid_command", required=True, parser_class=_Parser)
     ev = grid_commands.add_parser("eval", help="evaluate an agent on a gridworld instance")
     ev.add_argument("--agent", required=True, help="adt-greedy, coverage, random, dps-max")
-    _add_grid_world_args(ev)
+    _add_grid_world_args(ev, _non_negative_int, "instance seed")
     ev.add_argument("--seed", type=_int, default=0, help="run seed")
     ev.add_argument("--steps", type=_positive_int, required=True, help="simulated seconds")
     ev.add_argument("--warmup", type=_non_negative_int, default=0, help="seconds run first")
@@ -412,6 +470,18 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("input", type=Path, help="the damaged or unfinished MCAP")
     rec.add_argument("output", type=Path, help="the new MCAP to write")
     rec.set_defaults(func=_cmd_recover)
+
+    tr = grid_commands.add_parser("train", help="train DPS-max (Deep R-learning) on instances")
+    _add_grid_world_args(tr, _instances, "instance seed, or seeds a,b,c trained together")
+    tr.add_argument("--seed", type=_int, default=0, help="training seed")
+    tr.add_argument("--out", required=True, help="policy file ({instance} for several)")
+    tr.add_argument("--reward", choices=["telescoping", "smdp-rate"], default="telescoping")
+    tr.add_argument("--max-steps", type=_positive_int, default=None, help="training-step cap")
+    tr.add_argument("--eval-interval", type=_positive_int, default=None, help="steps per eval")
+    tr.add_argument("--patience", type=_positive_int, default=None, help="evals w/o progress")
+    tr.add_argument("--threads", type=_positive_int, default=None, help="torch CPU threads")
+    tr.add_argument("--device", default="cpu", help="cpu or cuda")
+    tr.set_defaults(func=_cmd_grid_train)
 
     bench = commands.add_parser("bench", help="benchmarks (ratios against in-run references)")
     bench.add_argument("--json", action="store_true")

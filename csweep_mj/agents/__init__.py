@@ -16,6 +16,7 @@ BASELINES = {
     RandomAgent.name: RandomAgent,
 }
 AGENT_NAMES = tuple(BASELINES)
+LEARNED = ("dps-max",)
 
 
 def make_agent(name: str, world: SweepWorld, seed: int, policy: Path | None = None) -> Agent:
@@ -30,8 +31,16 @@ def make_agent(name: str, world: SweepWorld, seed: int, policy: Path | None = No
     Raises:
         ValueError: unknown name, or a policy given to an agent that takes none.
     """
+    if name == "dps-max":
+        if policy is None:
+            raise ValueError("agent dps-max needs --policy (a trained checkpoint)")
+        from csweep_mj.agents.checkpoint import load_policy
+        from csweep_mj.agents.r_learning import DpsMaxAgent
+
+        return DpsMaxAgent.from_policy(world, load_policy(policy))
     if name not in BASELINES:
-        raise ValueError(f"unknown agent {name!r} (choose {', '.join(AGENT_NAMES)})")
+        names = ", ".join((*AGENT_NAMES, *LEARNED))
+        raise ValueError(f"unknown agent {name!r} (choose {names})")
     if policy is not None:
         raise ValueError(f"agent {name} takes no --policy")
     return BASELINES[name](world, seed)
