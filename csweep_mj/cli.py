@@ -228,7 +228,7 @@ def _load_scene(args: argparse.Namespace) -> Any:
 
 
 def _cmd_house_eval(args: argparse.Namespace) -> int:
-    if args.image is not None:
+    if args.image is not None or args.camera_hz > 0:
         from csweep_mj.record.render import choose_gl_backend
 
         choose_gl_backend()  # before mujoco is imported
@@ -290,9 +290,13 @@ def _house_recording(args: argparse.Namespace, scene: Any, path: Path) -> Any:
         command_line=" ".join(["csweep", *sys.argv[1:]]),
     )
     rate_hz = POSE_RATE_HZ if args.pose_rate_hz is None else args.pose_rate_hz
-    config = RecorderConfig(pose_rate_hz=rate_hz)
+    config = RecorderConfig(pose_rate_hz=rate_hz, camera_rate_hz=args.camera_hz)
     with RunRecorder(path, metadata, config) as recorder:
-        yield HouseRecorder(recorder)
+        observer = HouseRecorder(recorder, camera_px=args.camera_px)
+        try:
+            yield observer
+        finally:
+            observer.close()
 
 
 def _policy_card(policy: Path | None) -> str:
@@ -449,6 +453,8 @@ def build_parser() -> argparse.ArgumentParser:
     hev.add_argument(
         "--pose-rate-hz", type=float, default=None, help="recorded robot poses per second (5)"
     )
+    hev.add_argument("--camera-hz", type=float, default=0.0, help="/camera/top rate (0: off)")
+    hev.add_argument("--camera-px", type=_positive_int, default=320, help="/camera/top size")
     hev.set_defaults(func=_cmd_house_eval)
 
     cost = commands.add_parser("costmap", help="rasterise a scene to an occupancy grid")

@@ -150,3 +150,22 @@ def test_interrupted_recording_run_closes_the_file(tmp_path):
     assert "Traceback" not in err
     recording = read_recording(path)  # a footer and an index: no recovery needed
     assert not recording.truncated and recording.pose_t_s.size > 10
+
+
+def test_top_camera_images_are_recorded_at_the_chosen_rate(tmp_path):
+    path = tmp_path / "camera.mcap"
+    done = subprocess.run(
+        [sys.executable, "-m", "csweep_mj.cli", "house", "eval", "--agent", "random",
+         "--scene", str(SCENE), "--duration-s", "20", "--record", str(path),
+         "--camera-hz", "1", "--camera-px", "128"],
+        capture_output=True, text=True, check=False,
+    )
+    assert done.returncode == 0, done.stderr
+    import cv2
+
+    with path.open("rb") as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        images = [m for _, _, _, m in reader.iter_decoded_messages(topics=["/camera/top"])]
+    assert 19 <= len(images) <= 21 and images[0].format == "png"
+    frame = cv2.imdecode(np.frombuffer(images[-1].data, np.uint8), cv2.IMREAD_COLOR)
+    assert frame.shape == (128, 128, 3) and frame.std() > 5  # a picture, not a blank

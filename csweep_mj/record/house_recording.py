@@ -58,15 +58,39 @@ class HouseRecorder:
 
     Args:
         recorder: the open recorder.
+        camera_px: side of the ``/camera/top`` images (rendered at the recorder's camera rate;
+            a rate of 0, the default, renders none).
     """
 
-    def __init__(self, recorder: RunRecorder) -> None:
+    def __init__(self, recorder: RunRecorder, camera_px: int = 320) -> None:
         self.recorder = recorder
+        self.camera_px = camera_px
         self._n_detections = 0
         self._sources_xy = np.zeros((0, 2))
+        self._world: HouseWorld | None = None
+        self._camera: Any = None
+
+    def close(self) -> None:
+        """Frees the camera's OpenGL context (the recorder is closed by its owner)."""
+        if self._camera is not None:
+            self._camera.close()
+            self._camera = None
+
+    def _open_camera(self, world: HouseWorld) -> None:
+        from csweep_mj.record.render import TopDownRenderer, TopDownView, scene_bounds_m
+
+        scene = world.scene
+        bounds = scene_bounds_m(scene.model, scene.data)
+        extent = scene.floor_extent_m
+        floor_xy = (extent.x_min_m, extent.y_min_m, extent.x_max_m, extent.y_max_m)
+        view = TopDownView.fit(floor_xy, self.camera_px, self.camera_px, margin_m=0.2)
+        self._camera = TopDownRenderer(scene.model, view, (float(bounds[2]), float(bounds[5])))
 
     def on_reset(self, world: HouseWorld) -> None:
         """Logs the costmap, the scene and the sources at the start of the run."""
+        self._world = world
+        if self._camera is None and self.recorder.camera_due(world.time_s):
+            self._open_camera(world)
         costmap = world.costmap
         t_s = world.time_s
         self.recorder.log_costmap(t_s, costmap.grid, costmap.origin_xy_m, costmap.resolution_m)
@@ -79,8 +103,16 @@ class HouseRecorder:
         self.recorder.log_pose(t_s, *world.robot_xy_yaw())
 
     def on_tick(self, t_s: float, pose: tuple[float, float, float]) -> None:
-        """Logs the pose (the recorder keeps its own rate)."""
+        """Logs the pose, and a top-down image when one is due (the recorder keeps the rates)."""
         self.recorder.log_pose(t_s, *pose)
+        if self._camera is not None and self.recorder.camera_due(t_s):
+            import cv2
+
+            assert self._world is not None
+            rgb = self._camera.render(self._world.scene.data)
+            ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+            if ok:
+                self.recorder.log_image(t_s, png.tobytes(), "png")
 
     def on_decision(
         self,
