@@ -179,3 +179,17 @@ def test_adt_greedy_detects_more_than_random_in_the_house():
         return evaluate(world, agent, seed=0, steps_s=900).dps
 
     assert dps("adt-greedy") > dps("random")
+
+
+def test_a_fallen_robot_stops_the_run_with_a_clear_error():
+    from csweep_mj.sim.robot import RobotError
+
+    world = house()
+    world.reset(seed=0, options={"start_xy_m": (-7.5, 2.0)})
+    data = world.scene.data
+    joint = world.scene.model.body_jntadr[world.scene.robot.body_id]
+    adr = world.scene.model.jnt_qposadr[joint]
+    data.qpos[adr + 2] += 0.3  # lift it and lay it on its side: it lands fallen over
+    data.qpos[adr + 3 : adr + 7] = (np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0)
+    with pytest.raises(RobotError, match=r"fell over|left the floor"):
+        world.step(world.cell_of(-3.0, 2.0))
