@@ -135,6 +135,55 @@ def _cmd_grid_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_grid_compare(args: argparse.Namespace) -> int:
+    """DPS-max against ADT-greedy on the same instance and seeds (the paper's % differences)."""
+    from csweep_mj.agents import make_agent
+    from csweep_mj.evaluation import evaluate
+
+    rows = []
+    for seed in args.seeds:
+        row: dict[str, Any] = {"seed": seed}
+        for name, policy in (("dps-max", args.policy), ("adt-greedy", None)):
+            world = _grid_world(args)
+            agent = make_agent(name, world, seed=seed, policy=policy)
+            m = evaluate(world, agent, seed=seed, steps_s=args.steps, warmup_s=args.warmup)
+            row[f"{name}.dps"], row[f"{name}.adt"] = m.dps, m.adt
+        row["dps_diff_pct"] = 100 * (row["dps-max.dps"] / row["adt-greedy.dps"] - 1)
+        if row["dps-max.adt"] is not None and row["adt-greedy.adt"]:
+            row["adt_diff_pct"] = 100 * (row["dps-max.adt"] / row["adt-greedy.adt"] - 1)
+        rows.append(row)
+    summary = {
+        "policy": str(args.policy),
+        "events": args.events,
+        "bound": args.bound,
+        "instance": args.instance,
+        "steps": args.steps,
+        "warmup": args.warmup,
+        "runs": rows,
+        "mean_dps_diff_pct": sum(r["dps_diff_pct"] for r in rows) / len(rows),
+        "mean_adt_diff_pct": sum(r.get("adt_diff_pct", math.nan) for r in rows) / len(rows),
+    }
+    if args.json:
+        print(json.dumps(summary, sort_keys=True, default=_json_value))
+        return 0
+    print(f"{'seed':>5} {'DPS-max DPS':>12} {'ADT-gr. DPS':>12} {'dDPS %':>8} {'dADT %':>8}")
+    for r in rows:
+        print(
+            f"{r['seed']:>5} {r['dps-max.dps']:12.4f} {r['adt-greedy.dps']:12.4f} "
+            f"{r['dps_diff_pct']:8.1f} {r.get('adt_diff_pct', math.nan):8.1f}"
+        )
+    print(
+        f"mean  DPS {summary['mean_dps_diff_pct']:+.1f}%  ADT {summary['mean_adt_diff_pct']:+.1f}%"
+        " (DPS-max over ADT-greedy)"
+    )
+    return 0
+
+
+def _seeds(text: str) -> list[int]:
+    """Run seeds separated by commas."""
+    return [_int(part) for part in text.split(",")]
+
+
 def _instances(text: str) -> list[int]:
     """One instance seed, or several separated by commas (trained together)."""
     values = [_non_negative_int(part) for part in text.split(",")]
@@ -476,6 +525,15 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("input", type=Path, help="the damaged or unfinished MCAP")
     rec.add_argument("output", type=Path, help="the new MCAP to write")
     rec.set_defaults(func=_cmd_recover)
+
+    cmp_ = grid_commands.add_parser("compare", help="DPS-max against ADT-greedy, same seeds")
+    cmp_.add_argument("--policy", type=Path, required=True, help="DPS-max checkpoint")
+    _add_grid_world_args(cmp_, _non_negative_int, "instance seed")
+    cmp_.add_argument("--seeds", type=_seeds, default=[0, 1, 2, 3, 4], help="run seeds a,b,c")
+    cmp_.add_argument("--steps", type=_positive_int, default=20_000, help="simulated seconds")
+    cmp_.add_argument("--warmup", type=_non_negative_int, default=2_000, help="seconds first")
+    cmp_.add_argument("--json", action="store_true", help="print one JSON object")
+    cmp_.set_defaults(func=_cmd_grid_compare)
 
     tr = grid_commands.add_parser("train", help="train DPS-max (Deep R-learning) on instances")
     _add_grid_world_args(tr, _instances, "instance seed, or seeds a,b,c trained together")
