@@ -346,7 +346,7 @@ def test_thin_wall_gives_a_continuous_line(yaw_deg):
     along = np.linspace(-2, 2, 401)[:, None] * (math.cos(yaw), math.sin(yaw)) + (12.31, -4.07)
     rows, cols = _cells(costmap, along)
     assert np.all(costmap.grid[rows, cols] == 1)
-    # A 5 cm wall along a grid axis spans at most two cells across.
+    # Along the x axis, this 5 cm wall lies inside one row of cells and blocks only that row.
     if yaw_deg == 0.0:
         assert set(np.flatnonzero(costmap.grid.any(axis=1))) == {25}
 
