@@ -1,0 +1,699 @@
+"""The Q-network of DPS-max: a convolutional encoder-decoder giving one Q-value per grid cell.
+
+Architecture (paper section IV-D, Figure 2). The encoder is a convolution, a max-pool, two more
+convolutions and a fully connected layer; the decoder mirrors it: a fully connected layer back to
+the encoder's last feature map, transposed convolutions in place of the convolutions and nearest
+upsampling in place of the max-pool, ending in one channel: ``Q(s, a)`` for every cell ``a``.
+ReLU follows every layer but the last. Each transposed convolution restores exactly the size its
+convolution took in, so any grid shape works.
+
+Presets (``PRESETS``):
+
+* ``paper``: the paper's layers for its 300x300 house costmap: 32x5x5 stride-3 conv, 2x2
+  max-pool, two 16x4x4 stride-2 convs, 500 units (300 -> 99 -> 49 -> 23 -> 10 cells per side).
+* ``grid20``: the scaled variant for the 20x20 gridworld. The paper's layers cannot run there (a
+  20-cell side is 6 cells after the first conv and 3 after the pool, too small for a 4x4 kernel),
+  so the first conv takes the paper's other kernel, 4x4 stride 2, with padding 1, and the two
+  later convs shrink to 3x3 with padding 1: a 16x4x4 stride-2 conv, 2x2 max-pool, a 16x3x3
+  stride-2 conv and a 16x3x3 stride-1 conv, 128 units (20 -> 10 -> 5 -> 3 -> 3 cells per side).
+  The first conv's kernel must be twice its stride: nearest upsampling repeats every feature
+  over 2x2 cells and a stride-2 transposed convolution with a 3x3 kernel then gives rows 0 and
+  2 (and columns 0 and 2) of every 4x4 block the same value, so no single cell could stand out
+  (``tests/test_qnet.py`` fits a one-cell peak to show the 4x4 kernel can). The first layer has
+  16 channels instead of 32 and the fully connected layer 128 units instead of 500 because the
+  whole bottleneck holds 144 values (the paper's holds 1,600): wider layers only cost time, and
+  training speed on a CPU decides how many instances can be trained (``csweep bench``).
+
+``preset_for_grid`` picks ``paper`` for grids of at least 100 cells a side and ``grid20`` below.
+
+Obstacle cells are never actions: ``masked_max`` and ``masked_argmax`` take the free-cell mask.
+
+Implementation. The network holds ``members`` independent parameter sets in one ``(K, P)``
+tensor and evaluates all K in one call (K instances trained at once, or a network and its target
+network on the same inputs): every layer is a batched matrix product or a grouped convolution
+over the members. Two backends compute the same function from the same parameters:
+
+* ``"im2col"`` (CPU, grids up to 64x64 cells): activations are kept channels-last as
+  ``(K, N, cells, channels)``; a convolution gathers each output cell's input patch with one
+  precomputed index (``index_select``; padding reads an appended zero row) and multiplies by the
+  ``(k*k*C_in, C_out)`` weight; a transposed convolution multiplies first and scatter-adds the
+  products into the output cells (``index_add``); upsampling is a gather and pooling
+  ``max_pool2d`` on a channels-last view. On small maps this beats torch's convolutions on a
+  CPU, whose per-call cost dominates there.
+* ``"conv"`` (CUDA, and large grids on a CPU): grouped ``conv2d``, ``max_pool2d`` and
+  ``conv_transpose2d`` in channels-last memory; the last, one-channel transposed convolution is
+  a product and ``F.fold`` (torch's ``conv_transpose2d`` is several times slower there).
+
+Parameter layout of one member (``ParamLayout``): convolution weights ``(k, k, C_in, C_out)``,
+transposed-convolution weights ``(C_in, k, k, C_out)``, fully connected weights ``(in, out)``
+with the encoder's feature map flattened cell-major, channel-minor; each weight followed by its
+bias. Initialisation: uniform in ``+-1/sqrt(fan_in)`` (PyTorch's default for its layers).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+import torch.nn.functional as F  # noqa: N812 (the conventional name)
+from torch import Tensor, nn
+
+Backend = Literal["im2col", "conv"]
+BACKENDS: tuple[str, ...] = ("im2col", "conv")
+
+
+class QNetError(ValueError):
+    """A network that cannot be built or evaluated (grid too small, wrong input shape, ...)."""
+
+
+@dataclass(frozen=True)
+class ConvSpec:
+    """One encoder convolution (the decoder mirrors it with a transposed convolution).
+
+    Attributes:
+        out_channels: feature channels it produces.
+        kernel: square kernel side in cells.
+        stride: step between kernel positions in cells.
+        padding: zero cells added on every side.
+    """
+
+    out_channels: int
+    kernel: int
+    stride: int
+    padding: int = 0
+
+
+@dataclass(frozen=True)
+class QNetConfig:
+    """The layers of the encoder; the decoder is their mirror image.
+
+    Attributes:
+        conv1: the first convolution (on the input channels).
+        pool: kernel side and stride of the max-pool after ``conv1``.
+        conv2: the second convolution.
+        conv3: the third convolution (its feature map is the bottleneck).
+        fc_units: units of the fully connected layer between encoder and decoder.
+    """
+
+    conv1: ConvSpec
+    pool: int
+    conv2: ConvSpec
+    conv3: ConvSpec
+    fc_units: int
+
+
+PAPER_CONFIG = QNetConfig(
+    conv1=ConvSpec(32, 5, 3),
+    pool=2,
+    conv2=ConvSpec(16, 4, 2),
+    conv3=ConvSpec(16, 4, 2),
+    fc_units=500,
+)
+"""The paper's layers (Figure 2), sized for its 300x300 costmap."""
+
+GRID20_CONFIG = QNetConfig(
+    conv1=ConvSpec(16, 4, 2, 1),
+    pool=2,
+    conv2=ConvSpec(16, 3, 2, 1),
+    conv3=ConvSpec(16, 3, 1, 1),
+    fc_units=128,
+)
+"""The scaled variant for the 20x20 gridworld (see the module docstring for the choice)."""
+
+PRESETS: dict[str, QNetConfig] = {"paper": PAPER_CONFIG, "grid20": GRID20_CONFIG}
+PAPER_MIN_SIDE_CELLS = 100
+"""Smallest grid side for which ``preset_for_grid`` picks the paper's layers."""
+IM2COL_MAX_CELLS = 64 * 64
+"""Largest grid the im2col backend is chosen for on a CPU (its gathers grow with the map; at
+300x300 the conv backend's first layer is several times faster)."""
+
+
+def preset_for_grid(grid_shape: tuple[int, int]) -> str:
+    """The preset name for a grid: ``paper`` from 100 cells a side, else ``grid20``."""
+    return "paper" if min(grid_shape) >= PAPER_MIN_SIDE_CELLS else "grid20"
+
+
+def resolve_config(config: QNetConfig | str | None, grid_shape: tuple[int, int]) -> QNetConfig:
+    """A config from a config, a preset name, or None (the grid's preset).
+
+    Raises:
+        QNetError: an unknown preset name.
+    """
+    if config is None:
+        return PRESETS[preset_for_grid(grid_shape)]
+    if isinstance(config, str):
+        if config not in PRESETS:
+            raise QNetError(f"unknown network preset {config!r} (choose {', '.join(PRESETS)})")
+        return PRESETS[config]
+    return config
+
+
+def _conv_out(size: int, kernel: int, stride: int, padding: int) -> int:
+    return (size + 2 * padding - kernel) // stride + 1
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """Feature-map sides through the encoder for one grid shape.
+
+    Attributes:
+        sides: ``(H, W)`` of the input, after conv1, after the pool, after conv2, after conv3.
+        channels: input channels, then the channels after conv1 (and pool), conv2, conv3.
+    """
+
+    sides: tuple[tuple[int, int], ...]
+    channels: tuple[int, ...]
+
+    @property
+    def bottleneck_size(self) -> int:
+        """Values in the encoder's last feature map (the fully connected layer's input)."""
+        height, width = self.sides[4]
+        return height * width * self.channels[3]
+
+
+def geometry(config: QNetConfig, grid_shape: tuple[int, int], in_channels: int) -> Geometry:
+    """The feature-map sides of ``config`` on ``grid_shape``.
+
+    Raises:
+        QNetError: a layer would get an empty feature map (the grid is too small for the layers).
+    """
+    if in_channels < 1:
+        raise QNetError(f"need at least one input channel, got {in_channels}")
+    sides: list[tuple[int, int]] = [(int(grid_shape[0]), int(grid_shape[1]))]
+    steps = (
+        ("conv1", config.conv1.kernel, config.conv1.stride, config.conv1.padding),
+        ("pool", config.pool, config.pool, 0),
+        ("conv2", config.conv2.kernel, config.conv2.stride, config.conv2.padding),
+        ("conv3", config.conv3.kernel, config.conv3.stride, config.conv3.padding),
+    )
+    for name, kernel, stride, padding in steps:
+        height, width = sides[-1]
+        side = (
+            _conv_out(height, kernel, stride, padding),
+            _conv_out(width, kernel, stride, padding),
+        )
+        if min(side) < 1:
+            raise QNetError(
+                f"grid {grid_shape[0]}x{grid_shape[1]} is too small for the network: "
+                f"{name} gets a {sides[-1][0]}x{sides[-1][1]} map"
+            )
+        sides.append(side)
+    channels = (
+        in_channels,
+        config.conv1.out_channels,
+        config.conv2.out_channels,
+        config.conv3.out_channels,
+    )
+    return Geometry(sides=tuple(sides), channels=channels)
+
+
+@dataclass(frozen=True)
+class ParamSlot:
+    """Where one weight or bias lives in a member's flat parameter vector.
+
+    Attributes:
+        name: e.g. ``"conv1.weight"``.
+        shape: the tensor's shape.
+        offset: index of its first value.
+        fan_in: inputs feeding one output (sets the initialisation range).
+    """
+
+    name: str
+    shape: tuple[int, ...]
+    offset: int
+    fan_in: int
+
+    @property
+    def size(self) -> int:
+        """Number of values."""
+        return math.prod(self.shape)
+
+
+class ParamLayout:
+    """The flat parameter vector of one member (see the module docstring for the shapes).
+
+    Args:
+        config: the layers.
+        geo: their feature-map sides on the grid.
+    """
+
+    def __init__(self, config: QNetConfig, geo: Geometry) -> None:
+        c_in, c1, c2, c3 = geo.channels
+        flat = geo.bottleneck_size
+        specs = (config.conv1, config.conv2, config.conv3)
+        shapes: list[tuple[str, tuple[int, ...], int]] = []
+        for i, (spec, cin, cout) in enumerate(
+            zip(specs, (c_in, c1, c2), (c1, c2, c3), strict=True), start=1
+        ):
+            fan = spec.kernel * spec.kernel * cin
+            shapes += [
+                (f"conv{i}.weight", (spec.kernel, spec.kernel, cin, cout), fan),
+                (f"conv{i}.bias", (cout,), fan),
+            ]
+        shapes += [
+            ("fc1.weight", (flat, config.fc_units), flat),
+            ("fc1.bias", (config.fc_units,), flat),
+            ("fc2.weight", (config.fc_units, flat), config.fc_units),
+            ("fc2.bias", (flat,), config.fc_units),
+        ]
+        for i, spec, cin, cout in (
+            (3, config.conv3, c3, c2),
+            (2, config.conv2, c2, c1),
+            (1, config.conv1, c1, 1),
+        ):
+            # Inputs feeding one output of a transposed convolution: ceil(k / s)^2 cells.
+            fan = math.ceil(spec.kernel / spec.stride) ** 2 * cin
+            shapes += [
+                (f"deconv{i}.weight", (cin, spec.kernel, spec.kernel, cout), fan),
+                (f"deconv{i}.bias", (cout,), fan),
+            ]
+        slots: list[ParamSlot] = []
+        offset = 0
+        for name, shape, fan in shapes:
+            slots.append(ParamSlot(name=name, shape=shape, offset=offset, fan_in=fan))
+            offset += math.prod(shape)
+        self.slots: tuple[ParamSlot, ...] = tuple(slots)
+        self.size = offset
+
+    def split(self, params: Tensor) -> dict[str, Tensor]:
+        """Name -> ``(K, *shape)`` view of every parameter in ``(K, P)`` ``params``.
+
+        One ``split`` call: its backward is one concatenation (slicing each view separately
+        would make autograd allocate and add a full-size zero gradient per view).
+        """
+        parts = torch.split(params, [slot.size for slot in self.slots], dim=1)
+        return {
+            slot.name: part.view(-1, *slot.shape)
+            for slot, part in zip(self.slots, parts, strict=True)
+        }
+
+    def initial(self, seed: int) -> Tensor:
+        """``(P,)`` float32 initial parameters of one member, drawn from ``seed``."""
+        generator = torch.Generator().manual_seed(seed)
+        out = torch.empty(self.size)
+        for slot in self.slots:
+            bound = 1.0 / math.sqrt(slot.fan_in)
+            out[slot.offset : slot.offset + slot.size].uniform_(-bound, bound, generator=generator)
+        return out
+
+
+def conv_gather_index(side_in: tuple[int, int], kernel: int, stride: int, padding: int) -> Tensor:
+    """Input cell under every (output cell, kernel tap) of a convolution.
+
+    Args:
+        side_in: (H, W) of the input map.
+        kernel, stride, padding: the convolution.
+
+    Returns:
+        ``(H_out * W_out * kernel * kernel,)`` int64 flat input cells in output-cell-major,
+        tap-minor (row, column) order; a tap in the padding gets ``H * W`` (one past the last
+        cell: the appended zero row).
+    """
+    height, width = side_in
+    h_out = _conv_out(height, kernel, stride, padding)
+    w_out = _conv_out(width, kernel, stride, padding)
+    rows = (torch.arange(h_out) * stride - padding)[:, None, None, None] + torch.arange(kernel)[
+        None, None, :, None
+    ]
+    cols = (torch.arange(w_out) * stride - padding)[None, :, None, None] + torch.arange(kernel)[
+        None, None, None, :
+    ]
+    inside = (rows >= 0) & (rows < height) & (cols >= 0) & (cols < width)
+    index = torch.where(inside, rows * width + cols, height * width)
+    return index.reshape(-1)
+
+
+def _nearest_sources(size_in: int, size_out: int) -> Tensor:
+    """Source row of every output row of nearest upsampling, as ``F.interpolate`` picks it.
+
+    ``floor(dst * scale)`` with ``scale = in / out`` in float32, torch's own formula, so that
+    both backends upsample alike for every size.
+    """
+    scale = torch.tensor(size_in / size_out, dtype=torch.float32)
+    rows = (torch.arange(size_out, dtype=torch.float32) * scale).floor().long()
+    return rows.clamp(max=size_in - 1)
+
+
+def upsample_index(side_in: tuple[int, int], side_out: tuple[int, int]) -> Tensor:
+    """Source cell of every output cell of nearest upsampling (row-major flat indices)."""
+    rows = _nearest_sources(side_in[0], side_out[0])
+    cols = _nearest_sources(side_in[1], side_out[1])
+    return (rows[:, None] * side_in[1] + cols[None, :]).reshape(-1)
+
+
+class QNet(nn.Module):
+    """``members`` independent encoder-decoder Q-networks evaluated in one call.
+
+    Args:
+        grid_shape: (H, W) of the grid (one action per cell).
+        in_channels: observation channels (3, or more with extra knowledge such as the person).
+        config: the layers, a preset name, or None for ``preset_for_grid(grid_shape)``.
+        seeds: one initialisation seed per member (``len(seeds)`` members).
+        backend: ``"im2col"``, ``"conv"``, or None: im2col for grids of at most
+            ``IM2COL_MAX_CELLS`` cells on a CPU, conv otherwise (decided at each call from the
+            input's device).
+        channels_last: with the conv backend, run the convolutions in channels-last memory
+            (faster on a CPU, ``csweep bench`` measures it).
+
+    Raises:
+        QNetError: an unknown backend, no seeds, or a grid too small for the layers.
+    """
+
+    def __init__(
+        self,
+        grid_shape: tuple[int, int],
+        in_channels: int,
+        config: QNetConfig | str | None = None,
+        seeds: Sequence[int] = (0,),
+        backend: Backend | None = None,
+        channels_last: bool = True,
+    ) -> None:
+        super().__init__()
+        if backend is not None and backend not in BACKENDS:
+            raise QNetError(f"unknown backend {backend!r} (choose {', '.join(BACKENDS)})")
+        if len(seeds) < 1:
+            raise QNetError("a network needs at least one member")
+        self.grid_shape = (int(grid_shape[0]), int(grid_shape[1]))
+        self.in_channels = int(in_channels)
+        self.config = resolve_config(config, self.grid_shape)
+        self.geo = geometry(self.config, self.grid_shape, self.in_channels)
+        self.layout = ParamLayout(self.config, self.geo)
+        self.backend: Backend | None = backend
+        self.channels_last = channels_last
+        self.params = nn.Parameter(torch.stack([self.layout.initial(int(s)) for s in seeds]))
+        sides = self.geo.sides
+        specs = (self.config.conv1, self.config.conv2, self.config.conv3)
+        conv_inputs = (sides[0], sides[2], sides[3])
+        for i, (spec, side) in enumerate(zip(specs, conv_inputs, strict=True), start=1):
+            index = conv_gather_index(side, spec.kernel, spec.stride, spec.padding)
+            self.register_buffer(f"_index_conv{i}", index, persistent=False)
+        self.register_buffer("_index_up", upsample_index(sides[2], sides[1]), persistent=False)
+
+    @property
+    def members(self) -> int:
+        """Number of parameter sets K."""
+        return int(self.params.shape[0])
+
+    @property
+    def n_cells(self) -> int:
+        """H * W, the number of actions."""
+        return self.grid_shape[0] * self.grid_shape[1]
+
+    def backend_for(self, device: torch.device) -> Backend:
+        """The backend a call on ``device`` uses (see the constructor's ``backend``)."""
+        if self.backend is not None:
+            return self.backend
+        small = self.n_cells <= IM2COL_MAX_CELLS
+        return "im2col" if device.type == "cpu" and small else "conv"
+
+    def forward(self, obs: Tensor, params: Tensor | None = None) -> Tensor:
+        """Q-values of every cell.
+
+        Args:
+            obs: ``(G, N, C, H, W)`` float32 observations, N per group; member ``m`` of the K
+                members sees group ``m % G`` (K must be a multiple of G: ``G = K`` gives every
+                member its own inputs, ``G = 1`` one set of inputs to all, and ``G = K / 2``
+                the same inputs to a network and its target network stacked after it; the
+                first layer's patches are then gathered once per group).
+            params: ``(K, P)`` parameters (default: this network's own, ``self.params``).
+
+        Returns:
+            ``(K, N, H*W)`` Q-values (obstacle cells included: mask them when choosing).
+
+        Raises:
+            QNetError: ``obs`` or ``params`` of the wrong shape.
+        """
+        params = self.params if params is None else params
+        if params.dim() != 2 or params.shape[1] != self.layout.size:
+            raise QNetError(
+                f"parameters of shape {tuple(params.shape)} do not fit the network "
+                f"(want (K, {self.layout.size}))"
+            )
+        expected = (self.in_channels, *self.grid_shape)
+        if obs.dim() != 5 or tuple(obs.shape[2:]) != expected or params.shape[0] % obs.shape[0]:
+            raise QNetError(
+                f"observations of shape {tuple(obs.shape)} do not fit the network with "
+                f"{params.shape[0]} members (want (G, N, {expected[0]}, {expected[1]}, "
+                f"{expected[2]}) with G dividing {params.shape[0]})"
+            )
+        if self.backend_for(obs.device) == "im2col":
+            return self._forward_im2col(obs, params)
+        return self._forward_conv(obs, params)
+
+    # -- im2col backend ------------------------------------------------------------------------
+
+    def _forward_im2col(self, obs: Tensor, params: Tensor) -> Tensor:
+        groups, n, channels, height, width = obs.shape
+        members = params.shape[0]
+        sides = self.geo.sides
+        cfg = self.config
+        p = self.layout.split(params)
+        h = obs.permute(0, 1, 3, 4, 2).reshape(groups, n, height * width, channels)
+        h = F.relu(
+            _conv(h, self._index_conv1, cfg.conv1, sides[1], p["conv1.weight"], p["conv1.bias"])
+        )
+        h = _max_pool(h, sides[1], cfg.pool)
+        h = F.relu(
+            _conv(h, self._index_conv2, cfg.conv2, sides[3], p["conv2.weight"], p["conv2.bias"])
+        )
+        h = F.relu(
+            _conv(h, self._index_conv3, cfg.conv3, sides[4], p["conv3.weight"], p["conv3.bias"])
+        )
+        h = self._fully_connected(h.reshape(members, n, -1), p)
+        h = h.view(members, n, sides[4][0] * sides[4][1], -1)
+        h = F.relu(_deconv(h, self._index_conv3, sides[3], p["deconv3.weight"], p["deconv3.bias"]))
+        h = F.relu(_deconv(h, self._index_conv2, sides[2], p["deconv2.weight"], p["deconv2.bias"]))
+        h = h.index_select(2, self._index_up)
+        q = _deconv(h, self._index_conv1, sides[0], p["deconv1.weight"], p["deconv1.bias"])
+        return q.reshape(members, n, height * width)
+
+    @staticmethod
+    def _fully_connected(flat: Tensor, p: dict[str, Tensor]) -> Tensor:
+        """The two fully connected layers on ``(K, N, bottleneck)`` features."""
+        h = F.relu(torch.baddbmm(p["fc1.bias"][:, None], flat, p["fc1.weight"]))
+        return F.relu(torch.baddbmm(p["fc2.bias"][:, None], h, p["fc2.weight"]))
+
+    # -- conv backend --------------------------------------------------------------------------
+
+    def _forward_conv(self, obs: Tensor, params: Tensor) -> Tensor:
+        groups, n, channels, height, width = obs.shape
+        members = params.shape[0]
+        cfg = self.config
+        sides = self.geo.sides
+        p = self.layout.split(params)
+        memory = torch.channels_last if self.channels_last else torch.contiguous_format
+        h = obs.transpose(0, 1).reshape(n, groups * channels, height, width)
+        if members > groups:
+            h = h.repeat(1, members // groups, 1, 1)
+        h = h.contiguous(memory_format=memory)
+        for i, spec in enumerate((cfg.conv1, cfg.conv2, cfg.conv3), start=1):
+            weight = p[f"conv{i}.weight"].permute(0, 4, 3, 1, 2)
+            weight = weight.reshape(-1, *weight.shape[2:]).contiguous(memory_format=memory)
+            h = F.relu(
+                F.conv2d(
+                    h,
+                    weight,
+                    p[f"conv{i}.bias"].reshape(-1),
+                    stride=spec.stride,
+                    padding=spec.padding,
+                    groups=members,
+                )
+            )
+            if i == 1:
+                h = F.max_pool2d(h, cfg.pool)
+        c3 = self.geo.channels[3]
+        h4, w4 = sides[4]
+        flat = h.reshape(n, members, c3, h4, w4).permute(1, 0, 3, 4, 2).reshape(members, n, -1)
+        h = self._fully_connected(flat, p)
+        h = h.view(members, n, h4, w4, c3).permute(1, 0, 4, 2, 3).reshape(n, members * c3, h4, w4)
+        h = h.contiguous(memory_format=memory)
+        for i, spec, side_in, side_out in (
+            (3, cfg.conv3, sides[4], sides[3]),
+            (2, cfg.conv2, sides[3], sides[2]),
+        ):
+            weight = p[f"deconv{i}.weight"].permute(0, 1, 4, 2, 3)
+            weight = weight.reshape(-1, *weight.shape[2:]).contiguous(memory_format=memory)
+            output_padding = tuple(
+                o - ((s - 1) * spec.stride - 2 * spec.padding + spec.kernel)
+                for s, o in zip(side_in, side_out, strict=True)
+            )
+            h = F.relu(
+                F.conv_transpose2d(
+                    h,
+                    weight,
+                    p[f"deconv{i}.bias"].reshape(-1),
+                    stride=spec.stride,
+                    padding=spec.padding,
+                    output_padding=output_padding,
+                    groups=members,
+                )
+            )
+        h = h.reshape(n, members, -1, *sides[2])
+        q = _deconv_fold(
+            h, cfg.conv1, sides[0], p["deconv1.weight"], p["deconv1.bias"], upsample_to=sides[1]
+        )
+        return q.reshape(n, members, height * width).transpose(0, 1)
+
+
+def _deconv_fold(
+    h: Tensor,
+    spec: ConvSpec,
+    side_out: tuple[int, int],
+    weight: Tensor,
+    bias: Tensor,
+    upsample_to: tuple[int, int] | None = None,
+) -> Tensor:
+    """Transposed convolution of NCHW features: a batched product, then ``F.fold`` (col2im).
+
+    The conv backend's last layer (one output channel, where torch's own ``conv_transpose2d``
+    is several times slower on a CPU).
+    With ``upsample_to`` the input is first upsampled (nearest) to that side; the product is
+    taken before upsampling, which gives the same columns for fewer cells.
+
+    Args:
+        h: ``(N, K, C_in, H_in, W_in)`` features of K members.
+        spec: the mirrored convolution.
+        side_out: (H_out, W_out), the convolution's input side.
+        weight: ``(K, C_in, k, k, C_out)``.
+        bias: ``(K, C_out)``.
+        upsample_to: side to upsample the input to first, or None.
+
+    Returns:
+        ``(N, K, C_out, H_out, W_out)``.
+    """
+    n, members, c_in, height, width = h.shape
+    k, c_out = spec.kernel, weight.shape[-1]
+    # (K, C_out * k * k, C_in): fold wants its columns channel-major, then kernel row, column.
+    w = weight.permute(0, 4, 2, 3, 1).reshape(members, c_out * k * k, c_in)
+    cols = torch.matmul(w, h.reshape(n, members, c_in, height * width))
+    cols = cols.reshape(n, members * c_out * k * k, height, width)
+    if upsample_to is not None:
+        cols = F.interpolate(cols, size=upsample_to, mode="nearest")
+    out = F.fold(
+        cols.reshape(n, members * c_out * k * k, -1),
+        side_out,
+        k,
+        padding=spec.padding,
+        stride=spec.stride,
+    )
+    return out.view(n, members, c_out, *side_out) + bias[None, :, :, None, None]
+
+
+def _max_pool(h: Tensor, side: tuple[int, int], pool: int) -> Tensor:
+    """Max-pool ``(K, N, cells, C)`` features of a ``side`` map by ``pool`` (kernel = stride).
+
+    The channels-last features are already the memory layout of a channels-last NCHW tensor,
+    so this is ``max_pool2d`` on a view (no copy in or out).
+    """
+    members, n, _, channels = h.shape
+    nchw = h.reshape(members * n, side[0], side[1], channels).permute(0, 3, 1, 2)
+    pooled = F.max_pool2d(nchw, pool)
+    return pooled.permute(0, 2, 3, 1).reshape(members, n, -1, channels)
+
+
+def _conv(
+    h: Tensor,
+    index: Tensor,
+    spec: ConvSpec,
+    side_out: tuple[int, int],
+    weight: Tensor,
+    bias: Tensor,
+) -> Tensor:
+    """Convolution of channels-last features: gather the patches, batched matrix products.
+
+    Args:
+        h: ``(G, N, cells, C_in)`` input features; member ``m`` reads group ``m % G``.
+        index: the ``conv_gather_index`` of the convolution.
+        spec: the convolution.
+        side_out: (H_out, W_out).
+        weight: ``(K, k, k, C_in, C_out)``, K a multiple of G.
+        bias: ``(K, C_out)``.
+
+    Returns:
+        ``(K, N, H_out * W_out, C_out)``.
+    """
+    groups, n = h.shape[:2]
+    members = weight.shape[0]
+    if spec.padding:
+        h = F.pad(h, (0, 0, 0, 1))
+    n_out = side_out[0] * side_out[1]
+    patches = h.index_select(2, index).view(groups, n * n_out, -1)
+    weight = weight.reshape(members, -1, spec.out_channels)
+    bias = bias[:, None]
+    outs = [
+        torch.baddbmm(bias[r : r + groups], patches, weight[r : r + groups])
+        for r in range(0, members, groups)
+    ]
+    out = outs[0] if len(outs) == 1 else torch.cat(outs)
+    return out.view(members, n, n_out, spec.out_channels)
+
+
+def _deconv(
+    h: Tensor, index: Tensor, side_out: tuple[int, int], weight: Tensor, bias: Tensor
+) -> Tensor:
+    """Transposed convolution: one batched product, then a scatter-add into the output cells.
+
+    ``index`` is the mirrored convolution's gather index: the transposed convolution sends each
+    (input cell, tap) product to the cell the convolution would have read it from; products
+    that land in the padding go to one extra row, dropped at the end.
+
+    Args:
+        h: ``(K, N, cells, C_in)`` input features (cells = the convolution's output cells).
+        index: the mirrored convolution's ``conv_gather_index``.
+        side_out: (H_out, W_out), the convolution's input side.
+        weight: ``(K, C_in, k, k, C_out)``.
+        bias: ``(K, C_out)``.
+
+    Returns:
+        ``(K, N, H_out * W_out, C_out)``.
+    """
+    members, n, cells, c_in = h.shape
+    c_out = weight.shape[-1]
+    products = torch.bmm(h.reshape(members, n * cells, c_in), weight.reshape(members, c_in, -1))
+    n_out = side_out[0] * side_out[1]
+    out = bias[:, None, None].expand(members, n, n_out + 1, c_out).contiguous()
+    out = out.index_add(2, index, products.view(members, n, -1, c_out))
+    return out[:, :, :n_out]
+
+
+def _free_mask(free: Tensor, q: Tensor) -> Tensor:
+    if free.dtype != torch.bool:
+        raise QNetError(f"the free-cell mask must be bool, got {free.dtype}")
+    if free.shape[-1] != q.shape[-1]:
+        raise QNetError(f"mask of {free.shape[-1]} cells for Q-values of {q.shape[-1]} cells")
+    mask = free.expand_as(q)
+    if not bool(mask.any(dim=-1).all()):
+        raise QNetError("a free-cell mask has no free cell")
+    return mask
+
+
+def masked_argmax(q: Tensor, free: Tensor) -> Tensor:
+    """Index of the highest Q-value among free cells; never an obstacle cell.
+
+    A NaN counts as lowest; when every free cell is ``-inf`` (or NaN) the first free cell wins.
+
+    Args:
+        q: ``(..., n_cells)`` Q-values, e.g. ``(B, H*W)``.
+        free: bool mask of the free cells, ``(..., n_cells)`` or broadcastable such as
+            ``(H*W,)``.
+
+    Returns:
+        ``(...)`` int64 cell indices.
+
+    Raises:
+        QNetError: a mask that is not bool, of the wrong length, or without any free cell.
+    """
+    mask = _free_mask(free, q)
+    scores = torch.where(mask, torch.nan_to_num(q, nan=-math.inf), -math.inf)
+    best = scores.argmax(dim=-1)
+    first_free = mask.to(torch.uint8).argmax(dim=-1)
+    best_is_free = mask.gather(-1, best.unsqueeze(-1)).squeeze(-1)
+    return torch.where(best_is_free, best, first_free)
+
+
+def masked_max(q: Tensor, free: Tensor) -> Tensor:
+    """The Q-value at ``masked_argmax(q, free)``: the highest Q-value among free cells."""
+    return q.gather(-1, masked_argmax(q, free).unsqueeze(-1)).squeeze(-1)

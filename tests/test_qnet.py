@@ -1,0 +1,257 @@
+"""The DPS-max Q-network: both backends equal the plain torch layers, masking, presets, capacity."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F  # noqa: N812
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from csweep_mj.agents.qnet import (
+    GRID20_CONFIG,
+    PAPER_CONFIG,
+    ConvSpec,
+    QNet,
+    QNetConfig,
+    QNetError,
+    geometry,
+    masked_argmax,
+    masked_max,
+    preset_for_grid,
+)
+
+SMALL = QNetConfig(
+    conv1=ConvSpec(4, 4, 2, 1),
+    pool=2,
+    conv2=ConvSpec(3, 3, 2, 1),
+    conv3=ConvSpec(5, 3, 1, 1),
+    fc_units=7,
+)
+
+
+def reference_q(net: QNet, params_row: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+    """One member's Q-values from torch's own layers (NCHW, one layer call each).
+
+    Independent of both backends: weights are re-laid out from the documented parameter layout,
+    pooling is ``max_pool2d`` and upsampling ``F.interpolate(mode="nearest")``.
+    """
+    p = {name: t[0] for name, t in net.layout.split(params_row[None]).items()}
+    cfg, sides = net.config, net.geo.sides
+    h = obs
+    for i, spec in enumerate((cfg.conv1, cfg.conv2, cfg.conv3), start=1):
+        weight = p[f"conv{i}.weight"].permute(3, 2, 0, 1)  # (k, k, in, out) -> (out, in, k, k)
+        h = F.relu(F.conv2d(h, weight, p[f"conv{i}.bias"], spec.stride, spec.padding))
+        if i == 1:
+            h = F.max_pool2d(h, cfg.pool)
+    n = h.shape[0]
+    flat = h.permute(0, 2, 3, 1).reshape(n, -1)  # cell-major, channel-minor
+    h = F.relu(flat @ p["fc1.weight"] + p["fc1.bias"])
+    h = F.relu(h @ p["fc2.weight"] + p["fc2.bias"])
+    h4, w4 = sides[4]
+    h = h.view(n, h4, w4, -1).permute(0, 3, 1, 2)
+    for i, spec, side_out in (
+        (3, cfg.conv3, sides[3]),
+        (2, cfg.conv2, sides[2]),
+        (1, cfg.conv1, sides[0]),
+    ):
+        if i == 1:
+            h = F.interpolate(h, size=sides[1], mode="nearest")
+        weight = p[f"deconv{i}.weight"].permute(0, 3, 1, 2)  # (in, k, k, out) -> (in, out, k, k)
+        natural = [(s - 1) * spec.stride - 2 * spec.padding + spec.kernel for s in h.shape[2:]]
+        extra = [o - s for o, s in zip(side_out, natural, strict=True)]
+        h = F.conv_transpose2d(h, weight, p[f"deconv{i}.bias"], spec.stride, spec.padding, extra)
+        if i != 1:
+            h = F.relu(h)
+    return h.reshape(n, -1)
+
+
+@pytest.mark.parametrize(
+    ("backend", "channels_last"), [("im2col", False), ("conv", True), ("conv", False)]
+)
+@pytest.mark.parametrize(
+    ("config", "grid_shape", "channels"),
+    [(GRID20_CONFIG, (20, 20), 3), (GRID20_CONFIG, (20, 20), 4), (SMALL, (13, 9), 3)],
+)
+def test_backends_equal_torch_layers_in_values_and_gradients(
+    backend, channels_last, config, grid_shape, channels
+):
+    net = QNet(
+        grid_shape, channels, config, seeds=(1, 2), backend=backend, channels_last=channels_last
+    )
+    obs = torch.rand(2, 3, channels, *grid_shape, generator=torch.Generator().manual_seed(0))
+    q = net(obs)
+    want = torch.stack([reference_q(net, net.params[k], obs[k]) for k in range(2)])
+    torch.testing.assert_close(q, want, rtol=1e-5, atol=1e-6)
+    weights = torch.rand(q.shape, generator=torch.Generator().manual_seed(1))
+    (grad,) = torch.autograd.grad((q * weights).sum(), net.params)
+    (want_grad,) = torch.autograd.grad((want * weights).sum(), net.params)
+    torch.testing.assert_close(grad, want_grad, rtol=1e-4, atol=1e-6)
+
+
+def test_paper_layers_on_the_300x300_costmap_match_the_paper_and_torch():
+    net = QNet((300, 300), 3, "paper")
+    assert net.geo.sides == ((300, 300), (99, 99), (49, 49), (23, 23), (10, 10))
+    assert net.geo.bottleneck_size == 1600
+    obs = torch.rand(1, 1, 3, 300, 300, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        q = net(obs)
+        torch.testing.assert_close(
+            q[0], reference_q(net, net.params[0], obs[0]), rtol=1e-5, atol=1e-6
+        )
+    assert q.shape == (1, 1, 90000)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    height=st.integers(8, 24),
+    width=st.integers(8, 24),
+    channels=st.integers(1, 4),
+    groups=st.integers(1, 3),
+    repeats=st.integers(1, 2),
+    seed=st.integers(0, 1000),
+)
+def test_members_are_independent_and_groups_share_inputs(
+    height, width, channels, groups, repeats, seed
+):
+    members = groups * repeats
+    net = QNet((height, width), channels, SMALL, seeds=range(seed, seed + members))
+    obs = torch.rand(
+        groups, 2, channels, height, width, generator=torch.Generator().manual_seed(seed)
+    )
+    with torch.no_grad():
+        q = net(obs)
+        for m in range(members):
+            alone = QNet((height, width), channels, SMALL, seeds=(seed + m,))
+            torch.testing.assert_close(q[m], alone(obs[m % groups][None])[0], rtol=1e-5, atol=1e-6)
+
+
+def test_same_seed_same_weights_other_seed_other_weights():
+    a, b, c = (QNet((20, 20), 3, seeds=(s,)).params for s in (5, 5, 6))
+    assert torch.equal(a, b) and not torch.equal(a, c)
+
+
+def test_presets_follow_the_grid_and_names():
+    assert preset_for_grid((20, 20)) == "grid20" and preset_for_grid((300, 300)) == "paper"
+    assert QNet((20, 20), 3).config == GRID20_CONFIG
+    assert QNet((120, 100), 3).config == PAPER_CONFIG
+    assert QNet((20, 20), 3, "grid20").geo.sides == ((20, 20), (10, 10), (5, 5), (3, 3), (3, 3))
+    with pytest.raises(QNetError, match="unknown network preset"):
+        QNet((20, 20), 3, "huge")
+
+
+def test_grid_too_small_for_the_layers_is_a_clear_error():
+    with pytest.raises(QNetError, match="too small"):
+        geometry(PAPER_CONFIG, (20, 20), 3)
+    with pytest.raises(QNetError, match="too small"):
+        QNet((2, 2), 3)
+
+
+def test_wrong_input_shapes_are_refused():
+    net = QNet((20, 20), 3, seeds=(0, 1))
+    with pytest.raises(QNetError, match="do not fit"):
+        net(torch.zeros(2, 1, 4, 20, 20))
+    with pytest.raises(QNetError, match="do not fit"):
+        net(torch.zeros(3, 1, 3, 20, 20))  # 3 groups for 2 members
+    with pytest.raises(QNetError, match="parameters"):
+        net(torch.zeros(1, 1, 3, 20, 20), torch.zeros(1, 10))
+
+
+def _upsampling_layers(first: ConvSpec) -> QNetConfig:
+    return QNetConfig(
+        conv1=first, pool=2, conv2=ConvSpec(8, 3, 2, 1), conv3=ConvSpec(8, 3, 1, 1), fc_units=16
+    )
+
+
+def test_stride2_3x3_first_layer_would_tie_cells_two_apart_and_4x4_does_not():
+    obs = torch.rand(1, 4, 3, 20, 20, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        tied = QNet((20, 20), 3, _upsampling_layers(ConvSpec(8, 3, 2, 1)))(obs)[0].view(4, 20, 20)
+        free = QNet((20, 20), 3, _upsampling_layers(ConvSpec(8, 4, 2, 1)))(obs)[0].view(4, 20, 20)
+    # Rows 4M and 4M + 2 (M = 0..3, inside the map) always agree with a 3x3 kernel.
+    for row in (0, 4, 8, 12):
+        torch.testing.assert_close(tied[:, row], tied[:, row + 2])
+        assert not torch.allclose(free[:, row], free[:, row + 2])
+
+
+def test_grid20_network_learns_a_one_cell_peak_anywhere():
+    torch.manual_seed(0)
+    net = QNet((20, 20), 3)
+    optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
+    obs = torch.rand(1, 16, 3, 20, 20, generator=torch.Generator().manual_seed(0))
+    target = torch.zeros(400)
+    cell = 9 * 20 + 10
+    target[cell] = 1.0
+    for _ in range(400):
+        loss = (net(obs)[0] - target).square().mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        q = net(obs)[0]
+    assert (q.argmax(dim=1) == cell).all()
+    assert (q[:, cell] - q.topk(2, dim=1).values[:, 1] > 0.5).all()
+
+
+q_values = st.floats(allow_nan=True, allow_infinity=True, width=32)
+
+
+@settings(max_examples=200, deadline=None)
+@given(data=st.data(), n_cells=st.integers(1, 12), batch=st.integers(1, 4))
+def test_masked_argmax_picks_the_best_free_cell_never_an_obstacle(data, n_cells, batch):
+    q = torch.tensor(
+        data.draw(
+            st.lists(
+                st.lists(q_values, min_size=n_cells, max_size=n_cells),
+                min_size=batch,
+                max_size=batch,
+            )
+        )
+    )
+    free_list = data.draw(st.lists(st.booleans(), min_size=n_cells, max_size=n_cells).filter(any))
+    free = torch.tensor(free_list)
+    best = masked_argmax(q, free)
+    assert best.shape == (batch,)
+    for b in range(batch):
+        cell = int(best[b])
+        assert free[cell]
+        values = [
+            (-math.inf if math.isnan(v) else v)
+            for v, f in zip(q[b].tolist(), free_list, strict=True)
+            if f
+        ]
+        got = -math.inf if math.isnan(q[b, cell]) else float(q[b, cell])
+        assert got == max(values)
+    torch.testing.assert_close(
+        masked_max(q, free), q.gather(1, best[:, None])[:, 0], equal_nan=True
+    )
+
+
+def test_masked_argmax_with_every_free_value_minus_inf_picks_the_first_free_cell():
+    q = torch.tensor([[5.0, -math.inf, math.nan, -math.inf], [-math.inf] * 4])
+    free = torch.tensor([[False, True, True, True], [False, False, False, True]])
+    assert masked_argmax(q, free).tolist() == [1, 3]
+
+
+def test_masked_argmax_refuses_masks_it_cannot_use():
+    q = torch.zeros(2, 3)
+    with pytest.raises(QNetError, match="no free cell"):
+        masked_argmax(q, torch.tensor([[True, False, False], [False, False, False]]))
+    with pytest.raises(QNetError, match="bool"):
+        masked_argmax(q, torch.ones(3))
+    with pytest.raises(QNetError, match="cells"):
+        masked_argmax(q, torch.ones(4, dtype=torch.bool))
+
+
+def test_network_on_a_walled_map_never_prefers_a_wall_when_masked():
+    net = QNet((20, 20), 3, seeds=(3,))
+    blocked = np.zeros((20, 20), dtype=bool)
+    blocked[0, :] = blocked[-1, :] = blocked[:, 0] = blocked[:, -1] = True
+    obs = torch.rand(1, 64, 3, 20, 20, generator=torch.Generator().manual_seed(2))
+    obs[:, :, 0] = torch.from_numpy(blocked.astype(np.float32))
+    with torch.no_grad():
+        q = net(obs)[0]
+        q[:, torch.from_numpy(blocked.ravel())] += 1e6  # walls made the most attractive
+        best = masked_argmax(q, torch.from_numpy(~blocked.ravel()))
+    assert not blocked.ravel()[best.numpy()].any()
