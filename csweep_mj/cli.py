@@ -21,7 +21,7 @@ from typing import Any, NoReturn
 from csweep_mj import __version__
 
 EXIT_USAGE = 2
-BENCH_MODULES = ("grid", "planner", "physics", "house", "costmap", "record")
+BENCH_MODULES = ("grid", "training", "planner", "physics", "house", "costmap", "record")
 
 
 class UsageError(ValueError):
