@@ -53,6 +53,9 @@ def test_policy_round_trips_weights_and_metadata(tmp_path):
     with torch.no_grad():
         torch.testing.assert_close(policy.network()(obs), net(obs), rtol=0, atol=0)
     assert [p.name for p in tmp_path.iterdir()] == ["policy.pt"]  # no temporary file left
+    plain = tmp_path / "plain"
+    plain.write_bytes(b"")
+    assert path.stat().st_mode == plain.stat().st_mode  # the usual permissions
 
 
 def test_metadata_names_the_world_and_the_run(tmp_path):

@@ -385,6 +385,7 @@ def _tiny_config(tmp_path, **overrides) -> RLearningConfig:
         epsilon_decay_steps=1_000,
         learning_rate=1e-3,
         target_sync_steps=100,
+        threads=1,  # a core busy elsewhere stalls every two-thread operation
     )
     settings_.update(overrides)
     return RLearningConfig(**settings_)

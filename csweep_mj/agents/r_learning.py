@@ -177,7 +177,9 @@ class RLearningConfig:
             (the paper's runs stopped near 400,000).
         seed: seed of everything random in training (initial weights, exploration, resets).
         device: torch device ("cpu", "cuda", "cuda:1", ...).
-        threads: torch CPU threads (``torch.set_num_threads``; restored afterwards).
+        threads: torch CPU threads (``torch.set_num_threads``; restored afterwards); 2 for the
+            two cores of the reference machine, 1 when other work shares the cores (a busy core
+            stalls every two-thread operation).
         replay_dtype: storage type of the replay buffer's uncertainty values ("float16" halves
             the memory at a rounding of 2^-11).
         report_every_steps: steps between progress reports (500: a few a second at most).
