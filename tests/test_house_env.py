@@ -193,3 +193,29 @@ def test_a_fallen_robot_stops_the_run_with_a_clear_error():
     data.qpos[adr + 3 : adr + 7] = (np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0)
     with pytest.raises(RobotError, match=r"fell over|left the floor"):
         world.step(world.cell_of(-3.0, 2.0))
+
+
+def test_dps_max_acts_in_the_house_with_the_papers_300_by_300_network(tmp_path):
+    from csweep_mj.agents.checkpoint import (
+        PolicyMetadata,
+        network_to_dict,
+        save_policy,
+        world_identity,
+    )
+    from csweep_mj.agents.qnet import PAPER_CONFIG, QNet
+
+    world = house()
+    world.reset(seed=0)
+    net = QNet(world.grid_shape, 3, PAPER_CONFIG, seeds=(0,))
+    metadata = PolicyMetadata(
+        world=world_identity(world), network=network_to_dict(PAPER_CONFIG),
+        reward_mode="telescoping", training_steps=0, eval_dps=0.0, rho=0.0,
+        package_version="test", command="an untrained network, for the interface",
+    )
+    path = tmp_path / "house.pt"
+    save_policy(path, net.params.detach()[0], metadata)
+    agent = make_house_agent("dps-max", world, seed=0, policy=path)
+    m = evaluate(world, agent, seed=0, steps_s=30)
+    assert m.sim_time_s == 30 and m.decisions >= 1
+    moved = house(SCENES_DIR / "house_cubicle_b.xml")  # the same house, the cubicle elsewhere
+    make_house_agent("dps-max", moved, seed=0, policy=path)  # fits: the cubicle may move

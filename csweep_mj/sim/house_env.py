@@ -6,6 +6,7 @@ Same world interface as the gridworld (``csweep_mj.core.world``), on the house's
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
@@ -175,10 +176,35 @@ class HouseWorld(gym.Env):
         self._obs_template = np.zeros(self.observation_space.shape, dtype=np.float32)
         self._obs_template[OBSTACLE_CHANNEL] = self.costmap.grid
 
+    world_kind = "house"
+    """What a policy file names as the kind of world it was trained in."""
+
     @property
     def grid_shape(self) -> tuple[int, int]:
         """(H, W) of the costmap."""
         return self.costmap.shape
+
+    @property
+    def alpha_per_s(self) -> float:
+        """Rate of the uncertainty channel."""
+        return self.config.alpha_per_s
+
+    @property
+    def map_sha256(self) -> str:
+        """Hash of the house without its cubicle (static geoms and the grid frame).
+
+        A policy trained in this house fits it whatever the cubicle's pose: recognising the
+        moved cubicle is the point of the paper's furniture experiment.
+        """
+        model, data = self.scene.model, self.scene.data
+        ids = self.scene.static_geom_ids
+        digest = hashlib.sha256()
+        for array in (
+            model.geom_type[ids], model.geom_size[ids], data.geom_xpos[ids], data.geom_xmat[ids]
+        ):
+            digest.update(np.ascontiguousarray(np.round(array, 6)).tobytes())
+        digest.update(repr((self.costmap.shape, self.costmap.origin_xy_m)).encode())
+        return digest.hexdigest()
 
     @property
     def free_cells(self) -> np.ndarray:
