@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+from child_process import default_signals
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
@@ -20,6 +21,7 @@ from csweep_mj.sim.house_env import HouseWorld
 from csweep_mj.sim.scene import SCENES_DIR, load_scene
 
 SCENE = SCENES_DIR / "house_default.xml"
+
 JSON_TOPICS = {"/goal", "/detections", "/metrics"}
 
 
@@ -142,6 +144,7 @@ def test_interrupted_recording_run_closes_the_file(tmp_path):
         [sys.executable, "-m", "csweep_mj.cli", "house", "eval", "--agent", "coverage",
          "--scene", str(SCENE), "--duration-s", "100000", "--record", str(path)],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        preexec_fn=default_signals,
     )
     time.sleep(6.0)
     proc.send_signal(signal.SIGINT)

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 import pytest
 import zstandard
+from child_process import default_signals
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from mcap.data_stream import ReadDataStream
@@ -340,9 +341,13 @@ CHILD = textwrap.dedent(
 )
 
 
+
 def start_child(path: Path) -> subprocess.Popen:
     child = subprocess.Popen(
-        [sys.executable, "-c", CHILD, str(path)], stdout=subprocess.PIPE, text=True
+        [sys.executable, "-c", CHILD, str(path)],
+        stdout=subprocess.PIPE,
+        text=True,
+        preexec_fn=default_signals,
     )
     assert child.stdout.readline().strip() == "ready"
     return child
