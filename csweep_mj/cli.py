@@ -408,6 +408,9 @@ def _cmd_recover(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
+    from csweep_mj.record.render import choose_gl_backend
+
+    choose_gl_backend()  # the record rows render offscreen: pick the backend before mujoco loads
     rows = []
     for name in BENCH_MODULES:
         if args.only and not any(name.startswith(o) or o.startswith(name) for o in args.only):
