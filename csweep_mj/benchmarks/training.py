@@ -76,7 +76,7 @@ def _forward_backward_ms(net: QNet, batch: int, repeats: int) -> float:
 
 def rows(quick: bool) -> list[BenchRow]:
     """The training rows of ``csweep bench``."""
-    steps, group_steps, repeats = (40, 10, 3) if quick else (200, 40, 5)
+    steps, group_steps, repeats = (40, 10, 3) if quick else (100, 25, 5)
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(TORCH_THREADS)
     try:
