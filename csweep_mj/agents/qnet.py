@@ -687,7 +687,9 @@ def masked_argmax(q: Tensor, free: Tensor) -> Tensor:
         QNetError: a mask that is not bool, of the wrong length, or without any free cell.
     """
     mask = _free_mask(free, q)
-    scores = torch.where(mask, torch.nan_to_num(q, nan=-math.inf), -math.inf)
+    scores = torch.where(
+        mask, torch.nan_to_num(q, nan=-math.inf, posinf=math.inf, neginf=-math.inf), -math.inf
+    )
     best = scores.argmax(dim=-1)
     first_free = mask.to(torch.uint8).argmax(dim=-1)
     best_is_free = mask.gather(-1, best.unsqueeze(-1)).squeeze(-1)
