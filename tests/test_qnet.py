@@ -228,6 +228,12 @@ def test_masked_argmax_picks_the_best_free_cell_never_an_obstacle(data, n_cells,
     )
 
 
+def test_masked_argmax_ranks_plus_inf_above_the_largest_finite_value():
+    big = torch.finfo(torch.float32).max
+    q = torch.tensor([[big, math.inf, 0.0], [math.inf, big, math.nan]])
+    assert masked_argmax(q, torch.ones(3, dtype=torch.bool)).tolist() == [1, 0]
+
+
 def test_masked_argmax_with_every_free_value_minus_inf_picks_the_first_free_cell():
     q = torch.tensor([[5.0, -math.inf, math.nan, -math.inf], [-math.inf] * 4])
     free = torch.tensor([[False, True, True, True], [False, False, False, True]])
