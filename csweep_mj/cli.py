@@ -225,7 +225,10 @@ def _cmd_grid_train(args: argparse.Namespace) -> int:
                 world=world, reward=args.reward, seed=args.seed, device=args.device, **overrides
             )
         )
-        outs.append(Path(args.out.format(instance=instance, events=args.events, bound=args.bound)))
+        out = Path(args.out.format(instance=instance, events=args.events, bound=args.bound))
+        if out.exists() and not Path(f"{out}.resume").exists():
+            raise UsageError(f"{out} is a finished policy: remove it or choose another --out")
+        outs.append(out)
     progress = ConsoleProgress(total_steps=configs[0].max_steps)
     command = " ".join(["csweep", *sys.argv[1:]])
     try:

@@ -75,3 +75,13 @@ def test_bad_map_files_give_one_line_and_exit_2(tmp_path, text, fragment):
 def test_missing_map_file_gives_one_line(tmp_path):
     done = run_cli([*EVAL, "--map", str(tmp_path / "nope.txt")])
     assert done.returncode == 2 and done.stderr.count("\n") == 1 and "cannot read" in done.stderr
+
+
+def test_training_refuses_to_overwrite_a_finished_policy(tmp_path):
+    finished = tmp_path / "done.pt"
+    finished.write_bytes(b"a policy someone trained")
+    done = run_cli(["grid", "train", "--events", "periodic", "--bound", "1", "--instance", "0",
+                    "--out", str(finished), "--max-steps", "10"])
+    assert done.returncode == 2 and done.stderr.count("\n") == 1
+    assert "finished policy" in done.stderr
+    assert finished.read_bytes() == b"a policy someone trained"
