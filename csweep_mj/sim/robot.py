@@ -10,6 +10,7 @@ radius, track width, top wheel speed) is read from the model, never restated her
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import mujoco
@@ -95,8 +96,6 @@ class RobotPhysics:
             raise RobotError(f"body {ROBOT_BODY!r} must have a free joint")
         self._qpos_adr = int(model.jnt_qposadr[joint_id])
         self.geom_ids = np.flatnonzero(model.body_rootid[model.geom_bodyid] == self.body_id)
-        self._is_robot_geom = np.zeros(model.ngeom, dtype=bool)
-        self._is_robot_geom[self.geom_ids] = True
         self._robot_geom_set = frozenset(self.geom_ids.tolist())
         self.floor_height_m = float(model.geom_pos[self.floor_geom_id, 2])
 
@@ -185,14 +184,15 @@ class RobotPhysics:
             [left_radps, right_radps], self._ctrl_low, self._ctrl_high
         )
 
-    def _contacts_with_obstacles(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
-        """``(robot_geom_ids, other_geom_ids)`` of the robot's contacts with non-floor geoms."""
-        pairs = data.contact.geom[: data.ncon]
-        robot_side = self._is_robot_geom[pairs]
-        mine = np.where(robot_side[:, 0], pairs[:, 0], pairs[:, 1])
-        other = np.where(robot_side[:, 0], pairs[:, 1], pairs[:, 0])
-        hits = (robot_side[:, 0] != robot_side[:, 1]) & (other != self.floor_geom_id)
-        return mine[hits], other[hits]
+    def _contacts_with_obstacles(self, data: mujoco.MjData) -> Iterator[tuple[int, int]]:
+        """``(robot_geom_id, other_geom_id)`` of each contact of the robot with a non-floor geom.
+
+        A plain loop: the last step has a handful of contacts, so numpy would cost more.
+        """
+        robot = self._robot_geom_set
+        for g1, g2 in data.contact.geom[: data.ncon].tolist():
+            if (g1 in robot) != (g2 in robot) and self.floor_geom_id not in (g1, g2):
+                yield (g1, g2) if g1 in robot else (g2, g1)
 
     def collisions(self, data: mujoco.MjData) -> list[tuple[str, str]]:
         """``(robot geom, other geom)`` names of every contact of the robot with a non-floor geom.
@@ -200,19 +200,14 @@ class RobotPhysics:
         The contacts are those found by the last ``mj_step`` / ``mj_forward``; an unnamed geom is
         reported as ``"geom <id>"``.
         """
-        mine, other = self._contacts_with_obstacles(data)
         return [
-            (geom_label(self.model, int(a)), geom_label(self.model, int(b)))
-            for a, b in zip(mine, other, strict=True)
+            (geom_label(self.model, mine), geom_label(self.model, other))
+            for mine, other in self._contacts_with_obstacles(data)
         ]
 
     def is_colliding(self, data: mujoco.MjData) -> bool:
         """Whether a contact of the last step joins the robot and a geom other than the floor."""
-        robot, floor = self._robot_geom_set, self.floor_geom_id
-        for g1, g2 in data.contact.geom[: data.ncon].tolist():
-            if (g1 in robot) != (g2 in robot) and floor not in (g1, g2):
-                return True
-        return False
+        return next(self._contacts_with_obstacles(data), None) is not None
 
 
 def yaw_of_quat(quat: np.ndarray) -> float:
