@@ -13,8 +13,10 @@ from pathlib import Path
 
 import mujoco
 
-from csweep_mj.agents import make_agent
+from csweep_mj.agents.base import Agent
 from csweep_mj.benchmarks import BenchRow, median_seconds
+from csweep_mj.evaluation import evaluate
+from csweep_mj.sim.decision_grid import make_house_agent
 from csweep_mj.sim.house_env import HouseWorld
 from csweep_mj.sim.scene import SCENES_DIR, load_scene
 
@@ -24,27 +26,20 @@ RAW_FRACTION_TARGET = 0.6
 RECORDING_OVERHEAD_TARGET = 0.10
 
 
-def _run_seconds(world: HouseWorld, sim_s: float, seed: int) -> float:
-    """Wall seconds of ``sim_s`` simulated seconds of a coverage patrol from a seeded start."""
-    agent = make_agent("coverage", world, seed=seed)
-    obs, info = world.reset(seed=seed, options={"time_limit_s": sim_s})
-    agent.reset(obs, info)
+def _run_seconds(world: HouseWorld, agent: Agent, sim_s: float, seed: int) -> float:
+    """Wall seconds of ``sim_s`` simulated seconds of ``agent`` from a seeded start."""
     start = time.perf_counter()
-    truncated = False
-    while not truncated:
-        action = agent.act(obs, info)
-        obs, reward, _, truncated, info = world.step(action)
-        agent.observe(action, reward, obs, info)
+    evaluate(world, agent, seed=seed, steps_s=sim_s)
     return time.perf_counter() - start
 
 
-def _recorded_run_seconds(sim_s: float, seed: int) -> float:
+def _recorded_run_seconds(world: HouseWorld, agent: Agent, sim_s: float, seed: int) -> float:
+    """The same run as ``_run_seconds``, recorded at the CLI's default settings."""
     from csweep_mj.record.house_recording import POSE_RATE_HZ, HouseRecorder
     from csweep_mj.record.writer import RecorderConfig, RunMetadata, RunRecorder
 
-    scene = load_scene(SCENE)
-    world = HouseWorld(scene)
-    metadata = RunMetadata(SCENE.name, scene.mjcf_xml, (0.0, 0.0, 0.0), "coverage", "", seed, "")
+    scene = world.scene
+    metadata = RunMetadata(SCENE.name, scene.mjcf_xml, (0.0, 0.0, 0.0), agent.name, "", seed, "")
     with (
         tempfile.TemporaryDirectory() as tmp,
         RunRecorder(
@@ -52,7 +47,10 @@ def _recorded_run_seconds(sim_s: float, seed: int) -> float:
         ) as recorder,
     ):
         world.observer = HouseRecorder(recorder)
-        return _run_seconds(world, sim_s, seed)
+        try:
+            return _run_seconds(world, agent, sim_s, seed)
+        finally:
+            world.observer = None
 
 
 def rows(quick: bool) -> list[BenchRow]:
@@ -68,9 +66,12 @@ def rows(quick: bool) -> list[BenchRow]:
         mujoco.mj_step(model, data, nstep=steps)
 
     raw_rtf = sim_s / median_seconds(raw, repeats)
-    loop = sorted(_run_seconds(world, sim_s, seed=0) for _ in range(repeats))
+    # One agent for every run: its coarse decision grid is built once per costmap, as in a run.
+    agent = make_house_agent("coverage", world, seed=0)
+    _run_seconds(world, agent, sim_s, seed=0)
+    loop = sorted(_run_seconds(world, agent, sim_s, seed=0) for _ in range(repeats))
     loop_rtf = sim_s / loop[len(loop) // 2]
-    recorded = sorted(_recorded_run_seconds(sim_s, seed=0) for _ in range(repeats))
+    recorded = sorted(_recorded_run_seconds(world, agent, sim_s, seed=0) for _ in range(repeats))
     plain_s, recorded_s = loop[len(loop) // 2], recorded[len(recorded) // 2]
     return [
         BenchRow(
