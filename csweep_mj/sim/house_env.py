@@ -379,7 +379,6 @@ class HouseWorld(gym.Env):
         start = self._planning_cell()
         invalid = not self._mask[goal]
         detected: list[int] = []
-        self.plan_xy_m = None
         if invalid or goal == start:
             if self.observer is not None:
                 xy = self.costmap.cell_to_world(*divmod(goal, self.grid_shape[1]))
@@ -420,7 +419,6 @@ class HouseWorld(gym.Env):
             waypoints = self._plan(start, goal)
         except NoPathError:
             return self._wait(1.0, detected)
-        self.plan_xy_m = waypoints
         if self.observer is not None:
             goal_xy = self.costmap.cell_to_world(*divmod(goal, self.grid_shape[1]))
             self.observer.on_decision(self.time_s, goal, goal_xy, waypoints)
