@@ -34,12 +34,14 @@ network on the same inputs): every layer is a batched matrix product or a groupe
 over the members. Two backends compute the same function from the same parameters:
 
 * ``"im2col"`` (CPU, grids up to 64x64 cells): activations are kept channels-last as
-  ``(K, N, cells, channels)``; a convolution gathers each output cell's input patch with one
-  precomputed index (``index_select``; padding reads an appended zero row) and multiplies by the
-  ``(k*k*C_in, C_out)`` weight; a transposed convolution multiplies first and scatter-adds the
-  products into the output cells (``index_add``); upsampling is a gather and pooling
-  ``max_pool2d`` on a channels-last view. On small maps this beats torch's convolutions on a
-  CPU, whose per-call cost dominates there.
+  ``(K, N * cells, channels)``; a convolution gathers its patches and multiplies them by its
+  ``(k*k*C_in, C_out)`` weight; a transposed convolution multiplies first and sums the
+  overlapping products into its output cells. All data movement (patches, overlap sums, the
+  upsampling, the max-pool and their gradients) is one compiled loop, ``_qnet_kernels.c``,
+  driven by tables built once per network; the matrix products are torch's. The backward
+  pass is written out by hand (``_Im2colPlan.backward``) and enters autograd as one node, so
+  a training step builds no graph of small operations. On small maps this is several times
+  cheaper than torch's convolutions on a CPU, whose per-call cost dominates there.
 * ``"conv"`` (CUDA, and large grids on a CPU): grouped ``conv2d``, ``max_pool2d`` and
   ``conv_transpose2d`` in channels-last memory; the last, one-channel transposed convolution is
   a product and ``F.fold`` (torch's ``conv_transpose2d`` is several times slower there).
@@ -55,11 +57,14 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
+import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812 (the conventional name)
 from torch import Tensor, nn
+
+from csweep_mj.agents import _qnet_kernels
 
 Backend = Literal["im2col", "conv"]
 BACKENDS: tuple[str, ...] = ("im2col", "conv")
@@ -300,32 +305,6 @@ class ParamLayout:
         return out
 
 
-def conv_gather_index(side_in: tuple[int, int], kernel: int, stride: int, padding: int) -> Tensor:
-    """Input cell under every (output cell, kernel tap) of a convolution.
-
-    Args:
-        side_in: (H, W) of the input map.
-        kernel, stride, padding: the convolution.
-
-    Returns:
-        ``(H_out * W_out * kernel * kernel,)`` int64 flat input cells in output-cell-major,
-        tap-minor (row, column) order; a tap in the padding gets ``H * W`` (one past the last
-        cell: the appended zero row).
-    """
-    height, width = side_in
-    h_out = _conv_out(height, kernel, stride, padding)
-    w_out = _conv_out(width, kernel, stride, padding)
-    rows = (torch.arange(h_out) * stride - padding)[:, None, None, None] + torch.arange(kernel)[
-        None, None, :, None
-    ]
-    cols = (torch.arange(w_out) * stride - padding)[None, :, None, None] + torch.arange(kernel)[
-        None, None, None, :
-    ]
-    inside = (rows >= 0) & (rows < height) & (cols >= 0) & (cols < width)
-    index = torch.where(inside, rows * width + cols, height * width)
-    return index.reshape(-1)
-
-
 def _nearest_sources(size_in: int, size_out: int) -> Tensor:
     """Source row of every output row of nearest upsampling, as ``F.interpolate`` picks it.
 
@@ -335,13 +314,6 @@ def _nearest_sources(size_in: int, size_out: int) -> Tensor:
     scale = torch.tensor(size_in / size_out, dtype=torch.float32)
     rows = (torch.arange(size_out, dtype=torch.float32) * scale).floor().long()
     return rows.clamp(max=size_in - 1)
-
-
-def upsample_index(side_in: tuple[int, int], side_out: tuple[int, int]) -> Tensor:
-    """Source cell of every output cell of nearest upsampling (row-major flat indices)."""
-    rows = _nearest_sources(side_in[0], side_out[0])
-    cols = _nearest_sources(side_in[1], side_out[1])
-    return (rows[:, None] * side_in[1] + cols[None, :]).reshape(-1)
 
 
 class QNet(nn.Module):
@@ -384,13 +356,7 @@ class QNet(nn.Module):
         self.backend: Backend | None = backend
         self.channels_last = channels_last
         self.params = nn.Parameter(torch.stack([self.layout.initial(int(s)) for s in seeds]))
-        sides = self.geo.sides
-        specs = (self.config.conv1, self.config.conv2, self.config.conv3)
-        conv_inputs = (sides[0], sides[2], sides[3])
-        for i, (spec, side) in enumerate(zip(specs, conv_inputs, strict=True), start=1):
-            index = conv_gather_index(side, spec.kernel, spec.stride, spec.padding)
-            self.register_buffer(f"_index_conv{i}", index, persistent=False)
-        self.register_buffer("_index_up", upsample_index(sides[2], sides[1]), persistent=False)
+        self._plan = _Im2colPlan(self.config, self.geo, self.layout)
 
     @property
     def members(self) -> int:
@@ -446,33 +412,18 @@ class QNet(nn.Module):
     # -- im2col backend ------------------------------------------------------------------------
 
     def _forward_im2col(self, obs: Tensor, params: Tensor) -> Tensor:
-        groups, n, channels, height, width = obs.shape
-        members = params.shape[0]
-        sides = self.geo.sides
-        cfg = self.config
-        p = self.layout.split(params)
-        h = obs.permute(0, 1, 3, 4, 2).reshape(groups, n, height * width, channels)
-        h = F.relu(
-            _conv(h, self._index_conv1, cfg.conv1, sides[1], p["conv1.weight"], p["conv1.bias"])
-        )
-        h = _max_pool(h, sides[1], cfg.pool)
-        h = F.relu(
-            _conv(h, self._index_conv2, cfg.conv2, sides[3], p["conv2.weight"], p["conv2.bias"])
-        )
-        h = F.relu(
-            _conv(h, self._index_conv3, cfg.conv3, sides[4], p["conv3.weight"], p["conv3.bias"])
-        )
-        h = self._fully_connected(h.reshape(members, n, -1), p)
-        h = h.view(members, n, sides[4][0] * sides[4][1], -1)
-        h = F.relu(_deconv(h, self._index_conv3, sides[3], p["deconv3.weight"], p["deconv3.bias"]))
-        h = F.relu(_deconv(h, self._index_conv2, sides[2], p["deconv2.weight"], p["deconv2.bias"]))
-        h = h.index_select(2, self._index_up)
-        q = _deconv(h, self._index_conv1, sides[0], p["deconv1.weight"], p["deconv1.bias"])
-        return q.reshape(members, n, height * width)
+        obs = obs.contiguous()
+        if torch.is_grad_enabled() and params.requires_grad:
+            if obs.requires_grad:
+                raise QNetError("the im2col backend differentiates the parameters only")
+            return _Im2colFunction.apply(params, obs, self._plan)
+        with torch.no_grad():
+            q, _ = self._plan.forward(params.detach(), obs, keep=False)
+        return q
 
     @staticmethod
     def _fully_connected(flat: Tensor, p: dict[str, Tensor]) -> Tensor:
-        """The two fully connected layers on ``(K, N, bottleneck)`` features."""
+        """The two fully connected layers on ``(K, N, bottleneck)`` features (conv backend)."""
         h = F.relu(torch.baddbmm(p["fc1.bias"][:, None], flat, p["fc1.weight"]))
         return F.relu(torch.baddbmm(p["fc2.bias"][:, None], h, p["fc2.weight"]))
 
@@ -582,81 +533,396 @@ def _deconv_fold(
     return out.view(n, members, c_out, *side_out) + bias[None, :, :, None, None]
 
 
-def _max_pool(h: Tensor, side: tuple[int, int], pool: int) -> Tensor:
-    """Max-pool ``(K, N, cells, C)`` features of a ``side`` map by ``pool`` (kernel = stride).
-
-    The channels-last features are already the memory layout of a channels-last NCHW tensor,
-    so this is ``max_pool2d`` on a view (no copy in or out).
-    """
-    members, n, _, channels = h.shape
-    nchw = h.reshape(members * n, side[0], side[1], channels).permute(0, 3, 1, 2)
-    pooled = F.max_pool2d(nchw, pool)
-    return pooled.permute(0, 2, 3, 1).reshape(members, n, -1, channels)
+def _check(t: Tensor, dtype: torch.dtype = torch.float32) -> int:
+    """``t``'s data address, once it is a contiguous CPU tensor of ``dtype`` (kernel inputs)."""
+    if t.device.type != "cpu" or t.dtype != dtype or not t.is_contiguous():
+        raise QNetError(
+            f"the im2col backend runs on contiguous CPU {dtype} tensors, got {t.dtype} on "
+            f"{t.device} (use the conv backend elsewhere)"
+        )
+    return t.data_ptr()
 
 
-def _conv(
-    h: Tensor,
-    index: Tensor,
-    spec: ConvSpec,
-    side_out: tuple[int, int],
-    weight: Tensor,
-    bias: Tensor,
-) -> Tensor:
-    """Convolution of channels-last features: gather the patches, batched matrix products.
+def _padded_table(keys: np.ndarray, values: np.ndarray, n_keys: int) -> Tensor:
+    """``(n_keys, width)`` int32: the values of every key in increasing order, padded with -1."""
+    order = np.lexsort((values, keys))
+    keys, values = keys[order], values[order]
+    counts = np.bincount(keys, minlength=n_keys)
+    starts = np.cumsum(counts) - counts
+    table = np.full((n_keys, max(1, int(counts.max(initial=0)))), -1, dtype=np.int32)
+    table[keys, np.arange(keys.size) - starts[keys]] = values
+    return torch.from_numpy(table)
+
+
+class _Patches:
+    """The patch geometry of one convolution, as tables for the compiled ``gather_sum``.
+
+    Patches are ``(B, patch rows, C)``: for every cell of the patch grid, its ``k*k`` taps in
+    (row, column) order. For a plain convolution the patch grid is the convolution's output;
+    with ``side_src`` it is a coarser grid and output row ``y`` (column ``x``) belongs to patch
+    row ``nearest_sources(side_src, side_out)[y]``: the last transposed convolution, whose
+    products are taken before nearest upsampling.
 
     Args:
-        h: ``(G, N, cells, C_in)`` input features; member ``m`` reads group ``m % G``.
-        index: the ``conv_gather_index`` of the convolution.
+        channels: channels C of the map.
+        side_in: (H, W) of the convolution's input map.
         spec: the convolution.
-        side_out: (H_out, W_out).
-        weight: ``(K, k, k, C_in, C_out)``, K a multiple of G.
-        bias: ``(K, C_out)``.
-
-    Returns:
-        ``(K, N, H_out * W_out, C_out)``.
+        side_out: (H_out, W_out) of its output.
+        side_src: side of the patch grid when it is not ``side_out``.
     """
-    groups, n = h.shape[:2]
-    members = weight.shape[0]
-    if spec.padding:
-        h = F.pad(h, (0, 0, 0, 1))
-    n_out = side_out[0] * side_out[1]
-    patches = h.index_select(2, index).view(groups, n * n_out, -1)
-    weight = weight.reshape(members, -1, spec.out_channels)
-    bias = bias[:, None]
-    outs = [
-        torch.baddbmm(bias[r : r + groups], patches, weight[r : r + groups])
-        for r in range(0, members, groups)
-    ]
-    out = outs[0] if len(outs) == 1 else torch.cat(outs)
-    return out.view(members, n, n_out, spec.out_channels)
+
+    def __init__(
+        self,
+        channels: int,
+        side_in: tuple[int, int],
+        spec: ConvSpec,
+        side_out: tuple[int, int],
+        side_src: tuple[int, int] | None = None,
+    ) -> None:
+        k = spec.kernel
+        if side_src is None:
+            side_src, rows, cols = side_out, np.arange(side_out[0]), np.arange(side_out[1])
+        else:
+            rows = _nearest_sources(side_src[0], side_out[0]).numpy()
+            cols = _nearest_sources(side_src[1], side_out[1]).numpy()
+        oy, ox, ky, kx = np.meshgrid(
+            np.arange(side_out[0]),
+            np.arange(side_out[1]),
+            np.arange(k),
+            np.arange(k),
+            indexing="ij",
+        )
+        iy = oy * spec.stride - spec.padding + ky
+        ix = ox * spec.stride - spec.padding + kx
+        on_map = (iy >= 0) & (iy < side_in[0]) & (ix >= 0) & (ix < side_in[1])
+        patch_row = (((rows[oy] * side_src[1] + cols[ox]) * k + ky) * k + kx)[on_map]
+        cell = (iy * side_in[1] + ix)[on_map]
+        self.channels = channels
+        self.map_cells = side_in[0] * side_in[1]
+        self.patch_rows = side_src[0] * side_src[1] * k * k
+        # Patches from maps, maps from patches, and patches from planar (C, H*W) maps.
+        channel = np.arange(channels)
+        self._tables = (
+            _padded_table(patch_row, cell, self.patch_rows),
+            _padded_table(cell, patch_row, self.map_cells),
+            _padded_table(
+                (patch_row[:, None] * channels + channel).reshape(-1),
+                (channel * self.map_cells + cell[:, None]).reshape(-1),
+                self.patch_rows * channels,
+            ),
+        )
+        self._gather, self._scatter, self._planar = (
+            (_check(table, torch.int32), table.shape[1]) for table in self._tables
+        )
+
+    def im2col(self, maps: Tensor) -> Tensor:
+        """``(B, patch rows, C)`` patches of ``(B, cells, C)`` channels-last maps."""
+        return _gather_sum(self._gather, maps, (maps.shape[0], self.patch_rows, self.channels))
+
+    def im2col_planar(self, maps: Tensor) -> Tensor:
+        """``(B, patch rows, C)`` patches of ``(B, C, cells)`` planar maps (observations)."""
+        batch = maps.shape[0]
+        flat = maps.view(batch, -1, 1)
+        return _gather_sum(self._planar, flat, (batch, self.patch_rows * self.channels, 1)).view(
+            batch, self.patch_rows, self.channels
+        )
+
+    def col2im(
+        self, patches: Tensor, bias: Tensor | None = None, per_bias: int = 1, relu: bool = False
+    ) -> Tensor:
+        """``(B, cells, C)`` maps: each cell the sum of the patch entries that read it.
+
+        Args:
+            patches: ``(B, patch rows, C)``.
+            bias: ``(B / per_bias, C)`` added to every cell of batch ``b``'s map from row
+                ``b // per_bias`` (None: no bias).
+            per_bias: maps per bias row.
+            relu: apply a ReLU to the result.
+        """
+        shape = (patches.shape[0], self.map_cells, self.channels)
+        return _gather_sum(self._scatter, patches, shape, bias, per_bias, relu)
 
 
-def _deconv(
-    h: Tensor, index: Tensor, side_out: tuple[int, int], weight: Tensor, bias: Tensor
+def _gather_sum(
+    table: tuple[int, int],
+    src: Tensor,
+    shape: tuple[int, int, int],
+    bias: Tensor | None = None,
+    per_bias: int = 1,
+    relu: bool = False,
 ) -> Tensor:
-    """Transposed convolution: one batched product, then a scatter-add into the output cells.
-
-    ``index`` is the mirrored convolution's gather index: the transposed convolution sends each
-    (input cell, tap) product to the cell the convolution would have read it from; products
-    that land in the padding go to one extra row, dropped at the end.
+    """``(B, rows, C)``: row ``j`` of map ``b`` is the bias plus the ``src`` rows ``table[j]``.
 
     Args:
-        h: ``(K, N, cells, C_in)`` input features (cells = the convolution's output cells).
-        index: the mirrored convolution's ``conv_gather_index``.
-        side_out: (H_out, W_out), the convolution's input side.
-        weight: ``(K, C_in, k, k, C_out)``.
-        bias: ``(K, C_out)``.
-
-    Returns:
-        ``(K, N, H_out * W_out, C_out)``.
+        table: address and width of a ``_padded_table``.
+        src: ``(B, src rows, C)`` contiguous float32.
+        shape: ``(B, rows, C)`` of the result.
+        bias: ``(B / per_bias, C)`` contiguous float32, or None.
+        per_bias: maps per bias row.
+        relu: apply a ReLU to the result.
     """
-    members, n, cells, c_in = h.shape
-    c_out = weight.shape[-1]
-    products = torch.bmm(h.reshape(members, n * cells, c_in), weight.reshape(members, c_in, -1))
-    n_out = side_out[0] * side_out[1]
-    out = bias[:, None, None].expand(members, n, n_out + 1, c_out).contiguous()
-    out = out.index_add(2, index, products.view(members, n, -1, c_out))
-    return out[:, :, :n_out]
+    out = torch.empty(shape)
+    _qnet_kernels.gather_sum(
+        out.data_ptr(),
+        _check(src),
+        table[0],
+        0 if bias is None else _check(bias),
+        shape[0],
+        shape[1],
+        table[1],
+        shape[2],
+        src.shape[1],
+        per_bias,
+        int(relu),
+    )
+    return out
+
+
+def _relu_grad(grad: Tensor, activation: Tensor) -> Tensor:
+    """The gradient through a ReLU, from its output ``activation``."""
+    return torch.ops.aten.threshold_backward(grad, activation, 0.0)
+
+
+class _Im2colPlan:
+    """The im2col backend: forward pass and hand-written backward pass of the K members.
+
+    Activations are channels-last ``(K, N * cells, C)``. A convolution gathers its patches
+    (``_Patches.im2col``) and multiplies them by its ``(k*k*C_in, C_out)`` weight; a transposed
+    convolution multiplies first and adds the products onto its output cells
+    (``_Patches.col2im`` with the mirrored convolution's geometry). The first layer is
+    max-pooled before its ReLU (``max(relu(z)) = relu(max(z))``), and the last transposed
+    convolution multiplies the pooled features before the nearest upsampling, a quarter of the
+    products. The backward pass runs the same loops the other way round (the gradient of a
+    gather is the matching scatter); only matrix products and reductions are torch calls, and no
+    autograd graph is built inside.
+    """
+
+    def __init__(self, config: QNetConfig, geo: Geometry, layout: ParamLayout) -> None:
+        self.config, self.geo, self.layout = config, geo, layout
+        sides, channels = geo.sides, geo.channels
+        self.cells = tuple(h * w for h, w in sides)
+        self.conv1 = _Patches(channels[0], sides[0], config.conv1, sides[1])
+        self.conv2 = _Patches(channels[1], sides[2], config.conv2, sides[3])
+        self.conv3 = _Patches(channels[2], sides[3], config.conv3, sides[4])
+        self.deconv3 = _Patches(channels[2], sides[3], config.conv3, sides[4])
+        self.deconv2 = _Patches(channels[1], sides[2], config.conv2, sides[3])
+        self.deconv1 = _Patches(1, sides[0], config.conv1, sides[1], side_src=sides[2])
+
+    def forward(self, params: Tensor, obs: Tensor, keep: bool) -> tuple[Tensor, dict | None]:
+        """``(K, N, H*W)`` Q-values, and the activations for ``backward`` when ``keep``."""
+        groups, n, channels = obs.shape[:3]
+        members = params.shape[0]
+        c1, c2, c3 = self.geo.channels[1:]
+        n0, n1, n2, n3, n4 = self.cells
+        p = self.layout.split(params)
+        # conv1 (patches gathered once per group), max-pool, ReLU.
+        patches1 = self.conv1.im2col_planar(obs.view(groups * n, channels, n0))
+        patches1 = patches1.view(groups, n * n1, -1)
+        weight1 = p["conv1.weight"].reshape(members, -1, c1)
+        z1 = torch.empty(members, n * n1, c1)
+        for r in range(0, members, groups):
+            torch.baddbmm(
+                p["conv1.bias"][r : r + groups, None],
+                patches1,
+                weight1[r : r + groups],
+                out=z1[r : r + groups],
+            )
+        h1 = torch.empty(members, n * n2, c1)
+        argmax1 = torch.empty(members, n * n2, c1, dtype=torch.int32)
+        _qnet_kernels.maxpool_forward(
+            _check(h1),
+            _check(argmax1, torch.int32),
+            _check(z1),
+            members * n,
+            *self.geo.sides[1],
+            c1,
+            self.config.pool,
+        )
+        h1.relu_()
+        # conv2, conv3.
+        patches2 = self.conv2.im2col(h1.view(members * n, n2, c1)).view(members, n * n3, -1)
+        h2 = torch.baddbmm(
+            p["conv2.bias"][:, None], patches2, p["conv2.weight"].reshape(members, -1, c2)
+        ).relu_()
+        patches3 = self.conv3.im2col(h2.view(members * n, n3, c2)).view(members, n * n4, -1)
+        h3 = torch.baddbmm(
+            p["conv3.bias"][:, None], patches3, p["conv3.weight"].reshape(members, -1, c3)
+        ).relu_()
+        # The fully connected layers.
+        flat = h3.view(members, n, n4 * c3)
+        f1 = torch.baddbmm(p["fc1.bias"][:, None], flat, p["fc1.weight"]).relu_()
+        f2 = torch.baddbmm(p["fc2.bias"][:, None], f1, p["fc2.weight"]).relu_()
+        # The transposed convolutions: products, then added onto the bias.
+        h6 = self._deconv(self.deconv3, f2.view(members, n * n4, c3), p, 3, n, relu=True)
+        h7 = self._deconv(self.deconv2, h6, p, 2, n, relu=True)
+        q = self._deconv(self.deconv1, h7, p, 1, n, relu=False).view(members, n, n0)
+        if not keep:
+            return q, None
+        saved = {
+            "p": p,
+            "groups": groups,
+            "n": n,
+            "patches1": patches1,
+            "argmax1": argmax1,
+            "h1": h1,
+            "patches2": patches2,
+            "h2": h2,
+            "patches3": patches3,
+            "h3": h3,
+            "f1": f1,
+            "f2": f2,
+            "h6": h6,
+            "h7": h7,
+        }
+        return q, saved
+
+    @staticmethod
+    def _deconv(
+        patches: _Patches, h: Tensor, p: dict[str, Tensor], i: int, n: int, relu: bool
+    ) -> Tensor:
+        """Transposed convolution ``i`` (and a ReLU if ``relu``) of ``(K, N * cells_in, C_in)``."""
+        members, _, c_in = h.shape
+        products = torch.bmm(h, p[f"deconv{i}.weight"].reshape(members, c_in, -1))
+        out = patches.col2im(
+            products.view(members * n, patches.patch_rows, patches.channels),
+            bias=p[f"deconv{i}.bias"].contiguous(),
+            per_bias=n,
+            relu=relu,
+        )
+        return out.view(members, n * patches.map_cells, patches.channels)
+
+    def backward(self, saved: dict, grad_q: Tensor) -> Tensor:
+        """``(K, P)`` gradient of the parameters given ``(K, N, H*W)`` ``grad_q``."""
+        p, groups, n = saved["p"], saved["groups"], saved["n"]
+        members = grad_q.shape[0]
+        c1, c3 = self.geo.channels[1], self.geo.channels[3]
+        n0, n1, n2, n4 = self.cells[0], self.cells[1], self.cells[2], self.cells[4]
+        grads: dict[str, Tensor] = {}
+        # The transposed convolutions (the last one without a ReLU).
+        grad_h6 = self._deconv_backward(
+            self.deconv1, grads, p, 1, saved["h7"], grad_q.contiguous().view(members, n * n0, 1)
+        )
+        grad_f2 = self._deconv_backward(
+            self.deconv2, grads, p, 2, saved["h6"], _relu_grad(grad_h6, saved["h7"])
+        )
+        f2 = saved["f2"]
+        grad_f2 = self._deconv_backward(
+            self.deconv3,
+            grads,
+            p,
+            3,
+            f2.view(members, n * n4, c3),
+            _relu_grad(grad_f2, saved["h6"]),
+        )
+        # The fully connected layers.
+        f1, h3 = saved["f1"], saved["h3"]
+        grad_z = _relu_grad(grad_f2.view(members, n, -1), f2)
+        grads["fc2.bias"] = grad_z.sum(dim=1)
+        grads["fc2.weight"] = torch.bmm(f1.mT, grad_z)
+        grad_z = _relu_grad(torch.bmm(grad_z, p["fc2.weight"].mT), f1)
+        grads["fc1.bias"] = grad_z.sum(dim=1)
+        grads["fc1.weight"] = torch.bmm(h3.view(members, n, -1).mT, grad_z)
+        grad_h3 = torch.bmm(grad_z, p["fc1.weight"].mT).view(members, n * n4, c3)
+        # conv3, conv2.
+        grad_h2 = self._conv_backward(self.conv3, grads, p, 3, saved["patches3"], h3, grad_h3, n)
+        grad_h1 = self._conv_backward(
+            self.conv2, grads, p, 2, saved["patches2"], saved["h2"], grad_h2, n
+        )
+        # conv1: ReLU, max-pool, product (its input needs no gradient).
+        grad_pooled = _relu_grad(grad_h1, saved["h1"])
+        grad_z1 = torch.empty(members, n * n1, c1)
+        _qnet_kernels.maxpool_backward(
+            _check(grad_z1),
+            _check(grad_pooled),
+            _check(saved["argmax1"], torch.int32),
+            members * n,
+            n1 * c1,
+            n2 * c1,
+        )
+        grads["conv1.bias"] = grad_z1.sum(dim=1)
+        patches1 = saved["patches1"]
+        grads["conv1.weight"] = torch.cat(
+            [torch.bmm(patches1.mT, grad_z1[r : r + groups]) for r in range(0, members, groups)]
+        )
+        return torch.cat(
+            [grads[slot.name].reshape(members, -1) for slot in self.layout.slots], dim=1
+        )
+
+    @staticmethod
+    def _deconv_backward(
+        patches: _Patches,
+        grads: dict[str, Tensor],
+        p: dict[str, Tensor],
+        i: int,
+        h_in: Tensor,
+        grad_z: Tensor,
+    ) -> Tensor:
+        """Gradients of transposed convolution ``i``; returns its input's gradient.
+
+        Args:
+            patches: its patch geometry.
+            grads: where the weight and bias gradients go.
+            p: the parameters.
+            i: which transposed convolution.
+            h_in: its ``(K, N * cells_in, C_in)`` input.
+            grad_z: ``(K, N * cells_out, C_out)`` gradient of its output (before any ReLU).
+        """
+        members, rows, c_in = h_in.shape
+        grads[f"deconv{i}.bias"] = grad_z.sum(dim=1)
+        batch = grad_z.shape[1] // patches.map_cells * members
+        grad_products = patches.im2col(grad_z.view(batch, patches.map_cells, -1))
+        grad_products = grad_products.view(members, rows, -1)
+        grads[f"deconv{i}.weight"] = torch.bmm(h_in.mT, grad_products)
+        weight = p[f"deconv{i}.weight"].reshape(members, c_in, -1)
+        return torch.bmm(grad_products, weight.mT)
+
+    @staticmethod
+    def _conv_backward(
+        patches: _Patches,
+        grads: dict[str, Tensor],
+        p: dict[str, Tensor],
+        i: int,
+        inputs: Tensor,
+        h_out: Tensor,
+        grad_out: Tensor,
+        n: int,
+    ) -> Tensor:
+        """Gradients of convolution ``i`` and its ReLU; returns its input's gradient.
+
+        Args:
+            patches: its patch geometry.
+            grads: where the weight and bias gradients go.
+            p: the parameters.
+            i: which convolution.
+            inputs: its ``(K, N * cells_out, k*k*C_in)`` gathered patches.
+            h_out: its ``(K, N * cells_out, C_out)`` output (after the ReLU).
+            grad_out: the gradient of ``h_out``.
+            n: samples per member.
+        """
+        members, _, c_out = h_out.shape
+        grad_z = _relu_grad(grad_out, h_out)
+        grads[f"conv{i}.bias"] = grad_z.sum(dim=1)
+        grads[f"conv{i}.weight"] = torch.bmm(inputs.mT, grad_z)
+        weight = p[f"conv{i}.weight"].reshape(members, -1, c_out)
+        grad_patches = torch.bmm(grad_z, weight.mT)
+        grad_in = patches.col2im(grad_patches.view(members * n, patches.patch_rows, -1))
+        return grad_in.view(members, n * patches.map_cells, patches.channels)
+
+
+class _Im2colFunction(torch.autograd.Function):
+    """The im2col backend as one autograd node (gradients for the parameters only)."""
+
+    @staticmethod
+    def forward(ctx: Any, params: Tensor, obs: Tensor, plan: _Im2colPlan) -> Tensor:
+        q, saved = plan.forward(params.detach(), obs, keep=True)
+        ctx.plan, ctx.saved = plan, saved
+        return q
+
+    @staticmethod
+    def backward(ctx: Any, grad_q: Tensor) -> tuple[Tensor, None, None]:
+        grad = ctx.plan.backward(ctx.saved, grad_q)
+        ctx.saved = None
+        return grad, None, None
 
 
 def _free_mask(free: Tensor, q: Tensor) -> Tensor:
@@ -687,13 +953,11 @@ def masked_argmax(q: Tensor, free: Tensor) -> Tensor:
         QNetError: a mask that is not bool, of the wrong length, or without any free cell.
     """
     mask = _free_mask(free, q)
-    scores = torch.where(
-        mask, torch.nan_to_num(q, nan=-math.inf, posinf=math.inf, neginf=-math.inf), -math.inf
-    )
-    best = scores.argmax(dim=-1)
-    first_free = mask.to(torch.uint8).argmax(dim=-1)
-    best_is_free = mask.gather(-1, best.unsqueeze(-1)).squeeze(-1)
-    return torch.where(best_is_free, best, first_free)
+    # Free cells rank from +inf down to the lowest float (NaN and -inf included), obstacles
+    # below all of them at -inf; argmax takes the first of equal values.
+    lowest = torch.finfo(q.dtype).min
+    ranked = torch.nan_to_num(q, nan=lowest, posinf=math.inf, neginf=lowest)
+    return torch.where(mask, ranked, -math.inf).argmax(dim=-1)
 
 
 def masked_max(q: Tensor, free: Tensor) -> Tensor:

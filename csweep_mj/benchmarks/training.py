@@ -48,6 +48,10 @@ def _training_steps_per_s(members: int, steps: int, repeats: int, **overrides: o
     with TemporaryDirectory() as tmp:
         configs = [_config(i, **overrides) for i in range(members)]
         trainer = GroupTrainer(configs, [Path(tmp) / f"p{i}.pt" for i in range(members)])
+        for inst in trainer.instances:
+            # Steady state: a long run has built every start cell's path table by now.
+            for cell in inst.world.free_cells:
+                inst.world.path_table(int(cell))
         trainer.train_steps(configs[0].learning_starts + 10)  # updates run from here on
         return steps * members / median_seconds(lambda: trainer.train_steps(steps), repeats)
 
