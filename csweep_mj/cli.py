@@ -13,6 +13,7 @@ import importlib
 import json
 import math
 import os
+import statistics
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -135,46 +136,83 @@ def _cmd_grid_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_grid_compare(args: argparse.Namespace) -> int:
-    """DPS-max against ADT-greedy on the same instance and seeds (the paper's % differences)."""
+def _compare_instance(args: argparse.Namespace, instance: int) -> dict[str, Any]:
+    """DPS-max against ADT-greedy on one instance, over ``args.seeds``."""
     from csweep_mj.agents import make_agent
     from csweep_mj.evaluation import evaluate
 
+    policy = Path(str(args.policy).format(instance=instance))
+    world_args = argparse.Namespace(**{**vars(args), "instance": instance})
     rows = []
     for seed in args.seeds:
         row: dict[str, Any] = {"seed": seed}
-        for name, policy in (("dps-max", args.policy), ("adt-greedy", None)):
-            world = _grid_world(args)
-            agent = make_agent(name, world, seed=seed, policy=policy)
+        for name, agent_policy in (("dps-max", policy), ("adt-greedy", None)):
+            world = _grid_world(world_args)
+            agent = make_agent(name, world, seed=seed, policy=agent_policy)
             m = evaluate(world, agent, seed=seed, steps_s=args.steps, warmup_s=args.warmup)
             row[f"{name}.dps"], row[f"{name}.adt"] = m.dps, m.adt
         row["dps_diff_pct"] = 100 * (row["dps-max.dps"] / row["adt-greedy.dps"] - 1)
         if row["dps-max.adt"] is not None and row["adt-greedy.adt"]:
             row["adt_diff_pct"] = 100 * (row["dps-max.adt"] / row["adt-greedy.adt"] - 1)
         rows.append(row)
-    summary = {
-        "policy": str(args.policy),
-        "events": args.events,
-        "bound": args.bound,
-        "instance": args.instance,
-        "steps": args.steps,
-        "warmup": args.warmup,
+    return {
+        "policy": str(policy),
+        "instance": instance,
         "runs": rows,
         "mean_dps_diff_pct": sum(r["dps_diff_pct"] for r in rows) / len(rows),
         "mean_adt_diff_pct": sum(r.get("adt_diff_pct", math.nan) for r in rows) / len(rows),
     }
+
+
+def _cmd_grid_compare(args: argparse.Namespace) -> int:
+    """DPS-max against ADT-greedy on the same instances and seeds (the paper's % differences).
+
+    Several instances (``--instance 0,1,...`` with ``{instance}`` in ``--policy``) are compared
+    one by one; the overall figures are the means over instances of each instance's mean over
+    seeds, as the paper averages its instances.
+    """
+    if len(args.instance) > 1 and "{instance}" not in str(args.policy):
+        raise UsageError("several instances need a --policy containing {instance}")
+    per_instance = [_compare_instance(args, instance) for instance in args.instance]
+    setting = {
+        "events": args.events,
+        "bound": args.bound,
+        "steps": args.steps,
+        "warmup": args.warmup,
+    }
+    if len(per_instance) == 1:
+        summary = {**per_instance[0], **setting}
+    else:
+        summary = {
+            "policy": str(args.policy),
+            **setting,
+            "instances": per_instance,
+            "mean_dps_diff_pct": statistics.mean(i["mean_dps_diff_pct"] for i in per_instance),
+            "mean_adt_diff_pct": statistics.mean(i["mean_adt_diff_pct"] for i in per_instance),
+        }
     if args.json:
         print(json.dumps(summary, sort_keys=True, default=_json_value))
         return 0
-    print(f"{'seed':>5} {'DPS-max DPS':>12} {'ADT-gr. DPS':>12} {'dDPS %':>8} {'dADT %':>8}")
-    for r in rows:
-        print(
-            f"{r['seed']:>5} {r['dps-max.dps']:12.4f} {r['adt-greedy.dps']:12.4f} "
-            f"{r['dps_diff_pct']:8.1f} {r.get('adt_diff_pct', math.nan):8.1f}"
-        )
+    several = len(per_instance) > 1
+    head = f"{'instance':>8} " if several else ""
+    print(f"{head}{'seed':>5} {'DPS-max DPS':>12} {'ADT-gr. DPS':>12} {'dDPS %':>8} {'dADT %':>8}")
+    for one in per_instance:
+        for r in one["runs"]:
+            lead = f"{one['instance']:>8} " if several else ""
+            print(
+                f"{lead}{r['seed']:>5} {r['dps-max.dps']:12.4f} {r['adt-greedy.dps']:12.4f} "
+                f"{r['dps_diff_pct']:8.1f} {r.get('adt_diff_pct', math.nan):8.1f}"
+            )
+    if several:
+        for one in per_instance:
+            print(
+                f"instance {one['instance']}: DPS {one['mean_dps_diff_pct']:+.1f}%  "
+                f"ADT {one['mean_adt_diff_pct']:+.1f}%"
+            )
+    scope = f" over {len(per_instance)} instances" if several else ""
     print(
-        f"mean  DPS {summary['mean_dps_diff_pct']:+.1f}%  ADT {summary['mean_adt_diff_pct']:+.1f}%"
-        " (DPS-max over ADT-greedy)"
+        f"mean{scope}  DPS {summary['mean_dps_diff_pct']:+.1f}%  "
+        f"ADT {summary['mean_adt_diff_pct']:+.1f}% (DPS-max over ADT-greedy)"
     )
     return 0
 
@@ -299,7 +337,11 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
         if record is not None:
             world.observer = stack.enter_context(_house_recording(args, scene, record))
         measure = evaluate(
-            world, agent, seed=args.seed, steps_s=args.duration_s, warmup_s=args.warmup_s,
+            world,
+            agent,
+            seed=args.seed,
+            steps_s=args.duration_s,
+            warmup_s=args.warmup_s,
             options=options,
         )
     if record is not None:
@@ -445,11 +487,24 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from csweep_mj.paths import RECORDINGS_DIR, SCENES_DIR
 
     stem = RECORDINGS_DIR / "demo_house"
-    house = build_parser().parse_args([
-        "house", "eval", "--agent", "adt-greedy", "--scene", str(SCENES_DIR / "house_default.xml"),
-        "--duration-s", str(args.house_s), "--seed", "0",
-        "--record", f"{stem}.mcap", "--image", f"{stem}.png",
-    ])
+    house = build_parser().parse_args(
+        [
+            "house",
+            "eval",
+            "--agent",
+            "adt-greedy",
+            "--scene",
+            str(SCENES_DIR / "house_default.xml"),
+            "--duration-s",
+            str(args.house_s),
+            "--seed",
+            "0",
+            "--record",
+            f"{stem}.mcap",
+            "--image",
+            f"{stem}.png",
+        ]
+    )
     print(f"house: ADT-greedy on house_default.xml for {args.house_s} simulated seconds")
     _cmd_house_eval(house)
     print(f"open {stem}.mcap in Foxglove; the path image is {stem}.png\n")
@@ -533,8 +588,10 @@ def build_parser() -> argparse.ArgumentParser:
     rec.set_defaults(func=_cmd_recover)
 
     cmp_ = grid_commands.add_parser("compare", help="DPS-max against ADT-greedy, same seeds")
-    cmp_.add_argument("--policy", type=Path, required=True, help="DPS-max checkpoint")
-    _add_grid_world_args(cmp_, _non_negative_int, "instance seed")
+    cmp_.add_argument(
+        "--policy", type=Path, required=True, help="DPS-max checkpoint ({instance} for several)"
+    )
+    _add_grid_world_args(cmp_, _instances, "instance seed, or seeds a,b,c compared one by one")
     cmp_.add_argument("--seeds", type=_seeds, default=[0, 1, 2, 3, 4], help="run seeds a,b,c")
     cmp_.add_argument("--steps", type=_positive_int, default=20_000, help="simulated seconds")
     cmp_.add_argument("--warmup", type=_non_negative_int, default=2_000, help="seconds first")

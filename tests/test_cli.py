@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -85,3 +86,32 @@ def test_training_refuses_to_overwrite_a_finished_policy(tmp_path):
     assert done.returncode == 2 and done.stderr.count("\n") == 1
     assert "finished policy" in done.stderr
     assert finished.read_bytes() == b"a policy someone trained"
+
+
+COMPARE = ["grid", "compare", "--events", "periodic", "--bound", "1", "--seeds", "0,1",
+           "--steps", "400", "--warmup", "100", "--json"]
+SHIPPED = Path(__file__).parents[1] / "policies" / "grid" / "periodic_b1_i0.pt"
+
+
+def test_compare_over_instances_averages_the_per_instance_means(tmp_path, capsys):
+    for instance in (0, 3):  # the instance-0 policy fits every instance of its map
+        (tmp_path / f"p{instance}.pt").write_bytes(SHIPPED.read_bytes())
+    assert main([*COMPARE, "--instance", "0,3", "--policy", str(tmp_path / "p{instance}.pt")]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    per_instance = summary["instances"]
+    assert [one["instance"] for one in per_instance] == [0, 3]
+    for one in per_instance:
+        assert len(one["runs"]) == 2
+        runs_mean = sum(r["dps_diff_pct"] for r in one["runs"]) / 2
+        assert one["mean_dps_diff_pct"] == pytest.approx(runs_mean)
+    # Each instance alone gives the same figures as inside the group.
+    assert main([*COMPARE, "--instance", "3", "--policy", str(tmp_path / "p3.pt")]) == 0
+    alone = json.loads(capsys.readouterr().out)
+    assert alone["runs"] == per_instance[1]["runs"]
+    overall = (per_instance[0]["mean_dps_diff_pct"] + per_instance[1]["mean_dps_diff_pct"]) / 2
+    assert summary["mean_dps_diff_pct"] == pytest.approx(overall)
+
+
+def test_compare_over_instances_needs_a_policy_pattern(capsys):
+    assert main([*COMPARE, "--instance", "0,1", "--policy", str(SHIPPED)]) == 2
+    assert "{instance}" in capsys.readouterr().err

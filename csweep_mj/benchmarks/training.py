@@ -7,7 +7,9 @@ with ``TORCH_THREADS`` torch threads. References, measured in the same process:
 * the same work through the plain network: the conv backend (torch's convolutions) in the
   default contiguous memory format, one model per instance;
 * for the batched group, one instance trained alone (the ratio is the speed-up of batching);
-* for channels-last, the same conv backend in contiguous memory.
+* for channels-last, the same conv backend in contiguous memory;
+* for the matrix-product bounds, the measured training steps (the bound is the rate the same
+  steps would reach if everything but their matrix products took no time).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ GROUP_STEPS_PER_S_TARGET = 3 * SINGLE_STEPS_PER_S_TARGET
 HOUSE_FORWARD_MS_TARGET = 5.0
 PLAIN = {"backend": "conv", "channels_last": False}
 PLAIN_NAME = "conv backend (torch convolutions), contiguous memory"
+MATMUL_OPS = frozenset({"aten::bmm", "aten::baddbmm", "aten::mm", "aten::addmm"})
 
 
 def _config(instance: int, **overrides: object) -> RLearningConfig:
@@ -43,17 +46,40 @@ def _config(instance: int, **overrides: object) -> RLearningConfig:
     return replace(base, **overrides)
 
 
+def _trainer(tmp: str, members: int, **overrides: object) -> GroupTrainer:
+    """A group of ``members`` instances in steady state: updates running, path tables built."""
+    configs = [_config(i, **overrides) for i in range(members)]
+    trainer = GroupTrainer(configs, [Path(tmp) / f"p{i}.pt" for i in range(members)])
+    for inst in trainer.instances:
+        # A long run has built every start cell's path table by now.
+        for cell in inst.world.free_cells:
+            inst.world.path_table(int(cell))
+    trainer.train_steps(configs[0].learning_starts + 10)  # updates run from here on
+    return trainer
+
+
 def _training_steps_per_s(members: int, steps: int, repeats: int, **overrides: object) -> float:
     """Training steps per second, summed over ``members`` instances trained as one group."""
     with TemporaryDirectory() as tmp:
-        configs = [_config(i, **overrides) for i in range(members)]
-        trainer = GroupTrainer(configs, [Path(tmp) / f"p{i}.pt" for i in range(members)])
-        for inst in trainer.instances:
-            # Steady state: a long run has built every start cell's path table by now.
-            for cell in inst.world.free_cells:
-                inst.world.path_table(int(cell))
-        trainer.train_steps(configs[0].learning_starts + 10)  # updates run from here on
+        trainer = _trainer(tmp, members, **overrides)
         return steps * members / median_seconds(lambda: trainer.train_steps(steps), repeats)
+
+
+def _matmul_bound_steps_per_s(members: int, steps: int) -> float:
+    """Training steps per second if a step cost only its matrix products, summed over members.
+
+    The products are timed inside real training steps (torch's profiler, the self time of every
+    batched and plain matrix product), so this is a ceiling for any implementation that keeps
+    torch's products and a lower bound on the cost of the network's arithmetic on this CPU.
+    """
+    with TemporaryDirectory() as tmp:
+        trainer = _trainer(tmp, members)
+        with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+            trainer.train_steps(steps)
+    matmul_us = sum(
+        event.self_cpu_time_total for event in prof.key_averages() if event.key in MATMUL_OPS
+    )
+    return steps * members / (matmul_us * 1e-6)
 
 
 def _forward_ms(net: QNet, batch: int, repeats: int) -> float:
@@ -87,6 +113,8 @@ def rows(quick: bool) -> list[BenchRow]:
         single = _training_steps_per_s(1, steps, repeats)
         plain_single = _training_steps_per_s(1, steps, repeats, **PLAIN)
         group = _training_steps_per_s(GROUP_SIZE, group_steps, repeats)
+        single_bound = _matmul_bound_steps_per_s(1, steps * repeats)
+        group_bound = _matmul_bound_steps_per_s(GROUP_SIZE, group_steps * repeats)
         grid = {
             "im2col": QNet((20, 20), 3, backend="im2col"),
             "channels_last": QNet((20, 20), 3, backend="conv"),
@@ -113,6 +141,22 @@ def rows(quick: bool) -> list[BenchRow]:
             unit="steps/s (sum)",
             reference=single,
             reference_name="one instance trained alone",
+            target=GROUP_STEPS_PER_S_TARGET,
+        ),
+        BenchRow(
+            name="training.matmul_bound_steps_per_s.one_instance",
+            value=single_bound,
+            unit="steps/s",
+            reference=single,
+            reference_name="the measured training steps",
+            target=SINGLE_STEPS_PER_S_TARGET,
+        ),
+        BenchRow(
+            name=f"training.matmul_bound_steps_per_s.{GROUP_SIZE}_instances_batched",
+            value=group_bound,
+            unit="steps/s (sum)",
+            reference=group,
+            reference_name="the measured training steps",
             target=GROUP_STEPS_PER_S_TARGET,
         ),
         BenchRow(
