@@ -274,9 +274,11 @@ def _cmd_grid_train(args: argparse.Namespace) -> int:
     finally:
         progress.close()
     for result in results:
+        history = ", ".join(f"{e.step // 1000}k {e.dps:.4f}" for e in result.evaluations)
         print(
             f"{result.policy_path}: best DPS {result.best_dps:.4f} at step {result.best_step} "
-            f"of {result.steps}{' (stopped early)' if result.stopped_early else ''}"
+            f"of {result.steps}{' (stopped early)' if result.stopped_early else ''}; "
+            f"evaluations (step DPS): {history}"
         )
     return 0
 

@@ -158,6 +158,26 @@ def test_wrong_input_shapes_are_refused():
         net(torch.zeros(1, 1, 3, 20, 20), torch.zeros(1, 10))
 
 
+def test_im2col_backend_refuses_inputs_its_compiled_loops_cannot_read():
+    net = QNet((20, 20), 3, backend="im2col")
+    with pytest.raises(QNetError, match="float32"):
+        net(torch.zeros(1, 1, 3, 20, 20, dtype=torch.float64))
+    with pytest.raises(QNetError, match="parameters only"):
+        net(torch.zeros(1, 1, 3, 20, 20, requires_grad=True))
+
+
+def test_im2col_backend_gives_bit_identical_values_and_gradients_on_every_call():
+    net = QNet((20, 20), 3, seeds=(3, 4), backend="im2col")
+    obs = torch.rand(2, 5, 3, 20, 20, generator=torch.Generator().manual_seed(2))
+    weights = torch.rand(2, 5, 400, generator=torch.Generator().manual_seed(3))
+    runs = []
+    for _ in range(2):
+        q = net(obs)
+        (grad,) = torch.autograd.grad((q * weights).sum(), net.params)
+        runs.append((q.detach(), grad))
+    assert torch.equal(runs[0][0], runs[1][0]) and torch.equal(runs[0][1], runs[1][1])
+
+
 def _upsampling_layers(first: ConvSpec) -> QNetConfig:
     return QNetConfig(
         conv1=first, pool=2, conv2=ConvSpec(8, 3, 2, 1), conv3=ConvSpec(8, 3, 1, 1), fc_units=16
