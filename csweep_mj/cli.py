@@ -116,10 +116,23 @@ def _grid_world(args: argparse.Namespace) -> Any:
     )
 
 
+def _set_inference_threads(args: argparse.Namespace) -> None:
+    """Torch CPU threads for DPS-max's network (``--threads``), where a run uses it.
+
+    A decision is one batch-1 forward pass, which a second thread only slows down (and stalls
+    badly when another process holds the other core).
+    """
+    if getattr(args, "agent", "dps-max") == "dps-max":
+        import torch
+
+        torch.set_num_threads(args.threads)
+
+
 def _cmd_grid_eval(args: argparse.Namespace) -> int:
     from csweep_mj.agents import make_agent
     from csweep_mj.evaluation import evaluate
 
+    _set_inference_threads(args)
     world = _grid_world(args)
     agent = make_agent(args.agent, world, seed=args.seed, policy=args.policy)
     measure = evaluate(world, agent, seed=args.seed, steps_s=args.steps, warmup_s=args.warmup)
@@ -173,6 +186,7 @@ def _cmd_grid_compare(args: argparse.Namespace) -> int:
     """
     if len(args.instance) > 1 and "{instance}" not in str(args.policy):
         raise UsageError("several instances need a --policy containing {instance}")
+    _set_inference_threads(args)
     per_instance = [_compare_instance(args, instance) for instance in args.instance]
     setting = {
         "events": args.events,
@@ -328,6 +342,7 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
     from csweep_mj.sim.decision_grid import make_house_agent
     from csweep_mj.sim.house_env import HouseWorld
 
+    _set_inference_threads(args)
     scene = _load_scene(args)
     world = HouseWorld(scene, event_instance=args.seed)
     agent = make_house_agent(args.agent, world, seed=args.seed, policy=args.policy)
@@ -547,6 +562,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--warmup", type=_non_negative_int, default=0, help="seconds run first")
     ev.add_argument("--policy", type=Path, default=None, help="checkpoint (dps-max)")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
+    ev.add_argument(
+        "--threads", type=_positive_int, default=1, help="torch CPU threads for dps-max"
+    )
     ev.set_defaults(func=_cmd_grid_eval)
 
     house = commands.add_parser("house", help="the MuJoCo house")
@@ -560,6 +578,9 @@ def build_parser() -> argparse.ArgumentParser:
     hev.add_argument("--start", type=_xy, default=None, help="robot start X,Y (m)")
     hev.add_argument("--policy", type=Path, default=None, help="checkpoint (dps-max)")
     hev.add_argument("--json", action="store_true", help="print one JSON object")
+    hev.add_argument(
+        "--threads", type=_positive_int, default=1, help="torch CPU threads for dps-max"
+    )
     hev.add_argument("--record", type=Path, default=None, help="write an MCAP recording")
     hev.add_argument("--image", type=Path, default=None, help="write a top-down path image")
     hev.add_argument(
@@ -598,6 +619,9 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--steps", type=_positive_int, default=20_000, help="simulated seconds")
     cmp_.add_argument("--warmup", type=_non_negative_int, default=2_000, help="seconds first")
     cmp_.add_argument("--json", action="store_true", help="print one JSON object")
+    cmp_.add_argument(
+        "--threads", type=_positive_int, default=1, help="torch CPU threads for dps-max"
+    )
     cmp_.set_defaults(func=_cmd_grid_compare)
 
     tr = grid_commands.add_parser("train", help="train DPS-max (Deep R-learning) on instances")

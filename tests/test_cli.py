@@ -93,6 +93,17 @@ COMPARE = ["grid", "compare", "--events", "periodic", "--bound", "1", "--seeds",
 SHIPPED = Path(__file__).parents[1] / "policies" / "grid" / "periodic_b1_i0.pt"
 
 
+@pytest.fixture
+def torch_threads_kept():
+    """The CLI sets torch's process-wide thread count; give the rest of the suite its own back."""
+    import torch
+
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.mark.usefixtures("torch_threads_kept")
 def test_compare_over_instances_averages_the_per_instance_means(tmp_path, capsys):
     for instance in (0, 3):  # the instance-0 policy fits every instance of its map
         (tmp_path / f"p{instance}.pt").write_bytes(SHIPPED.read_bytes())
@@ -112,6 +123,7 @@ def test_compare_over_instances_averages_the_per_instance_means(tmp_path, capsys
     assert summary["mean_dps_diff_pct"] == pytest.approx(overall)
 
 
+@pytest.mark.usefixtures("torch_threads_kept")
 def test_compare_over_instances_needs_a_policy_pattern(capsys):
     assert main([*COMPARE, "--instance", "0,1", "--policy", str(SHIPPED)]) == 2
     assert "{instance}" in capsys.readouterr().err
