@@ -3,11 +3,11 @@
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
 from csweep_mj.cli import main
+from csweep_mj.paths import POLICIES_DIR
 
 EVAL = ["grid", "eval", "--agent", "adt-greedy", "--events", "binomial", "--bound", "1",
         "--instance", "0", "--seed", "0", "--steps", "3000", "--warmup", "300", "--json"]
@@ -90,7 +90,7 @@ def test_training_refuses_to_overwrite_a_finished_policy(tmp_path):
 
 COMPARE = ["grid", "compare", "--events", "periodic", "--bound", "1", "--seeds", "0,1",
            "--steps", "400", "--warmup", "100", "--json"]
-SHIPPED = Path(__file__).parents[1] / "policies" / "grid" / "periodic_b1_i0.pt"
+SHIPPED = POLICIES_DIR / "grid" / "periodic_b1_i0.pt"
 
 
 @pytest.fixture

@@ -1,14 +1,36 @@
 """The shipped DPS-max policies: they fit their worlds only, and beat ADT-greedy on DPS."""
 
+import re
+
 import pytest
 
 from csweep_mj.agents import make_agent
-from csweep_mj.agents.checkpoint import CheckpointMismatchError
+from csweep_mj.agents.checkpoint import CheckpointMismatchError, load_policy
 from csweep_mj.core.gridworld import make_gridworld
 from csweep_mj.evaluation import evaluate
 from csweep_mj.paths import POLICIES_DIR
 
 SHIPPED = ["periodic", "binomial"]
+POLICY_NAME = re.compile(
+    r"(?P<events>[a-z]+)_b(?P<bound>\d+|inf)_i(?P<instance>\d+)(?P<person>_with_person)?"
+)
+
+
+@pytest.mark.parametrize("policy", sorted((POLICIES_DIR / "grid").glob("*.pt")), ids=str)
+def test_every_shipped_policy_has_a_card_and_says_what_it_was_trained_for(policy):
+    card = policy.with_suffix(".md").read_text()
+    assert "csweep grid train" in card and "csweep grid compare" in card
+    name = POLICY_NAME.fullmatch(policy.stem)
+    assert name is not None, f"{policy.name} does not follow <events>_b<bound>_i<instance>"
+    metadata = load_policy(policy).metadata
+    details = metadata.world_details
+    assert details["events"] == name["events"]
+    assert str(details["bound"] if details["bound"] is not None else "inf") == name["bound"]
+    assert details["instance"] == int(name["instance"])
+    assert details["person_channel"] == (name["person"] is not None)
+    # The card shows the command that trained the weights (shell line breaks and quotes aside).
+    shown = " ".join(card.replace("\\\n", " ").replace(".venv/bin/", "").replace("'", "").split())
+    assert metadata.command.startswith("csweep grid train") and metadata.command in shown
 
 
 @pytest.mark.parametrize("events", SHIPPED)
