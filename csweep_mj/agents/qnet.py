@@ -36,12 +36,13 @@ over the members. Two backends compute the same function from the same parameter
 * ``"im2col"`` (CPU, grids up to 64x64 cells): activations are kept channels-last as
   ``(K, N * cells, channels)``; a convolution gathers its patches and multiplies them by its
   ``(k*k*C_in, C_out)`` weight; a transposed convolution multiplies first and sums the
-  overlapping products into its output cells. All data movement (patches, overlap sums, the
-  upsampling, the max-pool and their gradients) is one compiled loop, ``_qnet_kernels.c``,
-  driven by tables built once per network; the matrix products are torch's. The backward
-  pass is written out by hand (``_Im2colPlan.backward``) and enters autograd as one node, so
-  a training step builds no graph of small operations. On small maps this is several times
-  cheaper than torch's convolutions on a CPU, whose per-call cost dominates there.
+  overlapping products into its output cells. The data movement is compiled
+  (``_qnet_kernels.c``): one gather-sum loop for the patches, the overlap sums, the upsampling
+  and their gradients, driven by tables built once per network, and a max-pool loop; the
+  matrix products are torch's. The backward pass is written out by hand
+  (``_Im2colPlan.backward``) and enters autograd as one node, so a training step builds no
+  graph of small operations. On the 20x20 grid a forward and backward pass costs about 0.58
+  of torch's convolutions on this CPU (``csweep bench``), whose per-call cost dominates there.
 * ``"conv"`` (CUDA, and large grids on a CPU): grouped ``conv2d``, ``max_pool2d`` and
   ``conv_transpose2d`` in channels-last memory; the last, one-channel transposed convolution is
   a product and ``F.fold`` (torch's ``conv_transpose2d`` is several times slower there).
