@@ -116,6 +116,24 @@ def _grid_world(args: argparse.Namespace) -> Any:
     )
 
 
+def _policy_path(pattern: object, args: argparse.Namespace, instance: int) -> Path:
+    """``pattern`` (``--out``, ``--policy``) with ``{instance}``, ``{events}``, ``{bound}`` filled.
+
+    Raises:
+        UsageError: the pattern has another placeholder or a stray brace.
+    """
+    try:
+        return Path(str(pattern).format(instance=instance, events=args.events, bound=args.bound))
+    except (KeyError, IndexError, ValueError):
+        raise UsageError(
+            f"{pattern} may hold only the placeholders {{instance}}, {{events}} and {{bound}}"
+        ) from None
+
+
+def _add_threads_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--threads", type=_positive_int, default=1, help="torch CPU threads for dps-max")
+
+
 def _set_inference_threads(args: argparse.Namespace) -> None:
     """Torch CPU threads for DPS-max's network (``--threads``), where a run uses it.
 
@@ -154,7 +172,7 @@ def _compare_instance(args: argparse.Namespace, instance: int) -> dict[str, Any]
     from csweep_mj.agents import make_agent
     from csweep_mj.evaluation import evaluate
 
-    policy = Path(str(args.policy).format(instance=instance))
+    policy = _policy_path(args.policy, args, instance)
     world_args = argparse.Namespace(**{**vars(args), "instance": instance})
     rows = []
     for seed in args.seeds:
@@ -277,7 +295,7 @@ def _cmd_grid_train(args: argparse.Namespace) -> int:
                 world=world, reward=args.reward, seed=args.seed, device=args.device, **overrides
             )
         )
-        out = Path(args.out.format(instance=instance, events=args.events, bound=args.bound))
+        out = _policy_path(args.out, args, instance)
         if out.exists() and not Path(f"{out}.resume").exists():
             raise UsageError(f"{out} is a finished policy: remove it or choose another --out")
         outs.append(out)
@@ -562,9 +580,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--warmup", type=_non_negative_int, default=0, help="seconds run first")
     ev.add_argument("--policy", type=Path, default=None, help="checkpoint (dps-max)")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
-    ev.add_argument(
-        "--threads", type=_positive_int, default=1, help="torch CPU threads for dps-max"
-    )
+    _add_threads_arg(ev)
     ev.set_defaults(func=_cmd_grid_eval)
 
     house = commands.add_parser("house", help="the MuJoCo house")
@@ -578,9 +594,7 @@ def build_parser() -> argparse.ArgumentParser:
     hev.add_argument("--start", type=_xy, default=None, help="robot start X,Y (m)")
     hev.add_argument("--policy", type=Path, default=None, help="checkpoint (dps-max)")
     hev.add_argument("--json", action="store_true", help="print one JSON object")
-    hev.add_argument(
-        "--threads", type=_positive_int, default=1, help="torch CPU threads for dps-max"
-    )
+    _add_threads_arg(hev)
     hev.add_argument("--record", type=Path, default=None, help="write an MCAP recording")
     hev.add_argument("--image", type=Path, default=None, help="write a top-down path image")
     hev.add_argument(
@@ -619,9 +633,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--steps", type=_positive_int, default=20_000, help="simulated seconds")
     cmp_.add_argument("--warmup", type=_non_negative_int, default=2_000, help="seconds first")
     cmp_.add_argument("--json", action="store_true", help="print one JSON object")
-    cmp_.add_argument(
-        "--threads", type=_positive_int, default=1, help="torch CPU threads for dps-max"
-    )
+    _add_threads_arg(cmp_)
     cmp_.set_defaults(func=_cmd_grid_compare)
 
     tr = grid_commands.add_parser("train", help="train DPS-max (Deep R-learning) on instances")

@@ -127,3 +127,17 @@ def test_compare_over_instances_averages_the_per_instance_means(tmp_path, capsys
 def test_compare_over_instances_needs_a_policy_pattern(capsys):
     assert main([*COMPARE, "--instance", "0,1", "--policy", str(SHIPPED)]) == 2
     assert "{instance}" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        [*COMPARE[:-1], "--instance", "0", "--policy", "p{x}.pt"],
+        ["grid", "train", "--events", "periodic", "--bound", "1", "--instance", "0",
+         "--out", "p{x}.pt", "--max-steps", "10"],
+    ],
+)
+def test_an_unknown_placeholder_in_a_policy_path_gives_one_line_and_exit_2(args):
+    done = run_cli(args)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1
+    assert "placeholders" in done.stderr
