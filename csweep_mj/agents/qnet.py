@@ -954,11 +954,13 @@ def masked_argmax(q: Tensor, free: Tensor) -> Tensor:
         QNetError: a mask that is not bool, of the wrong length, or without any free cell.
     """
     mask = _free_mask(free, q)
-    # Free cells rank from +inf down to the lowest float (NaN and -inf included), obstacles
-    # below all of them at -inf; argmax takes the first of equal values.
-    lowest = torch.finfo(q.dtype).min
-    ranked = torch.nan_to_num(q, nan=lowest, posinf=math.inf, neginf=lowest)
-    return torch.where(mask, ranked, -math.inf).argmax(dim=-1)
+    scores = torch.where(
+        mask, torch.nan_to_num(q, nan=-math.inf, posinf=math.inf, neginf=-math.inf), -math.inf
+    )
+    best = scores.argmax(dim=-1)
+    first_free = mask.to(torch.uint8).argmax(dim=-1)
+    best_is_free = mask.gather(-1, best.unsqueeze(-1)).squeeze(-1)
+    return torch.where(best_is_free, best, first_free)
 
 
 def masked_max(q: Tensor, free: Tensor) -> Tensor:
