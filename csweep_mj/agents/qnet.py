@@ -570,6 +570,7 @@ class _Patches:
         spec: the convolution.
         side_out: (H_out, W_out) of its output.
         side_src: side of the patch grid when it is not ``side_out``.
+        planar: also build the table that reads planar (C, H*W) maps (``im2col_planar``).
     """
 
     def __init__(
@@ -579,6 +580,7 @@ class _Patches:
         spec: ConvSpec,
         side_out: tuple[int, int],
         side_src: tuple[int, int] | None = None,
+        planar: bool = False,
     ) -> None:
         k = spec.kernel
         if side_src is None:
@@ -601,18 +603,21 @@ class _Patches:
         self.channels = channels
         self.map_cells = side_in[0] * side_in[1]
         self.patch_rows = side_src[0] * side_src[1] * k * k
-        # Patches from maps, maps from patches, and patches from planar (C, H*W) maps.
-        channel = np.arange(channels)
-        self._tables = (
+        # Patches from maps, maps from patches, and (if asked) patches from planar maps.
+        self._tables = [
             _padded_table(patch_row, cell, self.patch_rows),
             _padded_table(cell, patch_row, self.map_cells),
-            _padded_table(
-                (patch_row[:, None] * channels + channel).reshape(-1),
-                (channel * self.map_cells + cell[:, None]).reshape(-1),
-                self.patch_rows * channels,
-            ),
-        )
-        self._gather, self._scatter, self._planar = (
+        ]
+        if planar:
+            channel = np.arange(channels)
+            self._tables.append(
+                _padded_table(
+                    (patch_row[:, None] * channels + channel).reshape(-1),
+                    (channel * self.map_cells + cell[:, None]).reshape(-1),
+                    self.patch_rows * channels,
+                )
+            )
+        self._gather, self._scatter, *self._planar = (
             (_check(table, torch.int32), table.shape[1]) for table in self._tables
         )
 
@@ -622,9 +627,11 @@ class _Patches:
 
     def im2col_planar(self, maps: Tensor) -> Tensor:
         """``(B, patch rows, C)`` patches of ``(B, C, cells)`` planar maps (observations)."""
+        if not self._planar:
+            raise QNetError("these patches were built without the planar table")
         batch = maps.shape[0]
         flat = maps.view(batch, -1, 1)
-        return _gather_sum(self._planar, flat, (batch, self.patch_rows * self.channels, 1)).view(
+        return _gather_sum(self._planar[0], flat, (batch, self.patch_rows * self.channels, 1)).view(
             batch, self.patch_rows, self.channels
         )
 
@@ -702,11 +709,12 @@ class _Im2colPlan:
         self.config, self.geo, self.layout = config, geo, layout
         sides, channels = geo.sides, geo.channels
         self.cells = tuple(h * w for h, w in sides)
-        self.conv1 = _Patches(channels[0], sides[0], config.conv1, sides[1])
+        self.conv1 = _Patches(channels[0], sides[0], config.conv1, sides[1], planar=True)
         self.conv2 = _Patches(channels[1], sides[2], config.conv2, sides[3])
         self.conv3 = _Patches(channels[2], sides[3], config.conv3, sides[4])
-        self.deconv3 = _Patches(channels[2], sides[3], config.conv3, sides[4])
-        self.deconv2 = _Patches(channels[1], sides[2], config.conv2, sides[3])
+        # A transposed convolution has its mirror's geometry (and writes the mirror's input
+        # channels), except the last one: one output channel, products on the pooled cells.
+        self.deconv3, self.deconv2 = self.conv3, self.conv2
         self.deconv1 = _Patches(1, sides[0], config.conv1, sides[1], side_src=sides[2])
 
     def forward(self, params: Tensor, obs: Tensor, keep: bool) -> tuple[Tensor, dict | None]:
@@ -800,11 +808,11 @@ class _Im2colPlan:
         n0, n1, n2, n4 = self.cells[0], self.cells[1], self.cells[2], self.cells[4]
         grads: dict[str, Tensor] = {}
         # The transposed convolutions (the last one without a ReLU).
-        grad_h6 = self._deconv_backward(
+        grad_h7 = self._deconv_backward(
             self.deconv1, grads, p, 1, saved["h7"], grad_q.contiguous().view(members, n * n0, 1)
         )
-        grad_f2 = self._deconv_backward(
-            self.deconv2, grads, p, 2, saved["h6"], _relu_grad(grad_h6, saved["h7"])
+        grad_h6 = self._deconv_backward(
+            self.deconv2, grads, p, 2, saved["h6"], _relu_grad(grad_h7, saved["h7"])
         )
         f2 = saved["f2"]
         grad_f2 = self._deconv_backward(
@@ -813,7 +821,7 @@ class _Im2colPlan:
             p,
             3,
             f2.view(members, n * n4, c3),
-            _relu_grad(grad_f2, saved["h6"]),
+            _relu_grad(grad_h6, saved["h6"]),
         )
         # The fully connected layers.
         f1, h3 = saved["f1"], saved["h3"]
