@@ -61,25 +61,28 @@ def _trainer(tmp: str, members: int, **overrides: object) -> GroupTrainer:
 def _training_steps_per_s(members: int, steps: int, repeats: int, **overrides: object) -> float:
     """Training steps per second, summed over ``members`` instances trained as one group."""
     with TemporaryDirectory() as tmp:
-        trainer = _trainer(tmp, members, **overrides)
-        return steps * members / median_seconds(lambda: trainer.train_steps(steps), repeats)
+        return _steps_per_s(_trainer(tmp, members, **overrides), steps, repeats)
 
 
-def _matmul_bound_steps_per_s(members: int, steps: int) -> float:
+def _steps_per_s(trainer: GroupTrainer, steps: int, repeats: int) -> float:
+    """Training steps per second of ``trainer``, summed over its instances."""
+    members = len(trainer.instances)
+    return steps * members / median_seconds(lambda: trainer.train_steps(steps), repeats)
+
+
+def _matmul_bound_steps_per_s(trainer: GroupTrainer, steps: int) -> float:
     """Training steps per second if a step cost only its matrix products, summed over members.
 
     The products are timed inside real training steps (torch's profiler, the self time of every
     batched and plain matrix product), so this is a ceiling for any implementation that keeps
     torch's products and a lower bound on the cost of the network's arithmetic on this CPU.
     """
-    with TemporaryDirectory() as tmp:
-        trainer = _trainer(tmp, members)
-        with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
-            trainer.train_steps(steps)
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+        trainer.train_steps(steps)
     matmul_us = sum(
         event.self_cpu_time_total for event in prof.key_averages() if event.key in MATMUL_OPS
     )
-    return steps * members / (matmul_us * 1e-6)
+    return steps * len(trainer.instances) / (matmul_us * 1e-6)
 
 
 def _forward_ms(net: QNet, batch: int, repeats: int) -> float:
@@ -110,11 +113,15 @@ def rows(quick: bool) -> list[BenchRow]:
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(TORCH_THREADS)
     try:
-        single = _training_steps_per_s(1, steps, repeats)
+        with TemporaryDirectory() as tmp:
+            trainer = _trainer(tmp, 1)
+            single = _steps_per_s(trainer, steps, repeats)
+            single_bound = _matmul_bound_steps_per_s(trainer, steps * repeats)
         plain_single = _training_steps_per_s(1, steps, repeats, **PLAIN)
-        group = _training_steps_per_s(GROUP_SIZE, group_steps, repeats)
-        single_bound = _matmul_bound_steps_per_s(1, steps * repeats)
-        group_bound = _matmul_bound_steps_per_s(GROUP_SIZE, group_steps * repeats)
+        with TemporaryDirectory() as tmp:
+            trainer = _trainer(tmp, GROUP_SIZE)
+            group = _steps_per_s(trainer, group_steps, repeats)
+            group_bound = _matmul_bound_steps_per_s(trainer, group_steps * repeats)
         grid = {
             "im2col": QNet((20, 20), 3, backend="im2col"),
             "channels_last": QNet((20, 20), 3, backend="conv"),
