@@ -1,184 +1,854 @@
 /*
- * Data movement of the Q-network's im2col backend, compiled (the Python side is
- * csweep_mj/agents/qnet.py; its matrix products stay in torch).
+ * The Q-network's im2col backend, compiled: its whole forward and backward pass for K members
+ * (the Python side, csweep_mj/agents/qnet.py, builds the geometry tables and calls in once per
+ * pass).
  *
- * Two operations, each over n_batch independent maps (member x sample):
+ * Layers (per member, per sample; activations channels-last, a map is (cells, channels)):
  *
- *   gather_sum:       every output row is a bias plus the sum of a fixed list of input rows (a
- *                     precomputed table, padded with -1), optionally followed by a ReLU. It is
- *                     every data movement of the network: a convolution's patches (lists of one
- *                     row, or none in the padding; single values for the planar observations),
- *                     a transposed convolution's sum of overlapping products, the nearest
- *                     upsampling folded into the last one, and each of their gradients (the
- *                     same tables built the other way round). Summing by output row avoids the
- *                     read-modify-write chains of a scatter-add.
- *   maxpool_forward / maxpool_backward: kernel = stride pooling of channels-last maps, keeping
- *                     the position of each maximum within its map (the first one in
- *                     row-major window order; NaN wins) for the backward pass.
+ *   conv1 patches from the planar observation -> product + bias -> max-pool -> ReLU
+ *   conv2, conv3: patches -> product + bias -> ReLU
+ *   fc1, fc2: product + bias -> ReLU
+ *   deconv3, deconv2: product -> overlap sums onto the output cells + bias -> ReLU
+ *   deconv1: product on the pooled cells -> upsampled overlap sums + bias (the Q-values)
  *
- * Every destination is contiguous. The loops run in a fixed order, so results are bit-identical
- * from run to run. Pointers arrive as integers (torch's data_ptr()); the Python side checks
+ * All data movement is one loop, gather_rows: every output row is a bias plus the sum of a
+ * fixed list of input rows (a precomputed table padded with -1). It covers a convolution's
+ * patches, a transposed convolution's overlap sums, the upsampling folded into the last one,
+ * and all their gradients (the same tables built the other way round). The matrix products are
+ * one register-blocked kernel (gemm) with AVX2/FMA when the CPU has it (checked at import),
+ * plain C otherwise.
+ *
+ * Work is split into tasks of one member and up to CHUNK samples; threads take tasks from a
+ * shared counter. Every task writes its own outputs (and, backward, its own gradient buffer,
+ * reduced in task order afterwards), so results are bit-identical from run to run and for any
+ * number of threads. Pointers arrive as integers (torch's data_ptr()); the Python side checks
  * dtypes, shapes and contiguity before calling.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 
+#include <math.h>
+#include <pthread.h>
+#include <stddef.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 
+#if defined(__x86_64__) || defined(__i386__)
+#include <immintrin.h>
+#define HAVE_X86 1
+#else
+#define HAVE_X86 0
+#endif
+
+#define CHUNK 16  /* samples per task */
+#define MAX_THREADS 64
+
+typedef ptrdiff_t idx;
+
+/* -- matrix products ------------------------------------------------------------------------ */
+
 /*
- * gather_sum: dst[b, j, :] = bias[b / batch_per_bias] + sum over i < width of
- * src[b, table[j, i], :], skipping table entries < 0 (no bias: bias == 0), then ReLU if asked.
+ * C (M x N) = init + A (M x K) . B (K x N), then ReLU if asked. A's element (i, k) is
+ * A[i * rs + k * cs] (rs = K, cs = 1 for a plain matrix; rs = 1, cs = lda for a transposed
+ * one); B and C are row-major with leading dimensions ldb and ldc. init is C itself
+ * (accumulate), else the bias row (length N), else zero. Every element is its init plus the
+ * products in increasing k, one fused multiply-add each, whichever path computes it.
  */
-static PyObject *gather_sum(PyObject *self, PyObject *args) {
-    Py_ssize_t dst_addr, src_addr, table_addr, bias_addr;
-    Py_ssize_t n_batch, n_rows, width, row_len, src_rows, batch_per_bias;
-    int relu;
-    if (!PyArg_ParseTuple(args, "nnnnnnnnnni", &dst_addr, &src_addr, &table_addr, &bias_addr,
-                          &n_batch, &n_rows, &width, &row_len, &src_rows, &batch_per_bias,
-                          &relu)) {
-        return NULL;
+typedef void (*gemm_fn)(idx M, idx N, idx K, const float *A, idx rs, idx cs, const float *B,
+                        idx ldb, float *C, idx ldc, const float *bias, int accumulate,
+                        int relu);
+
+static float init_value(const float *C, const float *bias, idx j, int accumulate) {
+    return accumulate ? C[j] : bias != NULL ? bias[j] : 0.0f;
+}
+
+static void gemm_columns_plain(idx M, idx j0, idx N, idx K, const float *A, idx rs, idx cs,
+                               const float *B, idx ldb, float *C, idx ldc, const float *bias,
+                               int accumulate, int relu) {
+    for (idx i = 0; i < M; i++) {
+        for (idx j = j0; j < N; j++) {
+            float s = init_value(C + i * ldc, bias, j, accumulate);
+            for (idx k = 0; k < K; k++) {
+                s = fmaf(A[i * rs + k * cs], B[k * ldb + j], s);
+            }
+            C[i * ldc + j] = relu && !(s > 0.0f) ? 0.0f : s;
+        }
     }
-    float *dst = (float *)dst_addr;
-    const float *src = (const float *)src_addr;
-    const int32_t *table = (const int32_t *)table_addr;
-    const float *bias = (const float *)bias_addr;
-    for (Py_ssize_t b = 0; b < n_batch; b++) {
-        const float *in = src + b * src_rows * row_len;
-        const float *b_row = bias != NULL ? bias + (b / batch_per_bias) * row_len : NULL;
-        if (row_len == 1 && width == 1 && b_row == NULL) {
-            /* A plain gather of single values (the first layer's patches). */
-            for (Py_ssize_t j = 0; j < n_rows; j++) {
-                const int32_t from = table[j];
-                dst[j] = from >= 0 ? in[from] : 0.0f;
-            }
-        } else if (row_len == 1) {
-            for (Py_ssize_t j = 0; j < n_rows; j++) {
-                const int32_t *entries = table + j * width;
-                float total = b_row != NULL ? b_row[0] : 0.0f;
-                for (Py_ssize_t i = 0; i < width; i++) {
-                    if (entries[i] >= 0) {
-                        total += in[entries[i]];
-                    }
+}
+
+static void gemm_plain(idx M, idx N, idx K, const float *A, idx rs, idx cs, const float *B,
+                       idx ldb, float *C, idx ldc, const float *bias, int accumulate, int relu) {
+    gemm_columns_plain(M, 0, N, K, A, rs, cs, B, ldb, C, ldc, bias, accumulate, relu);
+}
+
+#if HAVE_X86
+#define MR 6 /* rows per register block: 12 accumulators of 8 floats, 16 columns */
+
+__attribute__((target("avx2,fma"), always_inline)) static inline void block_avx2(
+    const int rows, idx K, const float *A, idx rs, idx cs, const float *B, idx ldb, float *C,
+    idx ldc, const float *bias, int accumulate, int relu) {
+    __m256 c[MR][2];
+    for (int r = 0; r < rows; r++) {
+        const float *init = accumulate ? C + r * ldc : bias;
+        c[r][0] = init != NULL ? _mm256_loadu_ps(init) : _mm256_setzero_ps();
+        c[r][1] = init != NULL ? _mm256_loadu_ps(init + 8) : _mm256_setzero_ps();
+    }
+    for (idx k = 0; k < K; k++) {
+        const __m256 b0 = _mm256_loadu_ps(B + k * ldb);
+        const __m256 b1 = _mm256_loadu_ps(B + k * ldb + 8);
+        for (int r = 0; r < rows; r++) {
+            const __m256 a = _mm256_broadcast_ss(A + r * rs + k * cs);
+            c[r][0] = _mm256_fmadd_ps(a, b0, c[r][0]);
+            c[r][1] = _mm256_fmadd_ps(a, b1, c[r][1]);
+        }
+    }
+    for (int r = 0; r < rows; r++) {
+        if (relu) {
+            c[r][0] = _mm256_max_ps(c[r][0], _mm256_setzero_ps());
+            c[r][1] = _mm256_max_ps(c[r][1], _mm256_setzero_ps());
+        }
+        _mm256_storeu_ps(C + r * ldc, c[r][0]);
+        _mm256_storeu_ps(C + r * ldc + 8, c[r][1]);
+    }
+}
+
+__attribute__((target("avx2,fma"))) static void gemm_avx2(idx M, idx N, idx K, const float *A,
+                                                         idx rs, idx cs, const float *B, idx ldb,
+                                                         float *C, idx ldc, const float *bias,
+                                                         int accumulate, int relu) {
+    idx j = 0;
+    for (; j + 16 <= N; j += 16) {
+        const float *bias_j = bias != NULL ? bias + j : NULL;
+        idx i = 0;
+        for (; i + MR <= M; i += MR) {
+            block_avx2(MR, K, A + i * rs, rs, cs, B + j, ldb, C + i * ldc + j, ldc, bias_j,
+                       accumulate, relu);
+        }
+        const float *a = A + i * rs;
+        float *c = C + i * ldc + j;
+        switch (M - i) {
+            case 5: block_avx2(5, K, a, rs, cs, B + j, ldb, c, ldc, bias_j, accumulate, relu); break;
+            case 4: block_avx2(4, K, a, rs, cs, B + j, ldb, c, ldc, bias_j, accumulate, relu); break;
+            case 3: block_avx2(3, K, a, rs, cs, B + j, ldb, c, ldc, bias_j, accumulate, relu); break;
+            case 2: block_avx2(2, K, a, rs, cs, B + j, ldb, c, ldc, bias_j, accumulate, relu); break;
+            case 1: block_avx2(1, K, a, rs, cs, B + j, ldb, c, ldc, bias_j, accumulate, relu); break;
+            default: break;
+        }
+    }
+    if (j < N) {
+        gemm_columns_plain(M, j, N, K, A, rs, cs, B, ldb, C, ldc, bias, accumulate, relu);
+    }
+}
+#endif
+
+static gemm_fn gemm = gemm_plain;
+
+/* -- data movement -------------------------------------------------------------------------- */
+
+typedef struct {
+    const int32_t *entries; /* (rows, width), padded with -1 */
+    idx width;
+} Table;
+
+/*
+ * One map: dst[j, :] = bias + sum over the table's entries e of row j of src[e, :], skipping
+ * padding (no bias: bias == NULL), then ReLU if asked. Rows have row_len values.
+ */
+static void gather_rows(float *dst, const float *src, Table table, idx n_rows, idx row_len,
+                        const float *bias, int relu) {
+    const idx width = table.width;
+    if (row_len == 1 && width == 1 && bias == NULL && !relu) {
+        /* A plain gather of single values (the first layer's patches). */
+        for (idx j = 0; j < n_rows; j++) {
+            const int32_t from = table.entries[j];
+            dst[j] = from >= 0 ? src[from] : 0.0f;
+        }
+        return;
+    }
+    if (row_len == 1) {
+        for (idx j = 0; j < n_rows; j++) {
+            const int32_t *e = table.entries + j * width;
+            float total = bias != NULL ? bias[0] : 0.0f;
+            for (idx i = 0; i < width; i++) {
+                if (e[i] >= 0) {
+                    total += src[e[i]];
                 }
-                dst[j] = relu && !(total > 0.0f) ? 0.0f : total;
             }
-        } else if (width == 1 && b_row == NULL && !relu) {
-            /* A plain gather of rows (a convolution's patches). */
-            for (Py_ssize_t j = 0; j < n_rows; j++) {
-                float *out = dst + j * row_len;
-                if (table[j] >= 0) {
-                    memcpy(out, in + (Py_ssize_t)table[j] * row_len,
-                           (size_t)row_len * sizeof(float));
-                } else {
-                    memset(out, 0, (size_t)row_len * sizeof(float));
-                }
+            dst[j] = relu && !(total > 0.0f) ? 0.0f : total;
+        }
+        return;
+    }
+    for (idx j = 0; j < n_rows; j++) {
+        const int32_t *e = table.entries + j * width;
+        float *out = dst + j * row_len;
+        if (width == 1 && bias == NULL && !relu) {
+            /* A plain gather of one row (a convolution's patches). */
+            if (e[0] >= 0) {
+                memcpy(out, src + (idx)e[0] * row_len, (size_t)row_len * sizeof(float));
+            } else {
+                memset(out, 0, (size_t)row_len * sizeof(float));
             }
+            continue;
+        }
+        if (bias != NULL) {
+            memcpy(out, bias, (size_t)row_len * sizeof(float));
         } else {
-            for (Py_ssize_t j = 0; j < n_rows; j++) {
-                const int32_t *entries = table + j * width;
-                float *out = dst + j * row_len;
-                if (b_row != NULL) {
-                    memcpy(out, b_row, (size_t)row_len * sizeof(float));
-                } else {
-                    memset(out, 0, (size_t)row_len * sizeof(float));
-                }
-                for (Py_ssize_t i = 0; i < width; i++) {
-                    if (entries[i] < 0) {
-                        continue;
-                    }
-                    const float *row = in + (Py_ssize_t)entries[i] * row_len;
-                    for (Py_ssize_t c = 0; c < row_len; c++) {
-                        out[c] += row[c];
-                    }
-                }
-                if (relu) {
-                    for (Py_ssize_t c = 0; c < row_len; c++) {
-                        out[c] = out[c] > 0.0f ? out[c] : 0.0f;
-                    }
-                }
+            memset(out, 0, (size_t)row_len * sizeof(float));
+        }
+        for (idx i = 0; i < width; i++) {
+            if (e[i] < 0) {
+                continue;
+            }
+            const float *row = src + (idx)e[i] * row_len;
+            for (idx c = 0; c < row_len; c++) {
+                out[c] += row[c];
             }
         }
-        dst += n_rows * row_len;
-    }
-    Py_RETURN_NONE;
-}
-
-static PyObject *maxpool_forward(PyObject *self, PyObject *args) {
-    Py_ssize_t dst_addr, argmax_addr, src_addr, n_batch, height, width, channels, pool;
-    if (!PyArg_ParseTuple(args, "nnnnnnnn", &dst_addr, &argmax_addr, &src_addr, &n_batch,
-                          &height, &width, &channels, &pool)) {
-        return NULL;
-    }
-    float *dst = (float *)dst_addr;
-    int32_t *argmax = (int32_t *)argmax_addr;
-    const float *src = (const float *)src_addr;
-    const Py_ssize_t h_out = height / pool, w_out = width / pool;
-    for (Py_ssize_t b = 0; b < n_batch; b++) {
-        const Py_ssize_t base = b * height * width * channels;
-        for (Py_ssize_t oy = 0; oy < h_out; oy++) {
-            for (Py_ssize_t ox = 0; ox < w_out; ox++) {
-                /* The window's first cell, then every other cell, all channels at once. */
-                const Py_ssize_t first = base + (oy * pool * width + ox * pool) * channels;
-                for (Py_ssize_t c = 0; c < channels; c++) {
-                    dst[c] = src[first + c];
-                    argmax[c] = (int32_t)(first - base + c);
-                }
-                for (Py_ssize_t dy = 0; dy < pool; dy++) {
-                    for (Py_ssize_t dx = (dy == 0); dx < pool; dx++) {
-                        const Py_ssize_t cell = ((oy * pool + dy) * width + ox * pool + dx);
-                        const float *row = src + base + cell * channels;
-                        for (Py_ssize_t c = 0; c < channels; c++) {
-                            /* !(v <= best): larger values win, and so does NaN, as in torch. */
-                            const int wins = !(row[c] <= dst[c]);
-                            dst[c] = wins ? row[c] : dst[c];
-                            argmax[c] = wins ? (int32_t)(cell * channels + c) : argmax[c];
-                        }
-                    }
-                }
-                dst += channels;
-                argmax += channels;
+        if (relu) {
+            for (idx c = 0; c < row_len; c++) {
+                out[c] = out[c] > 0.0f ? out[c] : 0.0f;
             }
         }
     }
+}
+
+/*
+ * Kernel = stride pooling of one (height, width, channels) map into dst, keeping the position
+ * (cell * channels + channel) of each maximum: the first in row-major window order; NaN wins,
+ * as in torch.
+ */
+static void maxpool(float *dst, int32_t *argmax, const float *src, idx height, idx width,
+                    idx channels, idx pool) {
+    const idx h_out = height / pool, w_out = width / pool;
+    for (idx oy = 0; oy < h_out; oy++) {
+        for (idx ox = 0; ox < w_out; ox++) {
+            const idx first = (oy * pool * width + ox * pool) * channels;
+            for (idx c = 0; c < channels; c++) {
+                dst[c] = src[first + c];
+                argmax[c] = (int32_t)(first + c);
+            }
+            for (idx dy = 0; dy < pool; dy++) {
+                for (idx dx = (dy == 0); dx < pool; dx++) {
+                    const idx cell = (oy * pool + dy) * width + ox * pool + dx;
+                    const float *row = src + cell * channels;
+                    for (idx c = 0; c < channels; c++) {
+                        /* !(v <= best): larger values win, and so does NaN. */
+                        const int wins = !(row[c] <= dst[c]);
+                        dst[c] = wins ? row[c] : dst[c];
+                        argmax[c] = wins ? (int32_t)(cell * channels + c) : argmax[c];
+                    }
+                }
+            }
+            dst += channels;
+            argmax += channels;
+        }
+    }
+}
+
+static void relu_grad(float *grad, const float *activation, idx n) {
+    for (idx i = 0; i < n; i++) {
+        grad[i] = activation[i] > 0.0f ? grad[i] : 0.0f;
+    }
+}
+
+/* out (cols) = the sum over rows of m (rows x cols), in row order. */
+static void column_sums(float *out, const float *m, idx rows, idx cols) {
+    memset(out, 0, (size_t)cols * sizeof(float));
+    for (idx i = 0; i < rows; i++) {
+        for (idx j = 0; j < cols; j++) {
+            out[j] += m[i * cols + j];
+        }
+    }
+}
+
+/* dst (cols x rows) = src (rows x cols) transposed. */
+static void transpose(float *dst, const float *src, idx rows, idx cols) {
+    for (idx i = 0; i < rows; i++) {
+        for (idx j = 0; j < cols; j++) {
+            dst[j * rows + i] = src[i * cols + j];
+        }
+    }
+}
+
+/* -- the network ---------------------------------------------------------------------------- */
+
+enum {
+    W1, B1, W2, B2, W3, B3, WF1, BF1, WF2, BF2, WD3, BD3, WD2, BD2, WD1, BD1, N_SLOTS
+};
+
+enum { T_PLANAR1, T_G2, T_S2, T_G3, T_S3, T_G1D, T_S1D, N_TABLES };
+
+typedef struct {
+    idx c0, c1, c2, c3, fc;     /* channels in, after conv1, conv2, conv3; fc units */
+    idx n0, n1, n2, n3, n4;     /* cells: input, conv1 out, pooled, conv2 out, conv3 out */
+    idx h1, w1, pool;           /* conv1's output side and the pool */
+    idx t1, t2, t3;             /* taps (k * k) of conv1, conv2, conv3 */
+    idx n_params;
+    idx offset[N_SLOTS];
+    Table tables[N_TABLES];
+} Net;
+
+/* Saved activations of one sample, in floats (an int32 argmax counts as one float). */
+enum {
+    S_PATCHES1, S_ARGMAX1, S_H1, S_PATCHES2, S_H2, S_PATCHES3, S_H3, S_F1, S_F2, S_H6, S_H7,
+    N_SAVED
+};
+
+static void saved_sizes(const Net *n, idx sizes[N_SAVED]) {
+    sizes[S_PATCHES1] = n->n1 * n->t1 * n->c0;
+    sizes[S_ARGMAX1] = n->n2 * n->c1;
+    sizes[S_H1] = n->n2 * n->c1;
+    sizes[S_PATCHES2] = n->n3 * n->t2 * n->c1;
+    sizes[S_H2] = n->n3 * n->c2;
+    sizes[S_PATCHES3] = n->n4 * n->t3 * n->c2;
+    sizes[S_H3] = n->n4 * n->c3;
+    sizes[S_F1] = n->fc;
+    sizes[S_F2] = n->n4 * n->c3;
+    sizes[S_H6] = n->n3 * n->c2;
+    sizes[S_H7] = n->n2 * n->c1;
+}
+
+static idx saved_per_sample(const Net *n) {
+    idx sizes[N_SAVED], total = 0;
+    saved_sizes(n, sizes);
+    for (int i = 0; i < N_SAVED; i++) {
+        total += sizes[i];
+    }
+    return total;
+}
+
+/* Per-sample temporaries of a pass (floats): the largest of the forward and backward sets. */
+static idx scratch_per_sample(const Net *n) {
+    const idx forward = n->n1 * n->c1 + n->n4 * n->t3 * n->c2 + n->n3 * n->t2 * n->c1 +
+                        n->n2 * n->t1;
+    const idx backward = n->n2 * n->t1 + 2 * n->n2 * n->c1 + n->n3 * n->t2 * n->c1 +
+                         2 * n->n3 * n->c2 + n->n4 * n->t3 * n->c2 + 2 * n->n4 * n->c3 +
+                         n->fc + n->n1 * n->c1;
+    return forward > backward ? forward : backward;
+}
+
+/* Floats of the transposed weights the backward pass multiplies by. */
+static idx transposed_size(const Net *n) {
+    return n->c1 * n->t1 + n->c2 * n->t2 * n->c1 + n->c3 * n->t3 * n->c2 +
+           2 * n->fc * n->n4 * n->c3 + n->c3 * n->t3 * n->c2 + n->c2 * n->t2 * n->c1;
+}
+
+typedef struct {
+    float *at[N_SAVED];
+} SavedView;
+
+/* The saved activations of samples [s0, ...) of one member's block of n_samples samples. */
+static SavedView saved_view(const Net *n, float *block, idx n_samples, idx s0) {
+    idx sizes[N_SAVED];
+    saved_sizes(n, sizes);
+    SavedView v;
+    float *p = block;
+    for (int i = 0; i < N_SAVED; i++) {
+        v.at[i] = p + s0 * sizes[i];
+        p += n_samples * sizes[i];
+    }
+    return v;
+}
+
+typedef struct {
+    const Net *net;
+    const float *params;   /* (K, P) */
+    const float *obs;      /* (G, N, c0, n0) */
+    float *q;              /* (K, N, n0) */
+    float *saved;          /* K blocks of N samples, or NULL */
+    const float *grad_q;   /* (K, N, n0) */
+    float *grad;           /* (K, P) */
+    float *partial;        /* (tasks, P): gradients of every task but each member's first */
+    idx members, groups, samples, chunks;
+    int backward;
+    int n_threads;
+    int next_task;         /* the shared counter */
+    int failed;
+} Pass;
+
+static void forward_task(Pass *pass, idx member, idx s0, idx ns, float *scratch) {
+    const Net *n = pass->net;
+    const float *p = pass->params + member * n->n_params;
+    const idx *off = n->offset;
+    const idx N = pass->samples;
+    idx sizes[N_SAVED];
+    saved_sizes(n, sizes);
+    SavedView v;
+    float *s = scratch;
+    if (pass->saved != NULL) {
+        v = saved_view(n, pass->saved + member * N * saved_per_sample(n), N, s0);
+    } else {
+        for (int i = 0; i < N_SAVED; i++) {
+            v.at[i] = s;
+            s += ns * sizes[i];
+        }
+    }
+    float *z1 = s;
+    float *prod3 = z1 + ns * n->n1 * n->c1;
+    float *prod2 = prod3 + ns * n->n4 * n->t3 * n->c2;
+    float *prod1 = prod2 + ns * n->n3 * n->t2 * n->c1;
+    const float *obs = pass->obs + ((member % pass->groups) * N + s0) * n->c0 * n->n0;
+    int32_t *argmax1 = (int32_t *)v.at[S_ARGMAX1];
+
+    for (idx b = 0; b < ns; b++) {
+        gather_rows(v.at[S_PATCHES1] + b * sizes[S_PATCHES1], obs + b * n->c0 * n->n0,
+                    n->tables[T_PLANAR1], n->n1 * n->t1 * n->c0, 1, NULL, 0);
+    }
+    gemm(ns * n->n1, n->c1, n->t1 * n->c0, v.at[S_PATCHES1], n->t1 * n->c0, 1, p + off[W1],
+         n->c1, z1, n->c1, p + off[B1], 0, 0);
+    for (idx b = 0; b < ns; b++) {
+        /* Pooled before the ReLU: max(relu(z)) = relu(max(z)). */
+        maxpool(v.at[S_H1] + b * sizes[S_H1], argmax1 + b * sizes[S_ARGMAX1],
+                z1 + b * n->n1 * n->c1, n->h1, n->w1, n->c1, n->pool);
+    }
+    for (idx i = 0; i < ns * sizes[S_H1]; i++) {
+        v.at[S_H1][i] = v.at[S_H1][i] > 0.0f ? v.at[S_H1][i] : 0.0f;
+    }
+    for (idx b = 0; b < ns; b++) {
+        gather_rows(v.at[S_PATCHES2] + b * sizes[S_PATCHES2], v.at[S_H1] + b * sizes[S_H1],
+                    n->tables[T_G2], n->n3 * n->t2, n->c1, NULL, 0);
+    }
+    gemm(ns * n->n3, n->c2, n->t2 * n->c1, v.at[S_PATCHES2], n->t2 * n->c1, 1, p + off[W2],
+         n->c2, v.at[S_H2], n->c2, p + off[B2], 0, 1);
+    for (idx b = 0; b < ns; b++) {
+        gather_rows(v.at[S_PATCHES3] + b * sizes[S_PATCHES3], v.at[S_H2] + b * sizes[S_H2],
+                    n->tables[T_G3], n->n4 * n->t3, n->c2, NULL, 0);
+    }
+    gemm(ns * n->n4, n->c3, n->t3 * n->c2, v.at[S_PATCHES3], n->t3 * n->c2, 1, p + off[W3],
+         n->c3, v.at[S_H3], n->c3, p + off[B3], 0, 1);
+    const idx flat = n->n4 * n->c3;
+    gemm(ns, n->fc, flat, v.at[S_H3], flat, 1, p + off[WF1], n->fc, v.at[S_F1], n->fc,
+         p + off[BF1], 0, 1);
+    gemm(ns, flat, n->fc, v.at[S_F1], n->fc, 1, p + off[WF2], flat, v.at[S_F2], flat,
+         p + off[BF2], 0, 1);
+    /* Transposed convolutions: products, then the overlap sums onto the bias. */
+    gemm(ns * n->n4, n->t3 * n->c2, n->c3, v.at[S_F2], n->c3, 1, p + off[WD3], n->t3 * n->c2,
+         prod3, n->t3 * n->c2, NULL, 0, 0);
+    for (idx b = 0; b < ns; b++) {
+        gather_rows(v.at[S_H6] + b * sizes[S_H6], prod3 + b * n->n4 * n->t3 * n->c2,
+                    n->tables[T_S3], n->n3, n->c2, p + off[BD3], 1);
+    }
+    gemm(ns * n->n3, n->t2 * n->c1, n->c2, v.at[S_H6], n->c2, 1, p + off[WD2], n->t2 * n->c1,
+         prod2, n->t2 * n->c1, NULL, 0, 0);
+    for (idx b = 0; b < ns; b++) {
+        gather_rows(v.at[S_H7] + b * sizes[S_H7], prod2 + b * n->n3 * n->t2 * n->c1,
+                    n->tables[T_S2], n->n2, n->c1, p + off[BD2], 1);
+    }
+    gemm(ns * n->n2, n->t1, n->c1, v.at[S_H7], n->c1, 1, p + off[WD1], n->t1, prod1, n->t1,
+         NULL, 0, 0);
+    float *q = pass->q + (member * N + s0) * n->n0;
+    for (idx b = 0; b < ns; b++) {
+        gather_rows(q + b * n->n0, prod1 + b * n->n2 * n->t1, n->tables[T_S1D], n->n0, 1,
+                    p + off[BD1], 0);
+    }
+}
+
+/*
+ * The gradient of one member's parameters from samples [s0, s0 + ns) into g (P floats, every
+ * value written), given the transposed weights wt of that member.
+ */
+static void backward_task(Pass *pass, idx member, idx s0, idx ns, float *g, float *scratch,
+                          const float *wt) {
+    const Net *n = pass->net;
+    const idx *off = n->offset;
+    const idx N = pass->samples;
+    const idx flat = n->n4 * n->c3;
+    idx sizes[N_SAVED];
+    saved_sizes(n, sizes);
+    SavedView v = saved_view(n, pass->saved + member * N * saved_per_sample(n), N, s0);
+    const float *gq = pass->grad_q + (member * N + s0) * n->n0;
+    /* Transposed weights, in transposed_size's order. */
+    const float *wd1t = wt;
+    const float *wd2t = wd1t + n->c1 * n->t1;
+    const float *wd3t = wd2t + n->c2 * n->t2 * n->c1;
+    const float *wf2t = wd3t + n->c3 * n->t3 * n->c2;
+    const float *wf1t = wf2t + n->fc * flat;
+    const float *w3t = wf1t + n->fc * flat;
+    const float *w2t = w3t + n->c3 * n->t3 * n->c2;
+    /* Temporaries. */
+    float *gprod1 = scratch;
+    float *grad_h7 = gprod1 + ns * n->n2 * n->t1;
+    float *gprod2 = grad_h7 + ns * n->n2 * n->c1;
+    float *grad_h6 = gprod2 + ns * n->n3 * n->t2 * n->c1;
+    float *gprod3 = grad_h6 + ns * n->n3 * n->c2;
+    float *grad_f2 = gprod3 + ns * n->n4 * n->t3 * n->c2;
+    float *grad_f1 = grad_f2 + ns * flat;
+    float *grad_h3 = grad_f1 + ns * n->fc;
+    float *grad_h2 = grad_h3 + ns * flat;
+    float *grad_h1 = grad_h2 + ns * n->n3 * n->c2;
+    float *grad_z1 = grad_h1 + ns * n->n2 * n->c1;
+    /* The patch gradients of conv3 and conv2 reuse the deconvolutions' product buffers. */
+    float *gpatch3 = gprod3;
+    float *gpatch2 = gprod2;
+
+    /* deconv1 (no ReLU): bias, products on the pooled cells, weight, input. */
+    column_sums(g + off[BD1], gq, ns * n->n0, 1);
+    for (idx b = 0; b < ns; b++) {
+        gather_rows(gprod1 + b * n->n2 * n->t1, gq + b * n->n0, n->tables[T_G1D], n->n2 * n->t1,
+                    1, NULL, 0);
+    }
+    gemm(n->c1, n->t1, ns * n->n2, v.at[S_H7], 1, n->c1, gprod1, n->t1, g + off[WD1], n->t1,
+         NULL, 0, 0);
+    gemm(ns * n->n2, n->c1, n->t1, gprod1, n->t1, 1, wd1t, n->c1, grad_h7, n->c1, NULL, 0, 0);
+    relu_grad(grad_h7, v.at[S_H7], ns * sizes[S_H7]);
+    /* deconv2. */
+    column_sums(g + off[BD2], grad_h7, ns * n->n2, n->c1);
+    for (idx b = 0; b < ns; b++) {
+        gather_rows(gprod2 + b * n->n3 * n->t2 * n->c1, grad_h7 + b * sizes[S_H7],
+                    n->tables[T_G2], n->n3 * n->t2, n->c1, NULL, 0);
+    }
+    gemm(n->c2, n->t2 * n->c1, ns * n->n3, v.at[S_H6], 1, n->c2, gprod2, n->t2 * n->c1,
+         g + off[WD2], n->t2 * n->c1, NULL, 0, 0);
+    gemm(ns * n->n3, n->c2, n->t2 * n->c1, gprod2, n->t2 * n->c1, 1, wd2t, n->c2, grad_h6,
+         n->c2, NULL, 0, 0);
+    relu_grad(grad_h6, v.at[S_H6], ns * sizes[S_H6]);
+    /* deconv3 (its input is fc2's output seen as an (n4, c3) map). */
+    column_sums(g + off[BD3], grad_h6, ns * n->n3, n->c2);
+    for (idx b = 0; b < ns; b++) {
+        gather_rows(gprod3 + b * n->n4 * n->t3 * n->c2, grad_h6 + b * sizes[S_H6],
+                    n->tables[T_G3], n->n4 * n->t3, n->c2, NULL, 0);
+    }
+    gemm(n->c3, n->t3 * n->c2, ns * n->n4, v.at[S_F2], 1, n->c3, gprod3, n->t3 * n->c2,
+         g + off[WD3], n->t3 * n->c2, NULL, 0, 0);
+    gemm(ns * n->n4, n->c3, n->t3 * n->c2, gprod3, n->t3 * n->c2, 1, wd3t, n->c3, grad_f2,
+         n->c3, NULL, 0, 0);
+    /* fc2, fc1. */
+    relu_grad(grad_f2, v.at[S_F2], ns * flat);
+    column_sums(g + off[BF2], grad_f2, ns, flat);
+    gemm(n->fc, flat, ns, v.at[S_F1], 1, n->fc, grad_f2, flat, g + off[WF2], flat, NULL, 0, 0);
+    gemm(ns, n->fc, flat, grad_f2, flat, 1, wf2t, n->fc, grad_f1, n->fc, NULL, 0, 0);
+    relu_grad(grad_f1, v.at[S_F1], ns * n->fc);
+    column_sums(g + off[BF1], grad_f1, ns, n->fc);
+    gemm(flat, n->fc, ns, v.at[S_H3], 1, flat, grad_f1, n->fc, g + off[WF1], n->fc, NULL, 0, 0);
+    gemm(ns, flat, n->fc, grad_f1, n->fc, 1, wf1t, flat, grad_h3, flat, NULL, 0, 0);
+    /* conv3, conv2: ReLU, bias, weight, patches, overlap sums back onto the input map. */
+    relu_grad(grad_h3, v.at[S_H3], ns * flat);
+    column_sums(g + off[B3], grad_h3, ns * n->n4, n->c3);
+    gemm(n->t3 * n->c2, n->c3, ns * n->n4, v.at[S_PATCHES3], 1, n->t3 * n->c2, grad_h3, n->c3,
+         g + off[W3], n->c3, NULL, 0, 0);
+    gemm(ns * n->n4, n->t3 * n->c2, n->c3, grad_h3, n->c3, 1, w3t, n->t3 * n->c2, gpatch3,
+         n->t3 * n->c2, NULL, 0, 0);
+    for (idx b = 0; b < ns; b++) {
+        gather_rows(grad_h2 + b * sizes[S_H2], gpatch3 + b * n->n4 * n->t3 * n->c2,
+                    n->tables[T_S3], n->n3, n->c2, NULL, 0);
+    }
+    relu_grad(grad_h2, v.at[S_H2], ns * sizes[S_H2]);
+    column_sums(g + off[B2], grad_h2, ns * n->n3, n->c2);
+    gemm(n->t2 * n->c1, n->c2, ns * n->n3, v.at[S_PATCHES2], 1, n->t2 * n->c1, grad_h2, n->c2,
+         g + off[W2], n->c2, NULL, 0, 0);
+    gemm(ns * n->n3, n->t2 * n->c1, n->c2, grad_h2, n->c2, 1, w2t, n->t2 * n->c1, gpatch2,
+         n->t2 * n->c1, NULL, 0, 0);
+    for (idx b = 0; b < ns; b++) {
+        gather_rows(grad_h1 + b * sizes[S_H1], gpatch2 + b * n->n3 * n->t2 * n->c1,
+                    n->tables[T_S2], n->n2, n->c1, NULL, 0);
+    }
+    /* conv1: ReLU, max-pool, bias, weight (the observations need no gradient). */
+    relu_grad(grad_h1, v.at[S_H1], ns * sizes[S_H1]);
+    memset(grad_z1, 0, (size_t)(ns * n->n1 * n->c1) * sizeof(float));
+    const int32_t *argmax1 = (const int32_t *)v.at[S_ARGMAX1];
+    for (idx b = 0; b < ns; b++) {
+        float *gz = grad_z1 + b * n->n1 * n->c1;
+        for (idx j = 0; j < sizes[S_ARGMAX1]; j++) {
+            gz[argmax1[b * sizes[S_ARGMAX1] + j]] += grad_h1[b * sizes[S_H1] + j];
+        }
+    }
+    column_sums(g + off[B1], grad_z1, ns * n->n1, n->c1);
+    gemm(n->t1 * n->c0, n->c1, ns * n->n1, v.at[S_PATCHES1], 1, n->t1 * n->c0, grad_z1, n->c1,
+         g + off[W1], n->c1, NULL, 0, 0);
+}
+
+/* The transposed weights of one member, in transposed_size's order. */
+static void transpose_weights(const Net *n, const float *p, float *wt) {
+    const idx *off = n->offset;
+    const idx flat = n->n4 * n->c3;
+    transpose(wt, p + off[WD1], n->c1, n->t1);
+    wt += n->c1 * n->t1;
+    transpose(wt, p + off[WD2], n->c2, n->t2 * n->c1);
+    wt += n->c2 * n->t2 * n->c1;
+    transpose(wt, p + off[WD3], n->c3, n->t3 * n->c2);
+    wt += n->c3 * n->t3 * n->c2;
+    transpose(wt, p + off[WF2], n->fc, flat);
+    wt += n->fc * flat;
+    transpose(wt, p + off[WF1], flat, n->fc);
+    wt += n->fc * flat;
+    transpose(wt, p + off[W3], n->t3 * n->c2, n->c3);
+    wt += n->c3 * n->t3 * n->c2;
+    transpose(wt, p + off[W2], n->t2 * n->c1, n->c2);
+}
+
+static void *worker(void *arg) {
+    Pass *pass = (Pass *)arg;
+    const Net *n = pass->net;
+    const idx tasks = pass->members * pass->chunks;
+    float *scratch = malloc((size_t)(CHUNK * scratch_per_sample(n) +
+                                     (pass->saved == NULL ? CHUNK * saved_per_sample(n) : 0) +
+                                     (pass->backward ? transposed_size(n) : 0)) *
+                            sizeof(float));
+    if (scratch == NULL) {
+        __atomic_store_n(&pass->failed, 1, __ATOMIC_SEQ_CST);
+        return NULL;
+    }
+    float *wt = scratch + CHUNK * scratch_per_sample(n);
+    idx wt_member = -1;
+    for (;;) {
+        const idx task = __atomic_fetch_add(&pass->next_task, 1, __ATOMIC_SEQ_CST);
+        if (task >= tasks) {
+            break;
+        }
+        const idx member = task / pass->chunks, chunk = task % pass->chunks;
+        const idx s0 = chunk * CHUNK;
+        const idx ns = (s0 + CHUNK <= pass->samples ? CHUNK : pass->samples - s0);
+        if (!pass->backward) {
+            forward_task(pass, member, s0, ns, scratch);
+            continue;
+        }
+        if (wt_member != member) {
+            transpose_weights(n, pass->params + member * n->n_params, wt);
+            wt_member = member;
+        }
+        float *g = chunk == 0 ? pass->grad + member * n->n_params
+                              : pass->partial + task * n->n_params;
+        backward_task(pass, member, s0, ns, g, scratch, wt);
+    }
+    free(scratch);
+    return NULL;
+}
+
+/* Runs the pass's tasks on n_threads threads (this one included); 0 on success. */
+static int run_pass(Pass *pass) {
+    const idx tasks = pass->members * pass->chunks;
+    int n_threads = pass->n_threads < 1 ? 1 : pass->n_threads;
+    if (n_threads > MAX_THREADS) {
+        n_threads = MAX_THREADS;
+    }
+    if (n_threads > tasks) {
+        n_threads = (int)tasks;
+    }
+    pthread_t threads[MAX_THREADS];
+    int started = 0;
+    for (int t = 1; t < n_threads; t++) {
+        if (pthread_create(&threads[started], NULL, worker, pass) != 0) {
+            break; /* fewer threads: the remaining ones take the tasks */
+        }
+        started++;
+    }
+    worker(pass);
+    for (int t = 0; t < started; t++) {
+        pthread_join(threads[t], NULL);
+    }
+    return pass->failed;
+}
+
+/* -- Python interface ----------------------------------------------------------------------- */
+
+static void net_free(PyObject *capsule) {
+    free(PyCapsule_GetPointer(capsule, "csweep_qnet"));
+}
+
+static const Net *get_net(PyObject *capsule) {
+    return (const Net *)PyCapsule_GetPointer(capsule, "csweep_qnet");
+}
+
+static PyObject *net_new(PyObject *self, PyObject *args) {
+    PyObject *dims, *offsets, *tables;
+    if (!PyArg_ParseTuple(args, "O!O!O!", &PyTuple_Type, &dims, &PyTuple_Type, &offsets,
+                          &PyTuple_Type, &tables)) {
+        return NULL;
+    }
+    if (PyTuple_GET_SIZE(dims) != 17 || PyTuple_GET_SIZE(offsets) != N_SLOTS ||
+        PyTuple_GET_SIZE(tables) != 2 * N_TABLES) {
+        PyErr_SetString(PyExc_ValueError, "net_new: wrong number of sizes, offsets or tables");
+        return NULL;
+    }
+    Net *n = calloc(1, sizeof(Net));
+    if (n == NULL) {
+        return PyErr_NoMemory();
+    }
+    idx *fields[17] = {&n->c0, &n->c1, &n->c2, &n->c3, &n->fc, &n->n0, &n->n1, &n->n2, &n->n3,
+                       &n->n4, &n->h1, &n->w1, &n->pool, &n->t1, &n->t2, &n->t3, &n->n_params};
+    for (int i = 0; i < 17; i++) {
+        *fields[i] = PyLong_AsSsize_t(PyTuple_GET_ITEM(dims, i));
+    }
+    for (int i = 0; i < N_SLOTS; i++) {
+        n->offset[i] = PyLong_AsSsize_t(PyTuple_GET_ITEM(offsets, i));
+    }
+    for (int i = 0; i < N_TABLES; i++) {
+        n->tables[i].entries =
+            (const int32_t *)PyLong_AsSsize_t(PyTuple_GET_ITEM(tables, 2 * i));
+        n->tables[i].width = PyLong_AsSsize_t(PyTuple_GET_ITEM(tables, 2 * i + 1));
+    }
+    if (PyErr_Occurred()) {
+        free(n);
+        return NULL;
+    }
+    PyObject *capsule = PyCapsule_New(n, "csweep_qnet", net_free);
+    if (capsule == NULL) {
+        free(n);
+    }
+    return capsule;
+}
+
+static PyObject *saved_floats(PyObject *self, PyObject *args) {
+    PyObject *capsule;
+    Py_ssize_t samples;
+    if (!PyArg_ParseTuple(args, "On", &capsule, &samples)) {
+        return NULL;
+    }
+    const Net *n = get_net(capsule);
+    if (n == NULL) {
+        return NULL;
+    }
+    return PyLong_FromSsize_t(samples * saved_per_sample(n));
+}
+
+static PyObject *finish(Pass *pass) {
+    int failed;
+    Py_BEGIN_ALLOW_THREADS failed = run_pass(pass);
+    Py_END_ALLOW_THREADS if (failed) { return PyErr_NoMemory(); }
     Py_RETURN_NONE;
 }
 
-static PyObject *maxpool_backward(PyObject *self, PyObject *args) {
-    Py_ssize_t grad_in_addr, grad_out_addr, argmax_addr, n_batch, in_size, out_size;
-    if (!PyArg_ParseTuple(args, "nnnnnn", &grad_in_addr, &grad_out_addr, &argmax_addr, &n_batch,
-                          &in_size, &out_size)) {
+static PyObject *forward(PyObject *self, PyObject *args) {
+    PyObject *capsule;
+    Py_ssize_t params, obs, q, saved, members, groups, samples;
+    int threads;
+    if (!PyArg_ParseTuple(args, "Onnnnnnni", &capsule, &params, &obs, &q, &saved, &members,
+                          &groups, &samples, &threads)) {
         return NULL;
     }
-    float *grad_in = (float *)grad_in_addr;
-    const float *grad_out = (const float *)grad_out_addr;
-    const int32_t *argmax = (const int32_t *)argmax_addr;
-    memset(grad_in, 0, (size_t)(n_batch * in_size) * sizeof(float));
-    for (Py_ssize_t b = 0; b < n_batch; b++) {
-        for (Py_ssize_t j = 0; j < out_size; j++) {
-            grad_in[argmax[j]] += grad_out[j];
-        }
-        grad_in += in_size;
-        grad_out += out_size;
-        argmax += out_size;
+    const Net *n = get_net(capsule);
+    if (n == NULL) {
+        return NULL;
     }
-    Py_RETURN_NONE;
+    Pass pass = {.net = n,
+                 .params = (const float *)params,
+                 .obs = (const float *)obs,
+                 .q = (float *)q,
+                 .saved = (float *)saved,
+                 .members = members,
+                 .groups = groups,
+                 .samples = samples,
+                 .chunks = (samples + CHUNK - 1) / CHUNK,
+                 .n_threads = threads};
+    return finish(&pass);
+}
+
+static PyObject *backward(PyObject *self, PyObject *args) {
+    PyObject *capsule;
+    Py_ssize_t params, saved, grad_q, grad, members, samples;
+    int threads;
+    if (!PyArg_ParseTuple(args, "Onnnnnni", &capsule, &params, &saved, &grad_q, &grad, &members,
+                          &samples, &threads)) {
+        return NULL;
+    }
+    const Net *n = get_net(capsule);
+    if (n == NULL) {
+        return NULL;
+    }
+    const idx chunks = (samples + CHUNK - 1) / CHUNK;
+    float *partial = NULL;
+    if (chunks > 1) {
+        partial = malloc((size_t)(members * chunks * n->n_params) * sizeof(float));
+        if (partial == NULL) {
+            return PyErr_NoMemory();
+        }
+    }
+    Pass pass = {.net = n,
+                 .params = (const float *)params,
+                 .saved = (float *)saved,
+                 .grad_q = (const float *)grad_q,
+                 .grad = (float *)grad,
+                 .partial = partial,
+                 .members = members,
+                 .samples = samples,
+                 .chunks = chunks,
+                 .backward = 1,
+                 .n_threads = threads};
+    PyObject *result = finish(&pass);
+    if (result != NULL && partial != NULL) {
+        /* Each member's gradient: its first chunk's, plus the others' in chunk order. */
+        for (idx m = 0; m < members; m++) {
+            float *g = (float *)grad + m * n->n_params;
+            for (idx c = 1; c < chunks; c++) {
+                const float *part = partial + (m * chunks + c) * n->n_params;
+                for (idx i = 0; i < n->n_params; i++) {
+                    g[i] += part[i];
+                }
+            }
+        }
+    }
+    free(partial);
+    return result;
+}
+
+/*
+ * masked_argmax(q, mask, out, rows, cells): out[r] = the first cell with the highest value
+ * among the row's free cells (NaN counts as -inf; with every free value -inf, the first free
+ * cell). Returns False when a row has no free cell.
+ */
+static PyObject *masked_argmax(PyObject *self, PyObject *args) {
+    Py_ssize_t q_addr, mask_addr, out_addr, rows, cells;
+    if (!PyArg_ParseTuple(args, "nnnnn", &q_addr, &mask_addr, &out_addr, &rows, &cells)) {
+        return NULL;
+    }
+    const float *q = (const float *)q_addr;
+    const uint8_t *mask = (const uint8_t *)mask_addr;
+    int64_t *out = (int64_t *)out_addr;
+    for (idx r = 0; r < rows; r++) {
+        const float *row = q + r * cells;
+        const uint8_t *free_row = mask + r * cells;
+        idx best = -1;
+        float best_value = -INFINITY;
+        for (idx c = 0; c < cells; c++) {
+            if (!free_row[c]) {
+                continue;
+            }
+            const float value = isnan(row[c]) ? -INFINITY : row[c];
+            if (best < 0 || value > best_value) {
+                best = c;
+                best_value = value;
+            }
+        }
+        if (best < 0) {
+            Py_RETURN_FALSE;
+        }
+        out[r] = best;
+    }
+    Py_RETURN_TRUE;
+}
+
+static PyObject *has_avx2(PyObject *self, PyObject *args) {
+    return PyBool_FromLong(gemm != gemm_plain);
 }
 
 static PyMethodDef methods[] = {
-    {"gather_sum", gather_sum, METH_VARARGS,
-     "gather_sum(dst, src, table, bias, n_batch, n_rows, width, row_len, src_rows, "
-     "batch_per_bias, relu): dst[b, j] = bias + sum of the src rows table[j, :] (see the source)."},
-    {"maxpool_forward", maxpool_forward, METH_VARARGS,
-     "maxpool_forward(dst, argmax, src, n_batch, height, width, channels, pool)."},
-    {"maxpool_backward", maxpool_backward, METH_VARARGS,
-     "maxpool_backward(grad_in, grad_out, argmax, n_batch, in_size, out_size)."},
+    {"net_new", net_new, METH_VARARGS,
+     "net_new(dims, offsets, tables): the compiled network (a capsule; the caller keeps the "
+     "tables alive)."},
+    {"saved_floats", saved_floats, METH_VARARGS,
+     "saved_floats(net, samples): floats the forward pass saves per member."},
+    {"forward", forward, METH_VARARGS,
+     "forward(net, params, obs, q, saved, members, groups, samples, threads)."},
+    {"backward", backward, METH_VARARGS,
+     "backward(net, params, saved, grad_q, grad, members, samples, threads)."},
+    {"masked_argmax", masked_argmax, METH_VARARGS,
+     "masked_argmax(q, mask, out, rows, cells) -> False if a row has no free cell."},
+    {"has_avx2", has_avx2, METH_NOARGS, "Whether the products use the AVX2/FMA kernel."},
     {NULL, NULL, 0, NULL},
 };
 
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT, "_qnet_kernels",
-    "Compiled data movement of the Q-network's im2col backend.", -1, methods,
+    "The Q-network's im2col backend, compiled (forward, backward, masked argmax).", -1, methods,
 };
 
-PyMODINIT_FUNC PyInit__qnet_kernels(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__qnet_kernels(void) {
+#if HAVE_X86
+    __builtin_cpu_init();
+    if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) {
+        gemm = gemm_avx2;
+    }
+#endif
+    return PyModule_Create(&module);
+}

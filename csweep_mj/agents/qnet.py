@@ -330,6 +330,8 @@ class QNet(nn.Module):
             input's device).
         channels_last: with the conv backend, run the convolutions in channels-last memory
             (faster on a CPU, ``csweep bench`` measures it).
+        threads: CPU threads of the im2col backend's compiled passes (None: torch's
+            ``torch.get_num_threads()`` at each call). Results do not depend on it.
 
     Raises:
         QNetError: an unknown backend, no seeds, or a grid too small for the layers.
@@ -343,6 +345,7 @@ class QNet(nn.Module):
         seeds: Sequence[int] = (0,),
         backend: Backend | None = None,
         channels_last: bool = True,
+        threads: int | None = None,
     ) -> None:
         super().__init__()
         if backend is not None and backend not in BACKENDS:
@@ -356,6 +359,7 @@ class QNet(nn.Module):
         self.layout = ParamLayout(self.config, self.geo)
         self.backend: Backend | None = backend
         self.channels_last = channels_last
+        self.threads = threads
         self.params = nn.Parameter(torch.stack([self.layout.initial(int(s)) for s in seeds]))
         self._plan = _Im2colPlan(self.config, self.geo, self.layout)
 
@@ -417,10 +421,13 @@ class QNet(nn.Module):
         if torch.is_grad_enabled() and params.requires_grad:
             if obs.requires_grad:
                 raise QNetError("the im2col backend differentiates the parameters only")
-            return _Im2colFunction.apply(params, obs, self._plan)
+            return _Im2colFunction.apply(params, obs, self._plan, self._threads())
         with torch.no_grad():
-            q, _ = self._plan.forward(params.detach(), obs, keep=False)
+            q, _ = self._plan.forward(params.detach(), obs, False, self._threads())
         return q
+
+    def _threads(self) -> int:
+        return torch.get_num_threads() if self.threads is None else self.threads
 
     @staticmethod
     def _fully_connected(flat: Tensor, p: dict[str, Tensor]) -> Tensor:
@@ -556,7 +563,7 @@ def _padded_table(keys: np.ndarray, values: np.ndarray, n_keys: int) -> Tensor:
 
 
 class _Patches:
-    """The patch geometry of one convolution, as tables for the compiled ``gather_sum``.
+    """The patch geometry of one convolution, as tables for the compiled ``gather_rows``.
 
     Patches are ``(B, patch rows, C)``: for every cell of the patch grid, its ``k*k`` taps in
     (row, column) order. For a plain convolution the patch grid is the convolution's output;
@@ -564,13 +571,19 @@ class _Patches:
     row ``nearest_sources(side_src, side_out)[y]``: the last transposed convolution, whose
     products are taken before nearest upsampling.
 
+    Tables (``(rows, width)`` int32, each row a list of source rows padded with -1):
+    ``gather`` lists the map cell of every patch row (the patches, and a transposed
+    convolution's gradient), ``scatter`` the patch rows reading every map cell (a transposed
+    convolution, and a convolution's gradient), ``planar`` (if asked) the value of a planar
+    ``(C, cells)`` map read by every patch entry (the first layer's patches).
+
     Args:
         channels: channels C of the map.
         side_in: (H, W) of the convolution's input map.
         spec: the convolution.
         side_out: (H_out, W_out) of its output.
         side_src: side of the patch grid when it is not ``side_out``.
-        planar: also build the table that reads planar (C, H*W) maps (``im2col_planar``).
+        planar: build the planar table instead of the other two.
     """
 
     def __init__(
@@ -600,355 +613,157 @@ class _Patches:
         on_map = (iy >= 0) & (iy < side_in[0]) & (ix >= 0) & (ix < side_in[1])
         patch_row = (((rows[oy] * side_src[1] + cols[ox]) * k + ky) * k + kx)[on_map]
         cell = (iy * side_in[1] + ix)[on_map]
-        self.channels = channels
-        self.map_cells = side_in[0] * side_in[1]
-        self.patch_rows = side_src[0] * side_src[1] * k * k
-        # Patches from maps, maps from patches, and (if asked) patches from planar maps.
-        self._tables = [
-            _padded_table(patch_row, cell, self.patch_rows),
-            _padded_table(cell, patch_row, self.map_cells),
-        ]
+        map_cells = side_in[0] * side_in[1]
+        patch_rows = side_src[0] * side_src[1] * k * k
+        self.tables: dict[str, Tensor] = {}
         if planar:
             channel = np.arange(channels)
-            self._tables.append(
-                _padded_table(
-                    (patch_row[:, None] * channels + channel).reshape(-1),
-                    (channel * self.map_cells + cell[:, None]).reshape(-1),
-                    self.patch_rows * channels,
-                )
+            self.tables["planar"] = _padded_table(
+                (patch_row[:, None] * channels + channel).reshape(-1),
+                (channel * map_cells + cell[:, None]).reshape(-1),
+                patch_rows * channels,
             )
-        self._gather, self._scatter, *self._planar = (
-            (_check(table, torch.int32), table.shape[1]) for table in self._tables
-        )
+        else:
+            self.tables["gather"] = _padded_table(patch_row, cell, patch_rows)
+            self.tables["scatter"] = _padded_table(cell, patch_row, map_cells)
 
-    def im2col(self, maps: Tensor) -> Tensor:
-        """``(B, patch rows, C)`` patches of ``(B, cells, C)`` channels-last maps."""
-        return _gather_sum(self._gather, maps, (maps.shape[0], self.patch_rows, self.channels))
-
-    def im2col_planar(self, maps: Tensor) -> Tensor:
-        """``(B, patch rows, C)`` patches of ``(B, C, cells)`` planar maps (observations)."""
-        if not self._planar:
-            raise QNetError("these patches were built without the planar table")
-        batch = maps.shape[0]
-        flat = maps.view(batch, -1, 1)
-        return _gather_sum(self._planar[0], flat, (batch, self.patch_rows * self.channels, 1)).view(
-            batch, self.patch_rows, self.channels
-        )
-
-    def col2im(
-        self, patches: Tensor, bias: Tensor | None = None, per_bias: int = 1, relu: bool = False
-    ) -> Tensor:
-        """``(B, cells, C)`` maps: each cell the sum of the patch entries that read it.
-
-        Args:
-            patches: ``(B, patch rows, C)``.
-            bias: ``(B / per_bias, C)`` added to every cell of batch ``b``'s map from row
-                ``b // per_bias`` (None: no bias).
-            per_bias: maps per bias row.
-            relu: apply a ReLU to the result.
-        """
-        shape = (patches.shape[0], self.map_cells, self.channels)
-        return _gather_sum(self._scatter, patches, shape, bias, per_bias, relu)
-
-
-def _gather_sum(
-    table: tuple[int, int],
-    src: Tensor,
-    shape: tuple[int, int, int],
-    bias: Tensor | None = None,
-    per_bias: int = 1,
-    relu: bool = False,
-) -> Tensor:
-    """``(B, rows, C)``: row ``j`` of map ``b`` is the bias plus the ``src`` rows ``table[j]``.
-
-    Args:
-        table: address and width of a ``_padded_table``.
-        src: ``(B, src rows, C)`` contiguous float32.
-        shape: ``(B, rows, C)`` of the result.
-        bias: ``(B / per_bias, C)`` contiguous float32, or None.
-        per_bias: maps per bias row.
-        relu: apply a ReLU to the result.
-    """
-    out = torch.empty(shape)
-    _qnet_kernels.gather_sum(
-        out.data_ptr(),
-        _check(src),
-        table[0],
-        0 if bias is None else _check(bias),
-        shape[0],
-        shape[1],
-        table[1],
-        shape[2],
-        src.shape[1],
-        per_bias,
-        int(relu),
-    )
-    return out
-
-
-def _relu_grad(grad: Tensor, activation: Tensor) -> Tensor:
-    """The gradient through a ReLU, from its output ``activation``."""
-    return torch.ops.aten.threshold_backward(grad, activation, 0.0)
+    def table(self, name: str) -> tuple[int, int]:
+        """Address and width of table ``name`` (kept alive by this object)."""
+        table = self.tables[name]
+        return _check(table, torch.int32), table.shape[1]
 
 
 class _Im2colPlan:
-    """The im2col backend: forward pass and hand-written backward pass of the K members.
+    """The im2col backend: the compiled forward and backward pass of the K members.
 
-    Activations are channels-last ``(K, N * cells, C)``. A convolution gathers its patches
-    (``_Patches.im2col``) and multiplies them by its ``(k*k*C_in, C_out)`` weight; a transposed
-    convolution multiplies first and adds the products onto its output cells
-    (``_Patches.col2im`` with the mirrored convolution's geometry). The first layer is
-    max-pooled before its ReLU (``max(relu(z)) = relu(max(z))``), and the last transposed
-    convolution multiplies the pooled features before the nearest upsampling, a quarter of the
-    products. The backward pass runs the same loops the other way round (the gradient of a
-    gather is the matching scatter); only matrix products and reductions are torch calls, and no
-    autograd graph is built inside.
+    Activations are channels-last maps. A convolution gathers its patches and multiplies them
+    by its ``(k*k*C_in, C_out)`` weight; a transposed convolution multiplies first and adds the
+    products onto its output cells (the mirrored convolution's tables the other way round).
+    The first layer is max-pooled before its ReLU (``max(relu(z)) = relu(max(z))``), and the
+    last transposed convolution multiplies the pooled features before the nearest upsampling,
+    a quarter of the products. The backward pass runs the same loops in reverse. Both run in
+    ``_qnet_kernels.c``, with the same result for any number of threads.
     """
 
     def __init__(self, config: QNetConfig, geo: Geometry, layout: ParamLayout) -> None:
-        self.config, self.geo, self.layout = config, geo, layout
         sides, channels = geo.sides, geo.channels
-        self.cells = tuple(h * w for h, w in sides)
-        self.conv1 = _Patches(channels[0], sides[0], config.conv1, sides[1], planar=True)
-        self.conv2 = _Patches(channels[1], sides[2], config.conv2, sides[3])
-        self.conv3 = _Patches(channels[2], sides[3], config.conv3, sides[4])
-        # A transposed convolution has its mirror's geometry (and writes the mirror's input
-        # channels), except the last one: one output channel, products on the pooled cells.
-        self.deconv3, self.deconv2 = self.conv3, self.conv2
-        self.deconv1 = _Patches(1, sides[0], config.conv1, sides[1], side_src=sides[2])
-
-    def forward(self, params: Tensor, obs: Tensor, keep: bool) -> tuple[Tensor, dict | None]:
-        """``(K, N, H*W)`` Q-values, and the activations for ``backward`` when ``keep``."""
-        groups, n, channels = obs.shape[:3]
-        members = params.shape[0]
-        c1, c2, c3 = self.geo.channels[1:]
-        n0, n1, n2, n3, n4 = self.cells
-        p = self.layout.split(params)
-        # conv1 (patches gathered once per group), max-pool, ReLU.
-        patches1 = self.conv1.im2col_planar(obs.view(groups * n, channels, n0))
-        patches1 = patches1.view(groups, n * n1, -1)
-        weight1 = p["conv1.weight"].reshape(members, -1, c1)
-        z1 = torch.empty(members, n * n1, c1)
-        for r in range(0, members, groups):
-            torch.baddbmm(
-                p["conv1.bias"][r : r + groups, None],
-                patches1,
-                weight1[r : r + groups],
-                out=z1[r : r + groups],
-            )
-        h1 = torch.empty(members, n * n2, c1)
-        argmax1 = torch.empty(members, n * n2, c1, dtype=torch.int32)
-        _qnet_kernels.maxpool_forward(
-            _check(h1),
-            _check(argmax1, torch.int32),
-            _check(z1),
-            members * n,
-            *self.geo.sides[1],
-            c1,
-            self.config.pool,
+        conv1 = _Patches(channels[0], sides[0], config.conv1, sides[1], planar=True)
+        conv2 = _Patches(channels[1], sides[2], config.conv2, sides[3])
+        conv3 = _Patches(channels[2], sides[3], config.conv3, sides[4])
+        # The last transposed convolution: one output channel, products on the pooled cells.
+        deconv1 = _Patches(1, sides[0], config.conv1, sides[1], side_src=sides[2])
+        self._patches = (conv1, conv2, conv3, deconv1)
+        self.n_cells = sides[0][0] * sides[0][1]
+        self.n_params = layout.size
+        dims = (
+            *channels,
+            config.fc_units,
+            *(h * w for h, w in sides),
+            *sides[1],
+            config.pool,
+            *(spec.kernel**2 for spec in (config.conv1, config.conv2, config.conv3)),
+            layout.size,
         )
-        h1.relu_()
-        # conv2, conv3.
-        patches2 = self.conv2.im2col(h1.view(members * n, n2, c1)).view(members, n * n3, -1)
-        h2 = torch.baddbmm(
-            p["conv2.bias"][:, None], patches2, p["conv2.weight"].reshape(members, -1, c2)
-        ).relu_()
-        patches3 = self.conv3.im2col(h2.view(members * n, n3, c2)).view(members, n * n4, -1)
-        h3 = torch.baddbmm(
-            p["conv3.bias"][:, None], patches3, p["conv3.weight"].reshape(members, -1, c3)
-        ).relu_()
-        # The fully connected layers.
-        flat = h3.view(members, n, n4 * c3)
-        f1 = torch.baddbmm(p["fc1.bias"][:, None], flat, p["fc1.weight"]).relu_()
-        f2 = torch.baddbmm(p["fc2.bias"][:, None], f1, p["fc2.weight"]).relu_()
-        # The transposed convolutions: products, then added onto the bias.
-        h6 = self._deconv(self.deconv3, f2.view(members, n * n4, c3), p, 3, n, relu=True)
-        h7 = self._deconv(self.deconv2, h6, p, 2, n, relu=True)
-        q = self._deconv(self.deconv1, h7, p, 1, n, relu=False).view(members, n, n0)
-        if not keep:
-            return q, None
-        saved = {
-            "p": p,
-            "groups": groups,
-            "n": n,
-            "patches1": patches1,
-            "argmax1": argmax1,
-            "h1": h1,
-            "patches2": patches2,
-            "h2": h2,
-            "patches3": patches3,
-            "h3": h3,
-            "f1": f1,
-            "f2": f2,
-            "h6": h6,
-            "h7": h7,
-        }
+        offsets = {slot.name: slot.offset for slot in layout.slots}
+        tables = (
+            conv1.table("planar"),
+            conv2.table("gather"),
+            conv2.table("scatter"),
+            conv3.table("gather"),
+            conv3.table("scatter"),
+            deconv1.table("gather"),
+            deconv1.table("scatter"),
+        )
+        self._net = _qnet_kernels.net_new(
+            dims,
+            tuple(offsets[name] for name in _ENGINE_SLOTS),
+            tuple(value for table in tables for value in table),
+        )
+
+    def forward(
+        self, params: Tensor, obs: Tensor, keep: bool, threads: int
+    ) -> tuple[Tensor, Tensor | None]:
+        """``(K, N, H*W)`` Q-values, and the activations for ``backward`` when ``keep``."""
+        members = params.shape[0]
+        groups, n = obs.shape[:2]
+        q = torch.empty(members, n, self.n_cells)
+        saved = torch.empty(members * _qnet_kernels.saved_floats(self._net, n)) if keep else None
+        _qnet_kernels.forward(
+            self._net,
+            _check(params),
+            _check(obs),
+            q.data_ptr(),
+            0 if saved is None else saved.data_ptr(),
+            members,
+            groups,
+            n,
+            threads,
+        )
         return q, saved
 
-    @staticmethod
-    def _deconv(
-        patches: _Patches, h: Tensor, p: dict[str, Tensor], i: int, n: int, relu: bool
-    ) -> Tensor:
-        """Transposed convolution ``i`` (and a ReLU if ``relu``) of ``(K, N * cells_in, C_in)``."""
-        members, _, c_in = h.shape
-        products = torch.bmm(h, p[f"deconv{i}.weight"].reshape(members, c_in, -1))
-        out = patches.col2im(
-            products.view(members * n, patches.patch_rows, patches.channels),
-            bias=p[f"deconv{i}.bias"].contiguous(),
-            per_bias=n,
-            relu=relu,
+    def backward(self, params: Tensor, saved: Tensor, grad_q: Tensor, threads: int) -> Tensor:
+        """``(K, P)`` gradient of ``params`` given the ``(K, N, H*W)`` gradient ``grad_q``."""
+        members, n = grad_q.shape[:2]
+        grad = torch.empty(members, self.n_params)
+        _qnet_kernels.backward(
+            self._net,
+            _check(params),
+            _check(saved),
+            _check(grad_q.contiguous()),
+            grad.data_ptr(),
+            members,
+            n,
+            threads,
         )
-        return out.view(members, n * patches.map_cells, patches.channels)
+        return grad
 
-    def backward(self, saved: dict, grad_q: Tensor) -> Tensor:
-        """``(K, P)`` gradient of the parameters given ``(K, N, H*W)`` ``grad_q``."""
-        p, groups, n = saved["p"], saved["groups"], saved["n"]
-        members = grad_q.shape[0]
-        c1, c3 = self.geo.channels[1], self.geo.channels[3]
-        n0, n1, n2, n4 = self.cells[0], self.cells[1], self.cells[2], self.cells[4]
-        grads: dict[str, Tensor] = {}
-        # The transposed convolutions (the last one without a ReLU).
-        grad_h7 = self._deconv_backward(
-            self.deconv1, grads, p, 1, saved["h7"], grad_q.contiguous().view(members, n * n0, 1)
-        )
-        grad_h6 = self._deconv_backward(
-            self.deconv2, grads, p, 2, saved["h6"], _relu_grad(grad_h7, saved["h7"])
-        )
-        f2 = saved["f2"]
-        grad_f2 = self._deconv_backward(
-            self.deconv3,
-            grads,
-            p,
-            3,
-            f2.view(members, n * n4, c3),
-            _relu_grad(grad_h6, saved["h6"]),
-        )
-        # The fully connected layers.
-        f1, h3 = saved["f1"], saved["h3"]
-        grad_z = _relu_grad(grad_f2.view(members, n, -1), f2)
-        grads["fc2.bias"] = grad_z.sum(dim=1)
-        grads["fc2.weight"] = torch.bmm(f1.mT, grad_z)
-        grad_z = _relu_grad(torch.bmm(grad_z, p["fc2.weight"].mT), f1)
-        grads["fc1.bias"] = grad_z.sum(dim=1)
-        grads["fc1.weight"] = torch.bmm(h3.view(members, n, -1).mT, grad_z)
-        grad_h3 = torch.bmm(grad_z, p["fc1.weight"].mT).view(members, n * n4, c3)
-        # conv3, conv2.
-        grad_h2 = self._conv_backward(self.conv3, grads, p, 3, saved["patches3"], h3, grad_h3, n)
-        grad_h1 = self._conv_backward(
-            self.conv2, grads, p, 2, saved["patches2"], saved["h2"], grad_h2, n
-        )
-        # conv1: ReLU, max-pool, product (its input needs no gradient).
-        grad_pooled = _relu_grad(grad_h1, saved["h1"])
-        grad_z1 = torch.empty(members, n * n1, c1)
-        _qnet_kernels.maxpool_backward(
-            _check(grad_z1),
-            _check(grad_pooled),
-            _check(saved["argmax1"], torch.int32),
-            members * n,
-            n1 * c1,
-            n2 * c1,
-        )
-        grads["conv1.bias"] = grad_z1.sum(dim=1)
-        patches1 = saved["patches1"]
-        grads["conv1.weight"] = torch.cat(
-            [torch.bmm(patches1.mT, grad_z1[r : r + groups]) for r in range(0, members, groups)]
-        )
-        return torch.cat(
-            [grads[slot.name].reshape(members, -1) for slot in self.layout.slots], dim=1
-        )
 
-    @staticmethod
-    def _deconv_backward(
-        patches: _Patches,
-        grads: dict[str, Tensor],
-        p: dict[str, Tensor],
-        i: int,
-        h_in: Tensor,
-        grad_z: Tensor,
-    ) -> Tensor:
-        """Gradients of transposed convolution ``i``; returns its input's gradient.
-
-        Args:
-            patches: its patch geometry.
-            grads: where the weight and bias gradients go.
-            p: the parameters.
-            i: which transposed convolution.
-            h_in: its ``(K, N * cells_in, C_in)`` input.
-            grad_z: ``(K, N * cells_out, C_out)`` gradient of its output (before any ReLU).
-        """
-        members, rows, c_in = h_in.shape
-        grads[f"deconv{i}.bias"] = grad_z.sum(dim=1)
-        batch = grad_z.shape[1] // patches.map_cells * members
-        grad_products = patches.im2col(grad_z.view(batch, patches.map_cells, -1))
-        grad_products = grad_products.view(members, rows, -1)
-        grads[f"deconv{i}.weight"] = torch.bmm(h_in.mT, grad_products)
-        weight = p[f"deconv{i}.weight"].reshape(members, c_in, -1)
-        return torch.bmm(grad_products, weight.mT)
-
-    @staticmethod
-    def _conv_backward(
-        patches: _Patches,
-        grads: dict[str, Tensor],
-        p: dict[str, Tensor],
-        i: int,
-        inputs: Tensor,
-        h_out: Tensor,
-        grad_out: Tensor,
-        n: int,
-    ) -> Tensor:
-        """Gradients of convolution ``i`` and its ReLU; returns its input's gradient.
-
-        Args:
-            patches: its patch geometry.
-            grads: where the weight and bias gradients go.
-            p: the parameters.
-            i: which convolution.
-            inputs: its ``(K, N * cells_out, k*k*C_in)`` gathered patches.
-            h_out: its ``(K, N * cells_out, C_out)`` output (after the ReLU).
-            grad_out: the gradient of ``h_out``.
-            n: samples per member.
-        """
-        members, _, c_out = h_out.shape
-        grad_z = _relu_grad(grad_out, h_out)
-        grads[f"conv{i}.bias"] = grad_z.sum(dim=1)
-        grads[f"conv{i}.weight"] = torch.bmm(inputs.mT, grad_z)
-        weight = p[f"conv{i}.weight"].reshape(members, -1, c_out)
-        grad_patches = torch.bmm(grad_z, weight.mT)
-        grad_in = patches.col2im(grad_patches.view(members * n, patches.patch_rows, -1))
-        return grad_in.view(members, n * patches.map_cells, patches.channels)
+_ENGINE_SLOTS = (
+    "conv1.weight",
+    "conv1.bias",
+    "conv2.weight",
+    "conv2.bias",
+    "conv3.weight",
+    "conv3.bias",
+    "fc1.weight",
+    "fc1.bias",
+    "fc2.weight",
+    "fc2.bias",
+    "deconv3.weight",
+    "deconv3.bias",
+    "deconv2.weight",
+    "deconv2.bias",
+    "deconv1.weight",
+    "deconv1.bias",
+)
+"""The parameter slots in the order ``_qnet_kernels.net_new`` takes their offsets."""
 
 
 class _Im2colFunction(torch.autograd.Function):
     """The im2col backend as one autograd node (gradients for the parameters only)."""
 
     @staticmethod
-    def forward(ctx: Any, params: Tensor, obs: Tensor, plan: _Im2colPlan) -> Tensor:
-        q, saved = plan.forward(params.detach(), obs, keep=True)
-        ctx.plan, ctx.saved = plan, saved
+    def forward(ctx: Any, params: Tensor, obs: Tensor, plan: _Im2colPlan, threads: int) -> Tensor:
+        q, saved = plan.forward(params.detach(), obs, True, threads)
+        # Saved through autograd, so that changing the parameters before backward is an error.
+        ctx.save_for_backward(params)
+        ctx.plan, ctx.activations, ctx.threads = plan, saved, threads
         return q
 
     @staticmethod
-    def backward(ctx: Any, grad_q: Tensor) -> tuple[Tensor, None, None]:
-        grad = ctx.plan.backward(ctx.saved, grad_q)
-        ctx.saved = None
-        return grad, None, None
-
-
-def _free_mask(free: Tensor, q: Tensor) -> Tensor:
-    if free.dtype != torch.bool:
-        raise QNetError(f"the free-cell mask must be bool, got {free.dtype}")
-    if free.shape[-1] != q.shape[-1]:
-        raise QNetError(f"mask of {free.shape[-1]} cells for Q-values of {q.shape[-1]} cells")
-    mask = free.expand_as(q)
-    if not bool(mask.any(dim=-1).all()):
-        raise QNetError("a free-cell mask has no free cell")
-    return mask
+    def backward(ctx: Any, grad_q: Tensor) -> tuple[Tensor, None, None, None]:
+        (params,) = ctx.saved_tensors
+        grad = ctx.plan.backward(params.detach(), ctx.activations, grad_q, ctx.threads)
+        ctx.activations = None
+        return grad, None, None, None
 
 
 def masked_argmax(q: Tensor, free: Tensor) -> Tensor:
     """Index of the highest Q-value among free cells; never an obstacle cell.
 
-    A NaN counts as lowest; when every free cell is ``-inf`` (or NaN) the first free cell wins.
+    A NaN counts as lowest; ties go to the first cell, and when every free cell is ``-inf`` (or
+    NaN) the first free cell wins. One compiled pass for CPU float32 values, torch operations
+    elsewhere (the same rule).
 
     Args:
         q: ``(..., n_cells)`` Q-values, e.g. ``(B, H*W)``.
@@ -961,7 +776,23 @@ def masked_argmax(q: Tensor, free: Tensor) -> Tensor:
     Raises:
         QNetError: a mask that is not bool, of the wrong length, or without any free cell.
     """
-    mask = _free_mask(free, q)
+    if free.dtype != torch.bool:
+        raise QNetError(f"the free-cell mask must be bool, got {free.dtype}")
+    if free.shape[-1] != q.shape[-1]:
+        raise QNetError(f"mask of {free.shape[-1]} cells for Q-values of {q.shape[-1]} cells")
+    no_free = QNetError("a free-cell mask has no free cell")
+    mask = free.expand_as(q)
+    if q.device.type == "cpu" and q.dtype == torch.float32 and free.device.type == "cpu":
+        values, mask = q.contiguous(), mask.contiguous()
+        best = torch.empty(q.shape[:-1], dtype=torch.int64)
+        cells = q.shape[-1]
+        if not _qnet_kernels.masked_argmax(
+            values.data_ptr(), mask.data_ptr(), best.data_ptr(), best.numel(), cells
+        ):
+            raise no_free
+        return best
+    if not bool(mask.any(dim=-1).all()):
+        raise no_free
     scores = torch.where(
         mask, torch.nan_to_num(q, nan=-math.inf, posinf=math.inf, neginf=-math.inf), -math.inf
     )

@@ -54,7 +54,8 @@ import json
 import math
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Literal, Protocol, TextIO
@@ -177,9 +178,9 @@ class RLearningConfig:
             (the paper's runs stopped near 400,000).
         seed: seed of everything random in training (initial weights, exploration, resets).
         device: torch device ("cpu", "cuda", "cuda:1", ...).
-        threads: torch CPU threads (``torch.set_num_threads``; restored afterwards); 2 for the
-            two cores of the reference machine, 1 when other work shares the cores (a busy core
-            stalls every two-thread operation).
+        threads: CPU threads (the network's compiled passes, or torch's, see
+            ``GroupTrainer.cpu_threads``); 2 for the two cores of the reference machine, 1 when
+            other work shares the cores (a busy core stalls every two-thread pass).
         replay_dtype: storage type of the replay buffer's uncertainty values ("float16" halves
             the memory at a rounding of 2^-11).
         report_every_steps: steps between progress reports (500: a few a second at most).
@@ -1064,11 +1065,28 @@ class GroupTrainer:
             seeds=seeds if params is None else [0] * params.shape[0],
             backend=None if cfg.backend == "auto" else cfg.backend,
             channels_last=cfg.channels_last,
+            threads=cfg.threads,
         ).to(self.device)
         if params is not None:
             with torch.no_grad():
                 net.params.copy_(params)
         return net
+
+    @contextmanager
+    def cpu_threads(self) -> Iterator[None]:
+        """Torch's CPU threads while training: ``config.threads``, restored afterwards.
+
+        Where the network runs its compiled backend (which takes ``config.threads`` threads
+        itself), torch gets one: its remaining operations are too small to share out, and its
+        idle threads would spin on the cores the network's threads need.
+        """
+        previous = torch.get_num_threads()
+        compiled = self.net.backend_for(self.device) == "im2col"
+        torch.set_num_threads(1 if compiled else self.config.threads)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(previous)
 
     def _new_optimizer(self) -> torch.optim.Adam:
         # The fused kernel: one pass over the parameters (several times faster on a CPU).
@@ -1130,9 +1148,7 @@ class GroupTrainer:
             One result per instance, in the order given.
         """
         cfg = self.config
-        previous_threads = torch.get_num_threads()
-        torch.set_num_threads(cfg.threads)
-        try:
+        with self.cpu_threads():
             if self.resume_path.exists():
                 self._load_resume_state()
             last_time, last_step = time.perf_counter(), self.step
@@ -1151,8 +1167,6 @@ class GroupTrainer:
                 last_time, last_step = self._report(last_time, last_step, True)
                 self._drop_finished()
             self.resume_path.unlink(missing_ok=True)
-        finally:
-            torch.set_num_threads(previous_threads)
         return [inst.result(self.resumed_from_step) for inst in self.instances]
 
     def _report(self, last_time: float, last_step: int, evaluated: bool) -> tuple[float, int]:

@@ -67,7 +67,8 @@ def _training_steps_per_s(members: int, steps: int, repeats: int, **overrides: o
 def _steps_per_s(trainer: GroupTrainer, steps: int, repeats: int) -> float:
     """Training steps per second of ``trainer``, summed over its instances."""
     members = len(trainer.instances)
-    return steps * members / median_seconds(lambda: trainer.train_steps(steps), repeats)
+    with trainer.cpu_threads():
+        return steps * members / median_seconds(lambda: trainer.train_steps(steps), repeats)
 
 
 def _matmul_bound_steps_per_s(trainer: GroupTrainer, steps: int) -> float:
@@ -77,7 +78,10 @@ def _matmul_bound_steps_per_s(trainer: GroupTrainer, steps: int) -> float:
     batched and plain matrix product), so this is a ceiling for any implementation that keeps
     torch's products and a lower bound on the cost of the network's arithmetic on this CPU.
     """
-    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+    with (
+        trainer.cpu_threads(),
+        torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof,
+    ):
         trainer.train_steps(steps)
     matmul_us = sum(
         event.self_cpu_time_total for event in prof.key_averages() if event.key in MATMUL_OPS
