@@ -178,6 +178,36 @@ def test_im2col_backend_gives_bit_identical_values_and_gradients_on_every_call()
     assert torch.equal(runs[0][0], runs[1][0]) and torch.equal(runs[0][1], runs[1][1])
 
 
+@pytest.mark.parametrize(("config", "grid_shape"), [(GRID20_CONFIG, (20, 20)), (SMALL, (13, 9))])
+def test_im2col_backend_over_many_sample_chunks_matches_torch_for_any_thread_count(
+    config, grid_shape
+):
+    # 37 samples: the compiled passes split them into tasks of 16, 16 and 5 per member.
+    obs = torch.rand(2, 37, 3, *grid_shape, generator=torch.Generator().manual_seed(4))
+    weights = torch.rand(2, 37, math.prod(grid_shape), generator=torch.Generator().manual_seed(5))
+    runs = []
+    for threads in (1, 2, 3):
+        net = QNet(grid_shape, 3, config, seeds=(6, 7), backend="im2col", threads=threads)
+        q = net(obs)
+        (grad,) = torch.autograd.grad((q * weights).sum(), net.params)
+        runs.append((q.detach(), grad))
+    want = torch.stack([reference_q(net, net.params[k], obs[k]) for k in range(2)])
+    (want_grad,) = torch.autograd.grad((want * weights).sum(), net.params)
+    torch.testing.assert_close(runs[0][0], want, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(runs[0][1], want_grad, rtol=1e-4, atol=1e-5)
+    for q, grad in runs[1:]:
+        assert torch.equal(q, runs[0][0]) and torch.equal(grad, runs[0][1])
+
+
+def test_im2col_backend_refuses_parameters_changed_between_forward_and_backward():
+    net = QNet((20, 20), 3, backend="im2col")
+    q = net(torch.rand(1, 2, 3, 20, 20))
+    with torch.no_grad():
+        net.params.add_(1.0)
+    with pytest.raises(RuntimeError, match="modified by an inplace operation"):
+        q.sum().backward()
+
+
 def _upsampling_layers(first: ConvSpec) -> QNetConfig:
     return QNetConfig(
         conv1=first, pool=2, conv2=ConvSpec(8, 3, 2, 1), conv3=ConvSpec(8, 3, 1, 1), fc_units=16
@@ -246,6 +276,8 @@ def test_masked_argmax_picks_the_best_free_cell_never_an_obstacle(data, n_cells,
     torch.testing.assert_close(
         masked_max(q, free), q.gather(1, best[:, None])[:, 0], equal_nan=True
     )
+    # The compiled pass (CPU float32) and the torch operations (any other dtype) tie-break alike.
+    assert torch.equal(best, masked_argmax(q.double(), free))
 
 
 def test_masked_argmax_ranks_plus_inf_above_the_largest_finite_value():

@@ -49,58 +49,82 @@ typedef ptrdiff_t idx;
 /* -- matrix products ------------------------------------------------------------------------ */
 
 /*
- * C (M x N) = init + A (M x K) . B (K x N), then ReLU if asked. A's element (i, k) is
- * A[i * rs + k * cs] (rs = K, cs = 1 for a plain matrix; rs = 1, cs = lda for a transposed
- * one); B and C are row-major with leading dimensions ldb and ldc. init is C itself
- * (accumulate), else the bias row (length N), else zero. Every element is its init plus the
- * products in increasing k, one fused multiply-add each, whichever path computes it.
+ * The left operand of a product: element (i, k) is base[row(i) + col(k)] with row(i) =
+ * row_off[i] or i * rs and col(k) = col_off[k] or k * cs. A plain matrix has rs = K, cs = 1; a
+ * transposed one rs = 1, cs = lda; offset tables read a matrix that is never stored, such as
+ * the first layer's patches of a zero-padded observation.
  */
-typedef void (*gemm_fn)(idx M, idx N, idx K, const float *A, idx rs, idx cs, const float *B,
-                        idx ldb, float *C, idx ldc, const float *bias, int accumulate,
-                        int relu);
+typedef struct {
+    const float *base;
+    idx rs, cs;
+    const idx *row_off, *col_off;
+} Operand;
 
-static float init_value(const float *C, const float *bias, idx j, int accumulate) {
-    return accumulate ? C[j] : bias != NULL ? bias[j] : 0.0f;
+static Operand matrix(const float *base, idx rs, idx cs) {
+    Operand a = {base, rs, cs, NULL, NULL};
+    return a;
 }
 
-static void gemm_columns_plain(idx M, idx j0, idx N, idx K, const float *A, idx rs, idx cs,
-                               const float *B, idx ldb, float *C, idx ldc, const float *bias,
-                               int accumulate, int relu) {
+static inline idx row_of(const Operand *a, idx i) {
+    return a->row_off != NULL ? a->row_off[i] : i * a->rs;
+}
+
+static inline idx col_of(const Operand *a, idx k) {
+    return a->col_off != NULL ? a->col_off[k] : k * a->cs;
+}
+
+/*
+ * C (M x N) = init + A (M x K) . B (K x N), then ReLU if asked. B and C are row-major with
+ * leading dimensions ldb and ldc. init is C itself (accumulate), else the bias row (length N),
+ * else zero. Every element is its init plus the products in increasing k, one fused
+ * multiply-add each, whichever path computes it.
+ */
+typedef void (*gemm_fn)(idx M, idx N, idx K, Operand a, const float *B, idx ldb, float *C,
+                        idx ldc, const float *bias, int accumulate, int relu);
+
+static void gemm_columns_plain(idx M, idx j0, idx N, idx K, const Operand *a, const float *B,
+                               idx ldb, float *C, idx ldc, const float *bias, int accumulate,
+                               int relu) {
     for (idx i = 0; i < M; i++) {
+        const float *row = a->base + row_of(a, i);
         for (idx j = j0; j < N; j++) {
-            float s = init_value(C + i * ldc, bias, j, accumulate);
+            float s = accumulate ? C[i * ldc + j] : bias != NULL ? bias[j] : 0.0f;
             for (idx k = 0; k < K; k++) {
-                s = fmaf(A[i * rs + k * cs], B[k * ldb + j], s);
+                s = fmaf(row[col_of(a, k)], B[k * ldb + j], s);
             }
             C[i * ldc + j] = relu && !(s > 0.0f) ? 0.0f : s;
         }
     }
 }
 
-static void gemm_plain(idx M, idx N, idx K, const float *A, idx rs, idx cs, const float *B,
-                       idx ldb, float *C, idx ldc, const float *bias, int accumulate, int relu) {
-    gemm_columns_plain(M, 0, N, K, A, rs, cs, B, ldb, C, ldc, bias, accumulate, relu);
+static void gemm_plain(idx M, idx N, idx K, Operand a, const float *B, idx ldb, float *C,
+                       idx ldc, const float *bias, int accumulate, int relu) {
+    gemm_columns_plain(M, 0, N, K, &a, B, ldb, C, ldc, bias, accumulate, relu);
 }
 
 #if HAVE_X86
 #define MR 6 /* rows per register block: 12 accumulators of 8 floats, 16 columns */
 
+/* Rows [i0, i0 + rows) and 16 columns of C (B and C already offset to the columns). */
 __attribute__((target("avx2,fma"), always_inline)) static inline void block_avx2(
-    const int rows, idx K, const float *A, idx rs, idx cs, const float *B, idx ldb, float *C,
+    const int rows, idx i0, idx K, const Operand *a, const float *B, idx ldb, float *C,
     idx ldc, const float *bias, int accumulate, int relu) {
     __m256 c[MR][2];
+    const float *row[MR];
     for (int r = 0; r < rows; r++) {
+        row[r] = a->base + row_of(a, i0 + r);
         const float *init = accumulate ? C + r * ldc : bias;
         c[r][0] = init != NULL ? _mm256_loadu_ps(init) : _mm256_setzero_ps();
         c[r][1] = init != NULL ? _mm256_loadu_ps(init + 8) : _mm256_setzero_ps();
     }
     for (idx k = 0; k < K; k++) {
+        const idx col = col_of(a, k);
         const __m256 b0 = _mm256_loadu_ps(B + k * ldb);
         const __m256 b1 = _mm256_loadu_ps(B + k * ldb + 8);
         for (int r = 0; r < rows; r++) {
-            const __m256 a = _mm256_broadcast_ss(A + r * rs + k * cs);
-            c[r][0] = _mm256_fmadd_ps(a, b0, c[r][0]);
-            c[r][1] = _mm256_fmadd_ps(a, b1, c[r][1]);
+            const __m256 x = _mm256_broadcast_ss(row[r] + col);
+            c[r][0] = _mm256_fmadd_ps(x, b0, c[r][0]);
+            c[r][1] = _mm256_fmadd_ps(x, b1, c[r][1]);
         }
     }
     for (int r = 0; r < rows; r++) {
@@ -113,31 +137,28 @@ __attribute__((target("avx2,fma"), always_inline)) static inline void block_avx2
     }
 }
 
-__attribute__((target("avx2,fma"))) static void gemm_avx2(idx M, idx N, idx K, const float *A,
-                                                         idx rs, idx cs, const float *B, idx ldb,
-                                                         float *C, idx ldc, const float *bias,
+__attribute__((target("avx2,fma"))) static void gemm_avx2(idx M, idx N, idx K, Operand a,
+                                                         const float *B, idx ldb, float *C,
+                                                         idx ldc, const float *bias,
                                                          int accumulate, int relu) {
     idx j = 0;
     for (; j + 16 <= N; j += 16) {
         const float *bias_j = bias != NULL ? bias + j : NULL;
         idx i = 0;
         for (; i + MR <= M; i += MR) {
-            block_avx2(MR, K, A + i * rs, rs, cs, B + j, ldb, C + i * ldc + j, ldc, bias_j,
-                       accumulate, relu);
+            block_avx2(MR, i, K, &a, B + j, ldb, C + i * ldc + j, ldc, bias_j, accumulate, relu);
         }
-        const float *a = A + i * rs;
         float *c = C + i * ldc + j;
         switch (M - i) {
-            case 5: block_avx2(5, K, a, rs, cs, B + j, ldb, c, ldc, bias_j, accumulate, relu); break;
-            case 4: block_avx2(4, K, a, rs, cs, B + j, ldb, c, ldc, bias_j, accumulate, relu); break;
-            case 3: block_avx2(3, K, a, rs, cs, B + j, ldb, c, ldc, bias_j, accumulate, relu); break;
-            case 2: block_avx2(2, K, a, rs, cs, B + j, ldb, c, ldc, bias_j, accumulate, relu); break;
-            case 1: block_avx2(1, K, a, rs, cs, B + j, ldb, c, ldc, bias_j, accumulate, relu); break;
+#define TAIL(rows) \
+    case rows: block_avx2(rows, i, K, &a, B + j, ldb, c, ldc, bias_j, accumulate, relu); break;
+            TAIL(5) TAIL(4) TAIL(3) TAIL(2) TAIL(1)
+#undef TAIL
             default: break;
         }
     }
     if (j < N) {
-        gemm_columns_plain(M, j, N, K, A, rs, cs, B, ldb, C, ldc, bias, accumulate, relu);
+        gemm_columns_plain(M, j, N, K, &a, B, ldb, C, ldc, bias, accumulate, relu);
     }
 }
 #endif
@@ -277,7 +298,9 @@ enum {
     W1, B1, W2, B2, W3, B3, WF1, BF1, WF2, BF2, WD3, BD3, WD2, BD2, WD1, BD1, N_SLOTS
 };
 
-enum { T_PLANAR1, T_G2, T_S2, T_G3, T_S3, T_G1D, T_S1D, N_TABLES };
+enum { T_G2, T_S2, T_G3, T_S3, T_G1D, T_S1D, N_TABLES };
+
+#define N_DIMS 22
 
 typedef struct {
     idx c0, c1, c2, c3, fc;     /* channels in, after conv1, conv2, conv3; fc units */
@@ -285,18 +308,22 @@ typedef struct {
     idx h1, w1, pool;           /* conv1's output side and the pool */
     idx t1, t2, t3;             /* taps (k * k) of conv1, conv2, conv3 */
     idx n_params;
+    idx h0, w0, k1, s1, p1;     /* the input's side; conv1's kernel, stride and padding */
+    idx hp, wp;                 /* the input's side with conv1's zero padding */
+    idx *tap_off;               /* (t1 * c0): offset of each conv1 patch entry in a padded image */
+    idx *cell_off;              /* (n1): offset of each conv1 output cell's first tap */
     idx offset[N_SLOTS];
     Table tables[N_TABLES];
 } Net;
 
 /* Saved activations of one sample, in floats (an int32 argmax counts as one float). */
 enum {
-    S_PATCHES1, S_ARGMAX1, S_H1, S_PATCHES2, S_H2, S_PATCHES3, S_H3, S_F1, S_F2, S_H6, S_H7,
+    S_IMAGE, S_ARGMAX1, S_H1, S_PATCHES2, S_H2, S_PATCHES3, S_H3, S_F1, S_F2, S_H6, S_H7,
     N_SAVED
 };
 
 static void saved_sizes(const Net *n, idx sizes[N_SAVED]) {
-    sizes[S_PATCHES1] = n->n1 * n->t1 * n->c0;
+    sizes[S_IMAGE] = n->c0 * n->hp * n->wp;
     sizes[S_ARGMAX1] = n->n2 * n->c1;
     sizes[S_H1] = n->n2 * n->c1;
     sizes[S_PATCHES2] = n->n3 * n->t2 * n->c1;
@@ -367,7 +394,17 @@ typedef struct {
     int failed;
 } Pass;
 
-static void forward_task(Pass *pass, idx member, idx s0, idx ns, float *scratch) {
+/* rows[b * n1 + cell]: where conv1's patch row of cell starts in ns stored padded images. */
+static void image_rows(const Net *n, idx *rows, idx ns) {
+    for (idx b = 0; b < ns; b++) {
+        for (idx cell = 0; cell < n->n1; cell++) {
+            rows[b * n->n1 + cell] = b * n->c0 * n->hp * n->wp + n->cell_off[cell];
+        }
+    }
+}
+
+static void forward_task(Pass *pass, idx member, idx s0, idx ns, float *scratch,
+                         idx *cell_rows) {
     const Net *n = pass->net;
     const float *p = pass->params + member * n->n_params;
     const idx *off = n->offset;
@@ -391,12 +428,21 @@ static void forward_task(Pass *pass, idx member, idx s0, idx ns, float *scratch)
     const float *obs = pass->obs + ((member % pass->groups) * N + s0) * n->c0 * n->n0;
     int32_t *argmax1 = (int32_t *)v.at[S_ARGMAX1];
 
+    /* conv1 reads its patches straight from the zero-padded observations. */
     for (idx b = 0; b < ns; b++) {
-        gather_rows(v.at[S_PATCHES1] + b * sizes[S_PATCHES1], obs + b * n->c0 * n->n0,
-                    n->tables[T_PLANAR1], n->n1 * n->t1 * n->c0, 1, NULL, 0);
+        float *image = v.at[S_IMAGE] + b * sizes[S_IMAGE];
+        memset(image, 0, (size_t)sizes[S_IMAGE] * sizeof(float));
+        for (idx c = 0; c < n->c0; c++) {
+            for (idx y = 0; y < n->h0; y++) {
+                memcpy(image + (c * n->hp + y + n->p1) * n->wp + n->p1,
+                       obs + (b * n->c0 + c) * n->n0 + y * n->w0, (size_t)n->w0 * sizeof(float));
+            }
+        }
     }
-    gemm(ns * n->n1, n->c1, n->t1 * n->c0, v.at[S_PATCHES1], n->t1 * n->c0, 1, p + off[W1],
-         n->c1, z1, n->c1, p + off[B1], 0, 0);
+    image_rows(n, cell_rows, ns);
+    const Operand patches1 = {v.at[S_IMAGE], 0, 0, cell_rows, n->tap_off};
+    gemm(ns * n->n1, n->c1, n->t1 * n->c0, patches1, p + off[W1], n->c1, z1, n->c1,
+         p + off[B1], 0, 0);
     for (idx b = 0; b < ns; b++) {
         /* Pooled before the ReLU: max(relu(z)) = relu(max(z)). */
         maxpool(v.at[S_H1] + b * sizes[S_H1], argmax1 + b * sizes[S_ARGMAX1],
@@ -409,34 +455,27 @@ static void forward_task(Pass *pass, idx member, idx s0, idx ns, float *scratch)
         gather_rows(v.at[S_PATCHES2] + b * sizes[S_PATCHES2], v.at[S_H1] + b * sizes[S_H1],
                     n->tables[T_G2], n->n3 * n->t2, n->c1, NULL, 0);
     }
-    gemm(ns * n->n3, n->c2, n->t2 * n->c1, v.at[S_PATCHES2], n->t2 * n->c1, 1, p + off[W2],
-         n->c2, v.at[S_H2], n->c2, p + off[B2], 0, 1);
+    gemm(ns * n->n3, n->c2, n->t2 * n->c1, matrix(v.at[S_PATCHES2], n->t2 * n->c1, 1), p + off[W2], n->c2, v.at[S_H2], n->c2, p + off[B2], 0, 1);
     for (idx b = 0; b < ns; b++) {
         gather_rows(v.at[S_PATCHES3] + b * sizes[S_PATCHES3], v.at[S_H2] + b * sizes[S_H2],
                     n->tables[T_G3], n->n4 * n->t3, n->c2, NULL, 0);
     }
-    gemm(ns * n->n4, n->c3, n->t3 * n->c2, v.at[S_PATCHES3], n->t3 * n->c2, 1, p + off[W3],
-         n->c3, v.at[S_H3], n->c3, p + off[B3], 0, 1);
+    gemm(ns * n->n4, n->c3, n->t3 * n->c2, matrix(v.at[S_PATCHES3], n->t3 * n->c2, 1), p + off[W3], n->c3, v.at[S_H3], n->c3, p + off[B3], 0, 1);
     const idx flat = n->n4 * n->c3;
-    gemm(ns, n->fc, flat, v.at[S_H3], flat, 1, p + off[WF1], n->fc, v.at[S_F1], n->fc,
-         p + off[BF1], 0, 1);
-    gemm(ns, flat, n->fc, v.at[S_F1], n->fc, 1, p + off[WF2], flat, v.at[S_F2], flat,
-         p + off[BF2], 0, 1);
+    gemm(ns, n->fc, flat, matrix(v.at[S_H3], flat, 1), p + off[WF1], n->fc, v.at[S_F1], n->fc, p + off[BF1], 0, 1);
+    gemm(ns, flat, n->fc, matrix(v.at[S_F1], n->fc, 1), p + off[WF2], flat, v.at[S_F2], flat, p + off[BF2], 0, 1);
     /* Transposed convolutions: products, then the overlap sums onto the bias. */
-    gemm(ns * n->n4, n->t3 * n->c2, n->c3, v.at[S_F2], n->c3, 1, p + off[WD3], n->t3 * n->c2,
-         prod3, n->t3 * n->c2, NULL, 0, 0);
+    gemm(ns * n->n4, n->t3 * n->c2, n->c3, matrix(v.at[S_F2], n->c3, 1), p + off[WD3], n->t3 * n->c2, prod3, n->t3 * n->c2, NULL, 0, 0);
     for (idx b = 0; b < ns; b++) {
         gather_rows(v.at[S_H6] + b * sizes[S_H6], prod3 + b * n->n4 * n->t3 * n->c2,
                     n->tables[T_S3], n->n3, n->c2, p + off[BD3], 1);
     }
-    gemm(ns * n->n3, n->t2 * n->c1, n->c2, v.at[S_H6], n->c2, 1, p + off[WD2], n->t2 * n->c1,
-         prod2, n->t2 * n->c1, NULL, 0, 0);
+    gemm(ns * n->n3, n->t2 * n->c1, n->c2, matrix(v.at[S_H6], n->c2, 1), p + off[WD2], n->t2 * n->c1, prod2, n->t2 * n->c1, NULL, 0, 0);
     for (idx b = 0; b < ns; b++) {
         gather_rows(v.at[S_H7] + b * sizes[S_H7], prod2 + b * n->n3 * n->t2 * n->c1,
                     n->tables[T_S2], n->n2, n->c1, p + off[BD2], 1);
     }
-    gemm(ns * n->n2, n->t1, n->c1, v.at[S_H7], n->c1, 1, p + off[WD1], n->t1, prod1, n->t1,
-         NULL, 0, 0);
+    gemm(ns * n->n2, n->t1, n->c1, matrix(v.at[S_H7], n->c1, 1), p + off[WD1], n->t1, prod1, n->t1, NULL, 0, 0);
     float *q = pass->q + (member * N + s0) * n->n0;
     for (idx b = 0; b < ns; b++) {
         gather_rows(q + b * n->n0, prod1 + b * n->n2 * n->t1, n->tables[T_S1D], n->n0, 1,
@@ -449,7 +488,7 @@ static void forward_task(Pass *pass, idx member, idx s0, idx ns, float *scratch)
  * value written), given the transposed weights wt of that member.
  */
 static void backward_task(Pass *pass, idx member, idx s0, idx ns, float *g, float *scratch,
-                          const float *wt) {
+                          const float *wt, idx *cell_rows) {
     const Net *n = pass->net;
     const idx *off = n->offset;
     const idx N = pass->samples;
@@ -488,9 +527,8 @@ static void backward_task(Pass *pass, idx member, idx s0, idx ns, float *g, floa
         gather_rows(gprod1 + b * n->n2 * n->t1, gq + b * n->n0, n->tables[T_G1D], n->n2 * n->t1,
                     1, NULL, 0);
     }
-    gemm(n->c1, n->t1, ns * n->n2, v.at[S_H7], 1, n->c1, gprod1, n->t1, g + off[WD1], n->t1,
-         NULL, 0, 0);
-    gemm(ns * n->n2, n->c1, n->t1, gprod1, n->t1, 1, wd1t, n->c1, grad_h7, n->c1, NULL, 0, 0);
+    gemm(n->c1, n->t1, ns * n->n2, matrix(v.at[S_H7], 1, n->c1), gprod1, n->t1, g + off[WD1], n->t1, NULL, 0, 0);
+    gemm(ns * n->n2, n->c1, n->t1, matrix(gprod1, n->t1, 1), wd1t, n->c1, grad_h7, n->c1, NULL, 0, 0);
     relu_grad(grad_h7, v.at[S_H7], ns * sizes[S_H7]);
     /* deconv2. */
     column_sums(g + off[BD2], grad_h7, ns * n->n2, n->c1);
@@ -498,10 +536,8 @@ static void backward_task(Pass *pass, idx member, idx s0, idx ns, float *g, floa
         gather_rows(gprod2 + b * n->n3 * n->t2 * n->c1, grad_h7 + b * sizes[S_H7],
                     n->tables[T_G2], n->n3 * n->t2, n->c1, NULL, 0);
     }
-    gemm(n->c2, n->t2 * n->c1, ns * n->n3, v.at[S_H6], 1, n->c2, gprod2, n->t2 * n->c1,
-         g + off[WD2], n->t2 * n->c1, NULL, 0, 0);
-    gemm(ns * n->n3, n->c2, n->t2 * n->c1, gprod2, n->t2 * n->c1, 1, wd2t, n->c2, grad_h6,
-         n->c2, NULL, 0, 0);
+    gemm(n->c2, n->t2 * n->c1, ns * n->n3, matrix(v.at[S_H6], 1, n->c2), gprod2, n->t2 * n->c1, g + off[WD2], n->t2 * n->c1, NULL, 0, 0);
+    gemm(ns * n->n3, n->c2, n->t2 * n->c1, matrix(gprod2, n->t2 * n->c1, 1), wd2t, n->c2, grad_h6, n->c2, NULL, 0, 0);
     relu_grad(grad_h6, v.at[S_H6], ns * sizes[S_H6]);
     /* deconv3 (its input is fc2's output seen as an (n4, c3) map). */
     column_sums(g + off[BD3], grad_h6, ns * n->n3, n->c2);
@@ -509,36 +545,30 @@ static void backward_task(Pass *pass, idx member, idx s0, idx ns, float *g, floa
         gather_rows(gprod3 + b * n->n4 * n->t3 * n->c2, grad_h6 + b * sizes[S_H6],
                     n->tables[T_G3], n->n4 * n->t3, n->c2, NULL, 0);
     }
-    gemm(n->c3, n->t3 * n->c2, ns * n->n4, v.at[S_F2], 1, n->c3, gprod3, n->t3 * n->c2,
-         g + off[WD3], n->t3 * n->c2, NULL, 0, 0);
-    gemm(ns * n->n4, n->c3, n->t3 * n->c2, gprod3, n->t3 * n->c2, 1, wd3t, n->c3, grad_f2,
-         n->c3, NULL, 0, 0);
+    gemm(n->c3, n->t3 * n->c2, ns * n->n4, matrix(v.at[S_F2], 1, n->c3), gprod3, n->t3 * n->c2, g + off[WD3], n->t3 * n->c2, NULL, 0, 0);
+    gemm(ns * n->n4, n->c3, n->t3 * n->c2, matrix(gprod3, n->t3 * n->c2, 1), wd3t, n->c3, grad_f2, n->c3, NULL, 0, 0);
     /* fc2, fc1. */
     relu_grad(grad_f2, v.at[S_F2], ns * flat);
     column_sums(g + off[BF2], grad_f2, ns, flat);
-    gemm(n->fc, flat, ns, v.at[S_F1], 1, n->fc, grad_f2, flat, g + off[WF2], flat, NULL, 0, 0);
-    gemm(ns, n->fc, flat, grad_f2, flat, 1, wf2t, n->fc, grad_f1, n->fc, NULL, 0, 0);
+    gemm(n->fc, flat, ns, matrix(v.at[S_F1], 1, n->fc), grad_f2, flat, g + off[WF2], flat, NULL, 0, 0);
+    gemm(ns, n->fc, flat, matrix(grad_f2, flat, 1), wf2t, n->fc, grad_f1, n->fc, NULL, 0, 0);
     relu_grad(grad_f1, v.at[S_F1], ns * n->fc);
     column_sums(g + off[BF1], grad_f1, ns, n->fc);
-    gemm(flat, n->fc, ns, v.at[S_H3], 1, flat, grad_f1, n->fc, g + off[WF1], n->fc, NULL, 0, 0);
-    gemm(ns, flat, n->fc, grad_f1, n->fc, 1, wf1t, flat, grad_h3, flat, NULL, 0, 0);
+    gemm(flat, n->fc, ns, matrix(v.at[S_H3], 1, flat), grad_f1, n->fc, g + off[WF1], n->fc, NULL, 0, 0);
+    gemm(ns, flat, n->fc, matrix(grad_f1, n->fc, 1), wf1t, flat, grad_h3, flat, NULL, 0, 0);
     /* conv3, conv2: ReLU, bias, weight, patches, overlap sums back onto the input map. */
     relu_grad(grad_h3, v.at[S_H3], ns * flat);
     column_sums(g + off[B3], grad_h3, ns * n->n4, n->c3);
-    gemm(n->t3 * n->c2, n->c3, ns * n->n4, v.at[S_PATCHES3], 1, n->t3 * n->c2, grad_h3, n->c3,
-         g + off[W3], n->c3, NULL, 0, 0);
-    gemm(ns * n->n4, n->t3 * n->c2, n->c3, grad_h3, n->c3, 1, w3t, n->t3 * n->c2, gpatch3,
-         n->t3 * n->c2, NULL, 0, 0);
+    gemm(n->t3 * n->c2, n->c3, ns * n->n4, matrix(v.at[S_PATCHES3], 1, n->t3 * n->c2), grad_h3, n->c3, g + off[W3], n->c3, NULL, 0, 0);
+    gemm(ns * n->n4, n->t3 * n->c2, n->c3, matrix(grad_h3, n->c3, 1), w3t, n->t3 * n->c2, gpatch3, n->t3 * n->c2, NULL, 0, 0);
     for (idx b = 0; b < ns; b++) {
         gather_rows(grad_h2 + b * sizes[S_H2], gpatch3 + b * n->n4 * n->t3 * n->c2,
                     n->tables[T_S3], n->n3, n->c2, NULL, 0);
     }
     relu_grad(grad_h2, v.at[S_H2], ns * sizes[S_H2]);
     column_sums(g + off[B2], grad_h2, ns * n->n3, n->c2);
-    gemm(n->t2 * n->c1, n->c2, ns * n->n3, v.at[S_PATCHES2], 1, n->t2 * n->c1, grad_h2, n->c2,
-         g + off[W2], n->c2, NULL, 0, 0);
-    gemm(ns * n->n3, n->t2 * n->c1, n->c2, grad_h2, n->c2, 1, w2t, n->t2 * n->c1, gpatch2,
-         n->t2 * n->c1, NULL, 0, 0);
+    gemm(n->t2 * n->c1, n->c2, ns * n->n3, matrix(v.at[S_PATCHES2], 1, n->t2 * n->c1), grad_h2, n->c2, g + off[W2], n->c2, NULL, 0, 0);
+    gemm(ns * n->n3, n->t2 * n->c1, n->c2, matrix(grad_h2, n->c2, 1), w2t, n->t2 * n->c1, gpatch2, n->t2 * n->c1, NULL, 0, 0);
     for (idx b = 0; b < ns; b++) {
         gather_rows(grad_h1 + b * sizes[S_H1], gpatch2 + b * n->n3 * n->t2 * n->c1,
                     n->tables[T_S2], n->n2, n->c1, NULL, 0);
@@ -554,8 +584,10 @@ static void backward_task(Pass *pass, idx member, idx s0, idx ns, float *g, floa
         }
     }
     column_sums(g + off[B1], grad_z1, ns * n->n1, n->c1);
-    gemm(n->t1 * n->c0, n->c1, ns * n->n1, v.at[S_PATCHES1], 1, n->t1 * n->c0, grad_z1, n->c1,
-         g + off[W1], n->c1, NULL, 0, 0);
+    image_rows(n, cell_rows, ns);
+    const Operand patches1_t = {v.at[S_IMAGE], 0, 0, n->tap_off, cell_rows};
+    gemm(n->t1 * n->c0, n->c1, ns * n->n1, patches1_t, grad_z1, n->c1, g + off[W1], n->c1, NULL,
+         0, 0);
 }
 
 /* The transposed weights of one member, in transposed_size's order. */
@@ -585,7 +617,10 @@ static void *worker(void *arg) {
                                      (pass->saved == NULL ? CHUNK * saved_per_sample(n) : 0) +
                                      (pass->backward ? transposed_size(n) : 0)) *
                             sizeof(float));
-    if (scratch == NULL) {
+    idx *cell_rows = malloc((size_t)(CHUNK * n->n1) * sizeof(idx));
+    if (scratch == NULL || cell_rows == NULL) {
+        free(scratch);
+        free(cell_rows);
         __atomic_store_n(&pass->failed, 1, __ATOMIC_SEQ_CST);
         return NULL;
     }
@@ -600,7 +635,7 @@ static void *worker(void *arg) {
         const idx s0 = chunk * CHUNK;
         const idx ns = (s0 + CHUNK <= pass->samples ? CHUNK : pass->samples - s0);
         if (!pass->backward) {
-            forward_task(pass, member, s0, ns, scratch);
+            forward_task(pass, member, s0, ns, scratch, cell_rows);
             continue;
         }
         if (wt_member != member) {
@@ -609,9 +644,10 @@ static void *worker(void *arg) {
         }
         float *g = chunk == 0 ? pass->grad + member * n->n_params
                               : pass->partial + task * n->n_params;
-        backward_task(pass, member, s0, ns, g, scratch, wt);
+        backward_task(pass, member, s0, ns, g, scratch, wt, cell_rows);
     }
     free(scratch);
+    free(cell_rows);
     return NULL;
 }
 
@@ -642,8 +678,14 @@ static int run_pass(Pass *pass) {
 
 /* -- Python interface ----------------------------------------------------------------------- */
 
+static void free_net(Net *n) {
+    free(n->tap_off);
+    free(n->cell_off);
+    free(n);
+}
+
 static void net_free(PyObject *capsule) {
-    free(PyCapsule_GetPointer(capsule, "csweep_qnet"));
+    free_net(PyCapsule_GetPointer(capsule, "csweep_qnet"));
 }
 
 static const Net *get_net(PyObject *capsule) {
@@ -656,7 +698,7 @@ static PyObject *net_new(PyObject *self, PyObject *args) {
                           &PyTuple_Type, &tables)) {
         return NULL;
     }
-    if (PyTuple_GET_SIZE(dims) != 17 || PyTuple_GET_SIZE(offsets) != N_SLOTS ||
+    if (PyTuple_GET_SIZE(dims) != N_DIMS || PyTuple_GET_SIZE(offsets) != N_SLOTS ||
         PyTuple_GET_SIZE(tables) != 2 * N_TABLES) {
         PyErr_SetString(PyExc_ValueError, "net_new: wrong number of sizes, offsets or tables");
         return NULL;
@@ -665,9 +707,11 @@ static PyObject *net_new(PyObject *self, PyObject *args) {
     if (n == NULL) {
         return PyErr_NoMemory();
     }
-    idx *fields[17] = {&n->c0, &n->c1, &n->c2, &n->c3, &n->fc, &n->n0, &n->n1, &n->n2, &n->n3,
-                       &n->n4, &n->h1, &n->w1, &n->pool, &n->t1, &n->t2, &n->t3, &n->n_params};
-    for (int i = 0; i < 17; i++) {
+    idx *fields[N_DIMS] = {&n->c0, &n->c1,   &n->c2, &n->c3, &n->fc,       &n->n0,
+                           &n->n1, &n->n2,   &n->n3, &n->n4, &n->h1,       &n->w1,
+                           &n->pool, &n->t1, &n->t2, &n->t3, &n->n_params, &n->h0,
+                           &n->w0, &n->k1,   &n->s1, &n->p1};
+    for (int i = 0; i < N_DIMS; i++) {
         *fields[i] = PyLong_AsSsize_t(PyTuple_GET_ITEM(dims, i));
     }
     for (int i = 0; i < N_SLOTS; i++) {
@@ -679,12 +723,32 @@ static PyObject *net_new(PyObject *self, PyObject *args) {
         n->tables[i].width = PyLong_AsSsize_t(PyTuple_GET_ITEM(tables, 2 * i + 1));
     }
     if (PyErr_Occurred()) {
-        free(n);
+        free_net(n);
         return NULL;
+    }
+    n->hp = n->h0 + 2 * n->p1;
+    n->wp = n->w0 + 2 * n->p1;
+    n->tap_off = malloc((size_t)(n->t1 * n->c0) * sizeof(idx));
+    n->cell_off = malloc((size_t)n->n1 * sizeof(idx));
+    if (n->tap_off == NULL || n->cell_off == NULL) {
+        free_net(n);
+        return PyErr_NoMemory();
+    }
+    for (idx ky = 0; ky < n->k1; ky++) {
+        for (idx kx = 0; kx < n->k1; kx++) {
+            for (idx c = 0; c < n->c0; c++) {
+                n->tap_off[(ky * n->k1 + kx) * n->c0 + c] = (c * n->hp + ky) * n->wp + kx;
+            }
+        }
+    }
+    for (idx oy = 0; oy < n->h1; oy++) {
+        for (idx ox = 0; ox < n->w1; ox++) {
+            n->cell_off[oy * n->w1 + ox] = oy * n->s1 * n->wp + ox * n->s1;
+        }
     }
     PyObject *capsule = PyCapsule_New(n, "csweep_qnet", net_free);
     if (capsule == NULL) {
-        free(n);
+        free_net(n);
     }
     return capsule;
 }

@@ -33,16 +33,17 @@ tensor and evaluates all K in one call (K instances trained at once, or a networ
 network on the same inputs): every layer is a batched matrix product or a grouped convolution
 over the members. Two backends compute the same function from the same parameters:
 
-* ``"im2col"`` (CPU, grids up to 64x64 cells): activations are kept channels-last as
-  ``(K, N * cells, channels)``; a convolution gathers its patches and multiplies them by its
-  ``(k*k*C_in, C_out)`` weight; a transposed convolution multiplies first and sums the
-  overlapping products into its output cells. The data movement is compiled
-  (``_qnet_kernels.c``): one gather-sum loop for the patches, the overlap sums, the upsampling
-  and their gradients, driven by tables built once per network, and a max-pool loop; the
-  matrix products are torch's. The backward pass is written out by hand
-  (``_Im2colPlan.backward``) and enters autograd as one node, so a training step builds no
-  graph of small operations. On the 20x20 grid a forward and backward pass costs about 0.58
-  of torch's convolutions on this CPU (``csweep bench``), whose per-call cost dominates there.
+* ``"im2col"`` (CPU, grids up to 64x64 cells): the whole forward and backward pass is compiled
+  (``_qnet_kernels.c``), one call each. Activations are channels-last maps; a convolution
+  multiplies its patches by its ``(k*k*C_in, C_out)`` weight (the first layer reads them
+  straight from the zero-padded observation, the others gather them), a transposed convolution
+  multiplies first and sums the overlapping products into its output cells. One gather-sum
+  loop, driven by tables built once per network, does every data movement and its gradient;
+  one register-blocked product kernel (AVX2/FMA where the CPU has it) every matrix product.
+  The work is split into tasks of one member and 16 samples on ``threads`` threads, and each
+  task's gradient is summed in task order, so the result does not depend on the thread count.
+  The pass enters autograd as one node (gradients for the parameters only). ``csweep bench``
+  measures it against torch's convolutions.
 * ``"conv"`` (CUDA, and large grids on a CPU): grouped ``conv2d``, ``max_pool2d`` and
   ``conv_transpose2d`` in channels-last memory; the last, one-channel transposed convolution is
   a product and ``F.fold`` (torch's ``conv_transpose2d`` is several times slower there).
@@ -574,8 +575,7 @@ class _Patches:
     Tables (``(rows, width)`` int32, each row a list of source rows padded with -1):
     ``gather`` lists the map cell of every patch row (the patches, and a transposed
     convolution's gradient), ``scatter`` the patch rows reading every map cell (a transposed
-    convolution, and a convolution's gradient), ``planar`` (if asked) the value of a planar
-    ``(C, cells)`` map read by every patch entry (the first layer's patches).
+    convolution, and a convolution's gradient).
 
     Args:
         channels: channels C of the map.
@@ -583,7 +583,6 @@ class _Patches:
         spec: the convolution.
         side_out: (H_out, W_out) of its output.
         side_src: side of the patch grid when it is not ``side_out``.
-        planar: build the planar table instead of the other two.
     """
 
     def __init__(
@@ -593,7 +592,6 @@ class _Patches:
         spec: ConvSpec,
         side_out: tuple[int, int],
         side_src: tuple[int, int] | None = None,
-        planar: bool = False,
     ) -> None:
         k = spec.kernel
         if side_src is None:
@@ -615,17 +613,10 @@ class _Patches:
         cell = (iy * side_in[1] + ix)[on_map]
         map_cells = side_in[0] * side_in[1]
         patch_rows = side_src[0] * side_src[1] * k * k
-        self.tables: dict[str, Tensor] = {}
-        if planar:
-            channel = np.arange(channels)
-            self.tables["planar"] = _padded_table(
-                (patch_row[:, None] * channels + channel).reshape(-1),
-                (channel * map_cells + cell[:, None]).reshape(-1),
-                patch_rows * channels,
-            )
-        else:
-            self.tables["gather"] = _padded_table(patch_row, cell, patch_rows)
-            self.tables["scatter"] = _padded_table(cell, patch_row, map_cells)
+        self.tables = {
+            "gather": _padded_table(patch_row, cell, patch_rows),
+            "scatter": _padded_table(cell, patch_row, map_cells),
+        }
 
     def table(self, name: str) -> tuple[int, int]:
         """Address and width of table ``name`` (kept alive by this object)."""
@@ -647,12 +638,11 @@ class _Im2colPlan:
 
     def __init__(self, config: QNetConfig, geo: Geometry, layout: ParamLayout) -> None:
         sides, channels = geo.sides, geo.channels
-        conv1 = _Patches(channels[0], sides[0], config.conv1, sides[1], planar=True)
         conv2 = _Patches(channels[1], sides[2], config.conv2, sides[3])
         conv3 = _Patches(channels[2], sides[3], config.conv3, sides[4])
         # The last transposed convolution: one output channel, products on the pooled cells.
         deconv1 = _Patches(1, sides[0], config.conv1, sides[1], side_src=sides[2])
-        self._patches = (conv1, conv2, conv3, deconv1)
+        self._patches = (conv2, conv3, deconv1)
         self.n_cells = sides[0][0] * sides[0][1]
         self.n_params = layout.size
         dims = (
@@ -663,10 +653,13 @@ class _Im2colPlan:
             config.pool,
             *(spec.kernel**2 for spec in (config.conv1, config.conv2, config.conv3)),
             layout.size,
+            *sides[0],
+            config.conv1.kernel,
+            config.conv1.stride,
+            config.conv1.padding,
         )
         offsets = {slot.name: slot.offset for slot in layout.slots}
         tables = (
-            conv1.table("planar"),
             conv2.table("gather"),
             conv2.table("scatter"),
             conv3.table("gather"),

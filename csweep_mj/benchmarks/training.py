@@ -7,9 +7,7 @@ with ``TORCH_THREADS`` torch threads. References, measured in the same process:
 * the same work through the plain network: the conv backend (torch's convolutions) in the
   default contiguous memory format, one model per instance;
 * for the batched group, one instance trained alone (the ratio is the speed-up of batching);
-* for channels-last, the same conv backend in contiguous memory;
-* for the matrix-product bounds, the measured training steps (the bound is the rate the same
-  steps would reach if everything but their matrix products took no time).
+* for channels-last, the same conv backend in contiguous memory.
 """
 
 from __future__ import annotations
@@ -31,7 +29,6 @@ GROUP_STEPS_PER_S_TARGET = 3 * SINGLE_STEPS_PER_S_TARGET
 HOUSE_FORWARD_MS_TARGET = 5.0
 PLAIN = {"backend": "conv", "channels_last": False}
 PLAIN_NAME = "conv backend (torch convolutions), contiguous memory"
-MATMUL_OPS = frozenset({"aten::bmm", "aten::baddbmm", "aten::mm", "aten::addmm"})
 
 
 def _config(instance: int, **overrides: object) -> RLearningConfig:
@@ -71,24 +68,6 @@ def _steps_per_s(trainer: GroupTrainer, steps: int, repeats: int) -> float:
         return steps * members / median_seconds(lambda: trainer.train_steps(steps), repeats)
 
 
-def _matmul_bound_steps_per_s(trainer: GroupTrainer, steps: int) -> float:
-    """Training steps per second if a step cost only its matrix products, summed over members.
-
-    The products are timed inside real training steps (torch's profiler, the self time of every
-    batched and plain matrix product), so this is a ceiling for any implementation that keeps
-    torch's products and a lower bound on the cost of the network's arithmetic on this CPU.
-    """
-    with (
-        trainer.cpu_threads(),
-        torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof,
-    ):
-        trainer.train_steps(steps)
-    matmul_us = sum(
-        event.self_cpu_time_total for event in prof.key_averages() if event.key in MATMUL_OPS
-    )
-    return steps * len(trainer.instances) / (matmul_us * 1e-6)
-
-
 def _forward_ms(net: QNet, batch: int, repeats: int) -> float:
     obs = torch.rand(1, batch, net.in_channels, *net.grid_shape)
 
@@ -117,15 +96,9 @@ def rows(quick: bool) -> list[BenchRow]:
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(TORCH_THREADS)
     try:
-        with TemporaryDirectory() as tmp:
-            trainer = _trainer(tmp, 1)
-            single = _steps_per_s(trainer, steps, repeats)
-            single_bound = _matmul_bound_steps_per_s(trainer, steps * repeats)
+        single = _training_steps_per_s(1, steps, repeats)
         plain_single = _training_steps_per_s(1, steps, repeats, **PLAIN)
-        with TemporaryDirectory() as tmp:
-            trainer = _trainer(tmp, GROUP_SIZE)
-            group = _steps_per_s(trainer, group_steps, repeats)
-            group_bound = _matmul_bound_steps_per_s(trainer, group_steps * repeats)
+        group = _training_steps_per_s(GROUP_SIZE, group_steps, repeats)
         grid = {
             "im2col": QNet((20, 20), 3, backend="im2col"),
             "channels_last": QNet((20, 20), 3, backend="conv"),
@@ -152,22 +125,6 @@ def rows(quick: bool) -> list[BenchRow]:
             unit="steps/s (sum)",
             reference=single,
             reference_name="one instance trained alone",
-            target=GROUP_STEPS_PER_S_TARGET,
-        ),
-        BenchRow(
-            name="training.matmul_bound_steps_per_s.one_instance",
-            value=single_bound,
-            unit="steps/s",
-            reference=single,
-            reference_name="the measured training steps",
-            target=SINGLE_STEPS_PER_S_TARGET,
-        ),
-        BenchRow(
-            name=f"training.matmul_bound_steps_per_s.{GROUP_SIZE}_instances_batched",
-            value=group_bound,
-            unit="steps/s (sum)",
-            reference=group,
-            reference_name="the measured training steps",
             target=GROUP_STEPS_PER_S_TARGET,
         ),
         BenchRow(
