@@ -199,6 +199,28 @@ def test_im2col_backend_over_many_sample_chunks_matches_torch_for_any_thread_cou
         assert torch.equal(q, runs[0][0]) and torch.equal(grad, runs[0][1])
 
 
+@pytest.mark.parametrize("backend", ["im2col", "conv"])
+def test_forward_vjp_gives_the_values_and_gradient_of_autograd(backend):
+    net = QNet((13, 9), 3, SMALL, seeds=(1, 2), backend=backend)
+    obs = torch.rand(2, 20, 3, 13, 9, generator=torch.Generator().manual_seed(8))
+    weights = torch.rand(2, 20, 13 * 9, generator=torch.Generator().manual_seed(9))
+    q, vjp = net.forward_vjp(obs)
+    assert not q.requires_grad
+    want = net(obs)
+    (want_grad,) = torch.autograd.grad((want * weights).sum(), net.params)
+    torch.testing.assert_close(q, want.detach(), rtol=0, atol=0)
+    torch.testing.assert_close(vjp(weights), want_grad, rtol=1e-6, atol=1e-7)
+
+
+def test_forward_vjp_refuses_parameters_changed_before_its_product():
+    net = QNet((20, 20), 3, backend="im2col")
+    _, vjp = net.forward_vjp(torch.rand(1, 2, 3, 20, 20))
+    with torch.no_grad():
+        net.params.add_(1.0)
+    with pytest.raises(QNetError, match="parameters changed"):
+        vjp(torch.ones(1, 2, 400))
+
+
 def test_im2col_backend_refuses_parameters_changed_between_forward_and_backward():
     net = QNet((20, 20), 3, backend="im2col")
     q = net(torch.rand(1, 2, 3, 20, 20))

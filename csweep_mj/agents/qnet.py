@@ -57,7 +57,7 @@ bias. Initialisation: uniform in ``+-1/sqrt(fan_in)`` (PyTorch's default for its
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -388,8 +388,7 @@ class QNet(nn.Module):
             obs: ``(G, N, C, H, W)`` float32 observations, N per group; member ``m`` of the K
                 members sees group ``m % G`` (K must be a multiple of G: ``G = K`` gives every
                 member its own inputs, ``G = 1`` one set of inputs to all, and ``G = K / 2``
-                the same inputs to a network and its target network stacked after it; the
-                first layer's patches are then gathered once per group).
+                the same inputs to a network and its target network stacked after it).
             params: ``(K, P)`` parameters (default: this network's own, ``self.params``).
 
         Returns:
@@ -399,21 +398,43 @@ class QNet(nn.Module):
             QNetError: ``obs`` or ``params`` of the wrong shape.
         """
         params = self.params if params is None else params
-        if params.dim() != 2 or params.shape[1] != self.layout.size:
-            raise QNetError(
-                f"parameters of shape {tuple(params.shape)} do not fit the network "
-                f"(want (K, {self.layout.size}))"
-            )
-        expected = (self.in_channels, *self.grid_shape)
-        if obs.dim() != 5 or tuple(obs.shape[2:]) != expected or params.shape[0] % obs.shape[0]:
-            raise QNetError(
-                f"observations of shape {tuple(obs.shape)} do not fit the network with "
-                f"{params.shape[0]} members (want (G, N, {expected[0]}, {expected[1]}, "
-                f"{expected[2]}) with G dividing {params.shape[0]})"
-            )
+        self._check_inputs(obs, params)
         if self.backend_for(obs.device) == "im2col":
             return self._forward_im2col(obs, params)
         return self._forward_conv(obs, params)
+
+    def forward_vjp(self, obs: Tensor) -> tuple[Tensor, Callable[[Tensor], Tensor]]:
+        """Q-values of this network's own parameters and their vector-Jacobian product.
+
+        A training update's forward and backward pass without an autograd graph (the im2col
+        backend runs its compiled passes directly; the conv backend goes through autograd).
+
+        Args:
+            obs: ``(G, N, C, H, W)`` observations, as for ``forward``.
+
+        Returns:
+            ``(K, N, H*W)`` Q-values without gradient, and the function that maps a gradient of
+            the Q-values to the ``(K, P)`` gradient of ``self.params`` (call it once).
+
+        Raises:
+            QNetError: ``obs`` of the wrong shape.
+        """
+        self._check_inputs(obs, self.params)
+        if self.backend_for(obs.device) == "im2col":
+            threads = self._threads()
+            params = self.params.detach()
+            version = params._version
+            q, saved = self._plan.forward(params, obs.contiguous(), True, threads)
+
+            def vjp(grad_q: Tensor) -> Tensor:
+                if params._version != version:
+                    raise QNetError("the parameters changed between forward_vjp and its product")
+                return self._plan.backward(params, saved, grad_q, threads)
+
+            return q, vjp
+        with torch.enable_grad():
+            q = self._forward_conv(obs, self.params)
+        return q.detach(), lambda grad_q: torch.autograd.grad(q, self.params, grad_q)[0]
 
     # -- im2col backend ------------------------------------------------------------------------
 
@@ -426,6 +447,20 @@ class QNet(nn.Module):
         with torch.no_grad():
             q, _ = self._plan.forward(params.detach(), obs, False, self._threads())
         return q
+
+    def _check_inputs(self, obs: Tensor, params: Tensor) -> None:
+        if params.dim() != 2 or params.shape[1] != self.layout.size:
+            raise QNetError(
+                f"parameters of shape {tuple(params.shape)} do not fit the network "
+                f"(want (K, {self.layout.size}))"
+            )
+        expected = (self.in_channels, *self.grid_shape)
+        if obs.dim() != 5 or tuple(obs.shape[2:]) != expected or params.shape[0] % obs.shape[0]:
+            raise QNetError(
+                f"observations of shape {tuple(obs.shape)} do not fit the network with "
+                f"{params.shape[0]} members (want (G, N, {expected[0]}, {expected[1]}, "
+                f"{expected[2]}) with G dividing {params.shape[0]})"
+            )
 
     def _threads(self) -> int:
         return torch.get_num_threads() if self.threads is None else self.threads

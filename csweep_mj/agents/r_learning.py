@@ -720,20 +720,23 @@ def r_learning_update(
         q_next_target,
         batch.next_free,
     ).detach()
-    q = net(batch.obs)
-    q_taken = q.gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1)
+    q, vjp = net.forward_vjp(batch.obs)
+    actions = batch.actions.unsqueeze(-1)
+    q_taken = q.gather(-1, actions).squeeze(-1)
     td = targets - q_taken
     loss = td.square().mean(dim=1)
-    optimizer.zero_grad(set_to_none=True)
-    loss.sum().backward()
+    # Line 10's gradient step on the sum of the members' losses: d loss_k / d Q(s_j, a_j) is
+    # -2 td_j / B, and no other Q-value enters the loss.
+    grad_q = torch.zeros_like(q).scatter_(-1, actions, (td * (-2.0 / td.shape[1])).unsqueeze(-1))
+    net.params.grad = vjp(grad_q)
     optimizer.step()
     with torch.no_grad():
-        q_best = masked_max(q.detach(), batch.free)
-        near_greedy = (q_taken.detach() - q_best).abs() < config.delta
+        q_best = masked_max(q, batch.free)
+        near_greedy = (q_taken - q_best).abs() < config.delta
         new_rho, _ = rho_update(
             config.reward,
             rho.detach(),
-            td.detach(),
+            td,
             near_greedy,
             batch.detections,
             batch.durations_s,
@@ -741,9 +744,7 @@ def r_learning_update(
         )
         if step % config.target_sync_steps == 0:
             target_params.copy_(net.params)
-    return UpdateResult(
-        loss=loss.detach(), rho=new_rho, td_errors=td.detach(), near_greedy=near_greedy
-    )
+    return UpdateResult(loss=loss, rho=new_rho, td_errors=td, near_greedy=near_greedy)
 
 
 # -- the greedy agent -----------------------------------------------------------------------------
