@@ -221,6 +221,19 @@ def test_forward_vjp_refuses_parameters_changed_before_its_product():
         vjp(torch.ones(1, 2, 400))
 
 
+def test_im2col_backward_runs_once_per_forward_pass():
+    # Its saved activations are handed back to the next pass after the first backward.
+    net = QNet((20, 20), 3, backend="im2col")
+    _, vjp = net.forward_vjp(torch.rand(1, 2, 3, 20, 20))
+    vjp(torch.ones(1, 2, 400))
+    with pytest.raises(QNetError, match="once"):
+        vjp(torch.ones(1, 2, 400))
+    q = net(torch.rand(1, 2, 3, 20, 20))
+    q.sum().backward(retain_graph=True)
+    with pytest.raises(QNetError, match="once"):
+        q.sum().backward()
+
+
 def test_im2col_backend_refuses_parameters_changed_between_forward_and_backward():
     net = QNet((20, 20), 3, backend="im2col")
     q = net(torch.rand(1, 2, 3, 20, 20))

@@ -215,9 +215,10 @@ def test_replay_buffer_gives_back_exactly_the_stored_transitions(seed, reset_eve
     _fill(buffer, steps)
     assert len(buffer) == 40
     stored = {_key(s[0], s[2], s[6]): s for s in steps}
-    batch = buffer.sample(np.random.default_rng(seed), 400)
+    # 2,000 draws with replacement: a stored transition is missed with probability < 1e-20.
+    batch = buffer.sample(np.random.default_rng(seed), 2000)
     seen = set()
-    for j in range(400):
+    for j in range(2000):
         key = _key(batch.obs[j], int(batch.actions[j]), batch.next_obs[j])
         _, free, _, reward, det, dur, _, nfree, _ = stored[key]
         assert batch.rewards[j] == np.float32(reward) and batch.detections[j] == det
@@ -225,7 +226,7 @@ def test_replay_buffer_gives_back_exactly_the_stored_transitions(seed, reset_eve
         assert np.array_equal(batch.free[j], free) and np.array_equal(batch.next_free[j], nfree)
         seen.add(key)
     assert len(seen) == len(stored)
-    assert batch.obs.dtype == np.float32 and batch.obs.shape == (400, *steps[0][0].shape)
+    assert batch.obs.dtype == np.float32 and batch.obs.shape == (2000, *steps[0][0].shape)
 
 
 def test_replay_buffer_keeps_the_newest_transitions_and_drops_overwritten_states():

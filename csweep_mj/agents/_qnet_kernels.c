@@ -5,18 +5,19 @@
  *
  * Layers (per member, per sample; activations channels-last, a map is (cells, channels)):
  *
- *   conv1 patches from the planar observation -> product + bias -> max-pool -> ReLU
+ *   conv1: product + bias of the patches of the zero-padded observation (read in place
+ *          through offset tables) -> max-pool -> ReLU
  *   conv2, conv3: patches -> product + bias -> ReLU
  *   fc1, fc2: product + bias -> ReLU
  *   deconv3, deconv2: product -> overlap sums onto the output cells + bias -> ReLU
  *   deconv1: product on the pooled cells -> upsampled overlap sums + bias (the Q-values)
  *
- * All data movement is one loop, gather_rows: every output row is a bias plus the sum of a
- * fixed list of input rows (a precomputed table padded with -1). It covers a convolution's
- * patches, a transposed convolution's overlap sums, the upsampling folded into the last one,
- * and all their gradients (the same tables built the other way round). The matrix products are
- * one register-blocked kernel (gemm) with AVX2/FMA when the CPU has it (checked at import),
- * plain C otherwise.
+ * All other data movement is one loop, gather_rows: every output row is a bias plus the sum
+ * of a fixed list of input rows (a precomputed table padded with -1). It covers the later
+ * convolutions' patches, a transposed convolution's overlap sums, the upsampling folded into
+ * the last one, and all their gradients (the same tables built the other way round). The
+ * matrix products are one register-blocked kernel (gemm) with AVX2/FMA when the CPU has it
+ * (checked at import), plain C otherwise.
  *
  * Work is split into tasks of one member and up to CHUNK samples; threads take tasks from a
  * shared counter. Every task writes its own outputs (and, backward, its own gradient buffer,
@@ -273,8 +274,29 @@ static void relu_grad(float *grad, const float *activation, idx n) {
     }
 }
 
-/* out (cols) = the sum over rows of m (rows x cols), in row order. */
+/*
+ * out (cols) = the sum over rows of m (rows x cols), in row order; a single column in eight
+ * interleaved partial sums (a fixed order too), which do not wait on each other.
+ */
 static void column_sums(float *out, const float *m, idx rows, idx cols) {
+    if (cols == 1) {
+        float part[8] = {0.0f};
+        idx i = 0;
+        for (; i + 8 <= rows; i += 8) {
+            for (int r = 0; r < 8; r++) {
+                part[r] += m[i + r];
+            }
+        }
+        float total = 0.0f;
+        for (int r = 0; r < 8; r++) {
+            total += part[r];
+        }
+        for (; i < rows; i++) {
+            total += m[i];
+        }
+        out[0] = total;
+        return;
+    }
     memset(out, 0, (size_t)cols * sizeof(float));
     for (idx i = 0; i < rows; i++) {
         for (idx j = 0; j < cols; j++) {
@@ -390,9 +412,14 @@ typedef struct {
     idx members, groups, samples, chunks;
     int backward;
     int n_threads;
+    float *workspace;      /* n_threads slices of thread_floats, then the partial gradients */
     int next_task;         /* the shared counter */
-    int failed;
 } Pass;
+
+typedef struct {
+    Pass *pass;
+    float *scratch;        /* this thread's slice of the workspace */
+} Worker;
 
 /* rows[b * n1 + cell]: where conv1's patch row of cell starts in ns stored padded images. */
 static void image_rows(const Net *n, idx *rows, idx ns) {
@@ -455,27 +482,34 @@ static void forward_task(Pass *pass, idx member, idx s0, idx ns, float *scratch,
         gather_rows(v.at[S_PATCHES2] + b * sizes[S_PATCHES2], v.at[S_H1] + b * sizes[S_H1],
                     n->tables[T_G2], n->n3 * n->t2, n->c1, NULL, 0);
     }
-    gemm(ns * n->n3, n->c2, n->t2 * n->c1, matrix(v.at[S_PATCHES2], n->t2 * n->c1, 1), p + off[W2], n->c2, v.at[S_H2], n->c2, p + off[B2], 0, 1);
+    gemm(ns * n->n3, n->c2, n->t2 * n->c1, matrix(v.at[S_PATCHES2], n->t2 * n->c1, 1), p + off[W2],
+         n->c2, v.at[S_H2], n->c2, p + off[B2], 0, 1);
     for (idx b = 0; b < ns; b++) {
         gather_rows(v.at[S_PATCHES3] + b * sizes[S_PATCHES3], v.at[S_H2] + b * sizes[S_H2],
                     n->tables[T_G3], n->n4 * n->t3, n->c2, NULL, 0);
     }
-    gemm(ns * n->n4, n->c3, n->t3 * n->c2, matrix(v.at[S_PATCHES3], n->t3 * n->c2, 1), p + off[W3], n->c3, v.at[S_H3], n->c3, p + off[B3], 0, 1);
+    gemm(ns * n->n4, n->c3, n->t3 * n->c2, matrix(v.at[S_PATCHES3], n->t3 * n->c2, 1), p + off[W3],
+         n->c3, v.at[S_H3], n->c3, p + off[B3], 0, 1);
     const idx flat = n->n4 * n->c3;
-    gemm(ns, n->fc, flat, matrix(v.at[S_H3], flat, 1), p + off[WF1], n->fc, v.at[S_F1], n->fc, p + off[BF1], 0, 1);
-    gemm(ns, flat, n->fc, matrix(v.at[S_F1], n->fc, 1), p + off[WF2], flat, v.at[S_F2], flat, p + off[BF2], 0, 1);
+    gemm(ns, n->fc, flat, matrix(v.at[S_H3], flat, 1), p + off[WF1], n->fc, v.at[S_F1], n->fc,
+         p + off[BF1], 0, 1);
+    gemm(ns, flat, n->fc, matrix(v.at[S_F1], n->fc, 1), p + off[WF2], flat, v.at[S_F2], flat,
+         p + off[BF2], 0, 1);
     /* Transposed convolutions: products, then the overlap sums onto the bias. */
-    gemm(ns * n->n4, n->t3 * n->c2, n->c3, matrix(v.at[S_F2], n->c3, 1), p + off[WD3], n->t3 * n->c2, prod3, n->t3 * n->c2, NULL, 0, 0);
+    gemm(ns * n->n4, n->t3 * n->c2, n->c3, matrix(v.at[S_F2], n->c3, 1), p + off[WD3],
+         n->t3 * n->c2, prod3, n->t3 * n->c2, NULL, 0, 0);
     for (idx b = 0; b < ns; b++) {
         gather_rows(v.at[S_H6] + b * sizes[S_H6], prod3 + b * n->n4 * n->t3 * n->c2,
                     n->tables[T_S3], n->n3, n->c2, p + off[BD3], 1);
     }
-    gemm(ns * n->n3, n->t2 * n->c1, n->c2, matrix(v.at[S_H6], n->c2, 1), p + off[WD2], n->t2 * n->c1, prod2, n->t2 * n->c1, NULL, 0, 0);
+    gemm(ns * n->n3, n->t2 * n->c1, n->c2, matrix(v.at[S_H6], n->c2, 1), p + off[WD2],
+         n->t2 * n->c1, prod2, n->t2 * n->c1, NULL, 0, 0);
     for (idx b = 0; b < ns; b++) {
         gather_rows(v.at[S_H7] + b * sizes[S_H7], prod2 + b * n->n3 * n->t2 * n->c1,
                     n->tables[T_S2], n->n2, n->c1, p + off[BD2], 1);
     }
-    gemm(ns * n->n2, n->t1, n->c1, matrix(v.at[S_H7], n->c1, 1), p + off[WD1], n->t1, prod1, n->t1, NULL, 0, 0);
+    gemm(ns * n->n2, n->t1, n->c1, matrix(v.at[S_H7], n->c1, 1), p + off[WD1], n->t1, prod1, n->t1,
+         NULL, 0, 0);
     float *q = pass->q + (member * N + s0) * n->n0;
     for (idx b = 0; b < ns; b++) {
         gather_rows(q + b * n->n0, prod1 + b * n->n2 * n->t1, n->tables[T_S1D], n->n0, 1,
@@ -527,8 +561,10 @@ static void backward_task(Pass *pass, idx member, idx s0, idx ns, float *g, floa
         gather_rows(gprod1 + b * n->n2 * n->t1, gq + b * n->n0, n->tables[T_G1D], n->n2 * n->t1,
                     1, NULL, 0);
     }
-    gemm(n->c1, n->t1, ns * n->n2, matrix(v.at[S_H7], 1, n->c1), gprod1, n->t1, g + off[WD1], n->t1, NULL, 0, 0);
-    gemm(ns * n->n2, n->c1, n->t1, matrix(gprod1, n->t1, 1), wd1t, n->c1, grad_h7, n->c1, NULL, 0, 0);
+    gemm(n->c1, n->t1, ns * n->n2, matrix(v.at[S_H7], 1, n->c1), gprod1, n->t1, g + off[WD1],
+         n->t1, NULL, 0, 0);
+    gemm(ns * n->n2, n->c1, n->t1, matrix(gprod1, n->t1, 1), wd1t, n->c1, grad_h7, n->c1, NULL, 0,
+         0);
     relu_grad(grad_h7, v.at[S_H7], ns * sizes[S_H7]);
     /* deconv2. */
     column_sums(g + off[BD2], grad_h7, ns * n->n2, n->c1);
@@ -536,8 +572,10 @@ static void backward_task(Pass *pass, idx member, idx s0, idx ns, float *g, floa
         gather_rows(gprod2 + b * n->n3 * n->t2 * n->c1, grad_h7 + b * sizes[S_H7],
                     n->tables[T_G2], n->n3 * n->t2, n->c1, NULL, 0);
     }
-    gemm(n->c2, n->t2 * n->c1, ns * n->n3, matrix(v.at[S_H6], 1, n->c2), gprod2, n->t2 * n->c1, g + off[WD2], n->t2 * n->c1, NULL, 0, 0);
-    gemm(ns * n->n3, n->c2, n->t2 * n->c1, matrix(gprod2, n->t2 * n->c1, 1), wd2t, n->c2, grad_h6, n->c2, NULL, 0, 0);
+    gemm(n->c2, n->t2 * n->c1, ns * n->n3, matrix(v.at[S_H6], 1, n->c2), gprod2, n->t2 * n->c1,
+         g + off[WD2], n->t2 * n->c1, NULL, 0, 0);
+    gemm(ns * n->n3, n->c2, n->t2 * n->c1, matrix(gprod2, n->t2 * n->c1, 1), wd2t, n->c2, grad_h6,
+         n->c2, NULL, 0, 0);
     relu_grad(grad_h6, v.at[S_H6], ns * sizes[S_H6]);
     /* deconv3 (its input is fc2's output seen as an (n4, c3) map). */
     column_sums(g + off[BD3], grad_h6, ns * n->n3, n->c2);
@@ -545,30 +583,38 @@ static void backward_task(Pass *pass, idx member, idx s0, idx ns, float *g, floa
         gather_rows(gprod3 + b * n->n4 * n->t3 * n->c2, grad_h6 + b * sizes[S_H6],
                     n->tables[T_G3], n->n4 * n->t3, n->c2, NULL, 0);
     }
-    gemm(n->c3, n->t3 * n->c2, ns * n->n4, matrix(v.at[S_F2], 1, n->c3), gprod3, n->t3 * n->c2, g + off[WD3], n->t3 * n->c2, NULL, 0, 0);
-    gemm(ns * n->n4, n->c3, n->t3 * n->c2, matrix(gprod3, n->t3 * n->c2, 1), wd3t, n->c3, grad_f2, n->c3, NULL, 0, 0);
+    gemm(n->c3, n->t3 * n->c2, ns * n->n4, matrix(v.at[S_F2], 1, n->c3), gprod3, n->t3 * n->c2,
+         g + off[WD3], n->t3 * n->c2, NULL, 0, 0);
+    gemm(ns * n->n4, n->c3, n->t3 * n->c2, matrix(gprod3, n->t3 * n->c2, 1), wd3t, n->c3, grad_f2,
+         n->c3, NULL, 0, 0);
     /* fc2, fc1. */
     relu_grad(grad_f2, v.at[S_F2], ns * flat);
     column_sums(g + off[BF2], grad_f2, ns, flat);
-    gemm(n->fc, flat, ns, matrix(v.at[S_F1], 1, n->fc), grad_f2, flat, g + off[WF2], flat, NULL, 0, 0);
+    gemm(n->fc, flat, ns, matrix(v.at[S_F1], 1, n->fc), grad_f2, flat, g + off[WF2], flat, NULL, 0,
+         0);
     gemm(ns, n->fc, flat, matrix(grad_f2, flat, 1), wf2t, n->fc, grad_f1, n->fc, NULL, 0, 0);
     relu_grad(grad_f1, v.at[S_F1], ns * n->fc);
     column_sums(g + off[BF1], grad_f1, ns, n->fc);
-    gemm(flat, n->fc, ns, matrix(v.at[S_H3], 1, flat), grad_f1, n->fc, g + off[WF1], n->fc, NULL, 0, 0);
+    gemm(flat, n->fc, ns, matrix(v.at[S_H3], 1, flat), grad_f1, n->fc, g + off[WF1], n->fc, NULL,
+         0, 0);
     gemm(ns, flat, n->fc, matrix(grad_f1, n->fc, 1), wf1t, flat, grad_h3, flat, NULL, 0, 0);
     /* conv3, conv2: ReLU, bias, weight, patches, overlap sums back onto the input map. */
     relu_grad(grad_h3, v.at[S_H3], ns * flat);
     column_sums(g + off[B3], grad_h3, ns * n->n4, n->c3);
-    gemm(n->t3 * n->c2, n->c3, ns * n->n4, matrix(v.at[S_PATCHES3], 1, n->t3 * n->c2), grad_h3, n->c3, g + off[W3], n->c3, NULL, 0, 0);
-    gemm(ns * n->n4, n->t3 * n->c2, n->c3, matrix(grad_h3, n->c3, 1), w3t, n->t3 * n->c2, gpatch3, n->t3 * n->c2, NULL, 0, 0);
+    gemm(n->t3 * n->c2, n->c3, ns * n->n4, matrix(v.at[S_PATCHES3], 1, n->t3 * n->c2), grad_h3,
+         n->c3, g + off[W3], n->c3, NULL, 0, 0);
+    gemm(ns * n->n4, n->t3 * n->c2, n->c3, matrix(grad_h3, n->c3, 1), w3t, n->t3 * n->c2, gpatch3,
+         n->t3 * n->c2, NULL, 0, 0);
     for (idx b = 0; b < ns; b++) {
         gather_rows(grad_h2 + b * sizes[S_H2], gpatch3 + b * n->n4 * n->t3 * n->c2,
                     n->tables[T_S3], n->n3, n->c2, NULL, 0);
     }
     relu_grad(grad_h2, v.at[S_H2], ns * sizes[S_H2]);
     column_sums(g + off[B2], grad_h2, ns * n->n3, n->c2);
-    gemm(n->t2 * n->c1, n->c2, ns * n->n3, matrix(v.at[S_PATCHES2], 1, n->t2 * n->c1), grad_h2, n->c2, g + off[W2], n->c2, NULL, 0, 0);
-    gemm(ns * n->n3, n->t2 * n->c1, n->c2, matrix(grad_h2, n->c2, 1), w2t, n->t2 * n->c1, gpatch2, n->t2 * n->c1, NULL, 0, 0);
+    gemm(n->t2 * n->c1, n->c2, ns * n->n3, matrix(v.at[S_PATCHES2], 1, n->t2 * n->c1), grad_h2,
+         n->c2, g + off[W2], n->c2, NULL, 0, 0);
+    gemm(ns * n->n3, n->t2 * n->c1, n->c2, matrix(grad_h2, n->c2, 1), w2t, n->t2 * n->c1, gpatch2,
+         n->t2 * n->c1, NULL, 0, 0);
     for (idx b = 0; b < ns; b++) {
         gather_rows(grad_h1 + b * sizes[S_H1], gpatch2 + b * n->n3 * n->t2 * n->c1,
                     n->tables[T_S2], n->n2, n->c1, NULL, 0);
@@ -609,22 +655,28 @@ static void transpose_weights(const Net *n, const float *p, float *wt) {
     transpose(wt, p + off[W2], n->t2 * n->c1, n->c2);
 }
 
+/*
+ * Floats of one thread's workspace: temporaries and (forward without saving) activations of
+ * CHUNK samples, the transposed weights, and conv1's row offsets (idx, two floats each).
+ */
+static idx thread_floats(const Net *n) {
+    /* Even, so that the row offsets stay aligned in every thread's slice. */
+    return CHUNK * (scratch_per_sample(n) + saved_per_sample(n)) + transposed_size(n) +
+           (transposed_size(n) & 1) + 2 * CHUNK * n->n1;
+}
+
+static int threads_used(int threads, idx tasks) {
+    int used = threads < 1 ? 1 : threads > MAX_THREADS ? MAX_THREADS : threads;
+    return used > tasks ? (int)tasks : used;
+}
+
 static void *worker(void *arg) {
-    Pass *pass = (Pass *)arg;
+    Pass *pass = ((Worker *)arg)->pass;
+    float *scratch = ((Worker *)arg)->scratch;
     const Net *n = pass->net;
     const idx tasks = pass->members * pass->chunks;
-    float *scratch = malloc((size_t)(CHUNK * scratch_per_sample(n) +
-                                     (pass->saved == NULL ? CHUNK * saved_per_sample(n) : 0) +
-                                     (pass->backward ? transposed_size(n) : 0)) *
-                            sizeof(float));
-    idx *cell_rows = malloc((size_t)(CHUNK * n->n1) * sizeof(idx));
-    if (scratch == NULL || cell_rows == NULL) {
-        free(scratch);
-        free(cell_rows);
-        __atomic_store_n(&pass->failed, 1, __ATOMIC_SEQ_CST);
-        return NULL;
-    }
-    float *wt = scratch + CHUNK * scratch_per_sample(n);
+    float *wt = scratch + CHUNK * (scratch_per_sample(n) + saved_per_sample(n));
+    idx *cell_rows = (idx *)(wt + transposed_size(n) + (transposed_size(n) & 1));
     idx wt_member = -1;
     for (;;) {
         const idx task = __atomic_fetch_add(&pass->next_task, 1, __ATOMIC_SEQ_CST);
@@ -646,34 +698,29 @@ static void *worker(void *arg) {
                               : pass->partial + task * n->n_params;
         backward_task(pass, member, s0, ns, g, scratch, wt, cell_rows);
     }
-    free(scratch);
-    free(cell_rows);
     return NULL;
 }
 
-/* Runs the pass's tasks on n_threads threads (this one included); 0 on success. */
-static int run_pass(Pass *pass) {
-    const idx tasks = pass->members * pass->chunks;
-    int n_threads = pass->n_threads < 1 ? 1 : pass->n_threads;
-    if (n_threads > MAX_THREADS) {
-        n_threads = MAX_THREADS;
-    }
-    if (n_threads > tasks) {
-        n_threads = (int)tasks;
-    }
+/* Runs the pass's tasks on its threads (this one included). */
+static void run_pass(Pass *pass) {
+    const int n_threads = threads_used(pass->n_threads, pass->members * pass->chunks);
     pthread_t threads[MAX_THREADS];
+    Worker workers[MAX_THREADS];
+    for (int t = 0; t < n_threads; t++) {
+        workers[t].pass = pass;
+        workers[t].scratch = pass->workspace + t * thread_floats(pass->net);
+    }
     int started = 0;
     for (int t = 1; t < n_threads; t++) {
-        if (pthread_create(&threads[started], NULL, worker, pass) != 0) {
+        if (pthread_create(&threads[started], NULL, worker, &workers[t]) != 0) {
             break; /* fewer threads: the remaining ones take the tasks */
         }
         started++;
     }
-    worker(pass);
+    worker(&workers[0]);
     for (int t = 0; t < started; t++) {
         pthread_join(threads[t], NULL);
     }
-    return pass->failed;
 }
 
 /* -- Python interface ----------------------------------------------------------------------- */
@@ -766,19 +813,29 @@ static PyObject *saved_floats(PyObject *self, PyObject *args) {
     return PyLong_FromSsize_t(samples * saved_per_sample(n));
 }
 
-static PyObject *finish(Pass *pass) {
-    int failed;
-    Py_BEGIN_ALLOW_THREADS failed = run_pass(pass);
-    Py_END_ALLOW_THREADS if (failed) { return PyErr_NoMemory(); }
-    Py_RETURN_NONE;
+static PyObject *workspace_floats(PyObject *self, PyObject *args) {
+    PyObject *capsule;
+    Py_ssize_t members, samples;
+    int threads;
+    if (!PyArg_ParseTuple(args, "Onni", &capsule, &members, &samples, &threads)) {
+        return NULL;
+    }
+    const Net *n = get_net(capsule);
+    if (n == NULL) {
+        return NULL;
+    }
+    const idx chunks = (samples + CHUNK - 1) / CHUNK;
+    const idx partial = chunks > 1 ? members * chunks * n->n_params : 0;
+    return PyLong_FromSsize_t(threads_used(threads, members * chunks) * thread_floats(n) +
+                              partial);
 }
 
 static PyObject *forward(PyObject *self, PyObject *args) {
     PyObject *capsule;
-    Py_ssize_t params, obs, q, saved, members, groups, samples;
+    Py_ssize_t params, obs, q, saved, workspace, members, groups, samples;
     int threads;
-    if (!PyArg_ParseTuple(args, "Onnnnnnni", &capsule, &params, &obs, &q, &saved, &members,
-                          &groups, &samples, &threads)) {
+    if (!PyArg_ParseTuple(args, "Onnnnnnnni", &capsule, &workspace, &params, &obs, &q, &saved,
+                          &members, &groups, &samples, &threads)) {
         return NULL;
     }
     const Net *n = get_net(capsule);
@@ -794,16 +851,20 @@ static PyObject *forward(PyObject *self, PyObject *args) {
                  .groups = groups,
                  .samples = samples,
                  .chunks = (samples + CHUNK - 1) / CHUNK,
-                 .n_threads = threads};
-    return finish(&pass);
+                 .n_threads = threads,
+                 .workspace = (float *)workspace};
+    Py_BEGIN_ALLOW_THREADS
+    run_pass(&pass);
+    Py_END_ALLOW_THREADS
+    Py_RETURN_NONE;
 }
 
 static PyObject *backward(PyObject *self, PyObject *args) {
     PyObject *capsule;
-    Py_ssize_t params, saved, grad_q, grad, members, samples;
+    Py_ssize_t params, saved, grad_q, grad, workspace, members, samples;
     int threads;
-    if (!PyArg_ParseTuple(args, "Onnnnnni", &capsule, &params, &saved, &grad_q, &grad, &members,
-                          &samples, &threads)) {
+    if (!PyArg_ParseTuple(args, "Onnnnnnni", &capsule, &workspace, &params, &saved, &grad_q,
+                          &grad, &members, &samples, &threads)) {
         return NULL;
     }
     const Net *n = get_net(capsule);
@@ -811,13 +872,8 @@ static PyObject *backward(PyObject *self, PyObject *args) {
         return NULL;
     }
     const idx chunks = (samples + CHUNK - 1) / CHUNK;
-    float *partial = NULL;
-    if (chunks > 1) {
-        partial = malloc((size_t)(members * chunks * n->n_params) * sizeof(float));
-        if (partial == NULL) {
-            return PyErr_NoMemory();
-        }
-    }
+    float *partial = (float *)workspace +
+                     threads_used(threads, members * chunks) * thread_floats(n);
     Pass pass = {.net = n,
                  .params = (const float *)params,
                  .saved = (float *)saved,
@@ -828,22 +884,22 @@ static PyObject *backward(PyObject *self, PyObject *args) {
                  .samples = samples,
                  .chunks = chunks,
                  .backward = 1,
-                 .n_threads = threads};
-    PyObject *result = finish(&pass);
-    if (result != NULL && partial != NULL) {
-        /* Each member's gradient: its first chunk's, plus the others' in chunk order. */
-        for (idx m = 0; m < members; m++) {
-            float *g = (float *)grad + m * n->n_params;
-            for (idx c = 1; c < chunks; c++) {
-                const float *part = partial + (m * chunks + c) * n->n_params;
-                for (idx i = 0; i < n->n_params; i++) {
-                    g[i] += part[i];
-                }
+                 .n_threads = threads,
+                 .workspace = (float *)workspace};
+    Py_BEGIN_ALLOW_THREADS
+    run_pass(&pass);
+    /* Each member's gradient: its first chunk's, plus the others' in chunk order. */
+    for (idx m = 0; m < members; m++) {
+        float *g = (float *)grad + m * n->n_params;
+        for (idx c = 1; c < chunks; c++) {
+            const float *part = partial + (m * chunks + c) * n->n_params;
+            for (idx i = 0; i < n->n_params; i++) {
+                g[i] += part[i];
             }
         }
     }
-    free(partial);
-    return result;
+    Py_END_ALLOW_THREADS
+    Py_RETURN_NONE;
 }
 
 /*
@@ -892,10 +948,12 @@ static PyMethodDef methods[] = {
      "tables alive)."},
     {"saved_floats", saved_floats, METH_VARARGS,
      "saved_floats(net, samples): floats the forward pass saves per member."},
+    {"workspace_floats", workspace_floats, METH_VARARGS,
+     "workspace_floats(net, members, samples, threads): floats of a pass's workspace."},
     {"forward", forward, METH_VARARGS,
-     "forward(net, params, obs, q, saved, members, groups, samples, threads)."},
+     "forward(net, workspace, params, obs, q, saved, members, groups, samples, threads)."},
     {"backward", backward, METH_VARARGS,
-     "backward(net, params, saved, grad_q, grad, members, samples, threads)."},
+     "backward(net, workspace, params, saved, grad_q, grad, members, samples, threads)."},
     {"masked_argmax", masked_argmax, METH_VARARGS,
      "masked_argmax(q, mask, out, rows, cells) -> False if a row has no free cell."},
     {"has_avx2", has_avx2, METH_NOARGS, "Whether the products use the AVX2/FMA kernel."},

@@ -57,6 +57,7 @@ bias. Initialisation: uniform in ``+-1/sqrt(fan_in)`` (PyTorch's default for its
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -427,9 +428,15 @@ class QNet(nn.Module):
             q, saved = self._plan.forward(params, obs.contiguous(), True, threads)
 
             def vjp(grad_q: Tensor) -> Tensor:
+                nonlocal saved
+                if saved is None:
+                    raise QNetError("a forward_vjp product can be taken once")
                 if params._version != version:
                     raise QNetError("the parameters changed between forward_vjp and its product")
-                return self._plan.backward(params, saved, grad_q, threads)
+                grad = self._plan.backward(params, saved, grad_q, threads)
+                self._plan.release(saved)
+                saved = None
+                return grad
 
             return q, vjp
         with torch.enable_grad():
@@ -707,6 +714,28 @@ class _Im2colPlan:
             tuple(offsets[name] for name in _ENGINE_SLOTS),
             tuple(value for table in tables for value in table),
         )
+        # Buffers kept from pass to pass: a training step would otherwise map and fault in
+        # megabytes of fresh memory several times.
+        self._lock = threading.Lock()
+        self._workspace = torch.empty(0)
+        self._spare_activations: Tensor | None = None
+
+    def _run(self, kernel: Callable[..., None], *args: int, sizes: tuple[int, int, int]) -> None:
+        """Runs a compiled pass with this plan's workspace (one pass at a time)."""
+        with self._lock:
+            floats = _qnet_kernels.workspace_floats(self._net, *sizes)
+            if self._workspace.numel() < floats:
+                self._workspace = torch.empty(floats)
+            kernel(self._net, self._workspace.data_ptr(), *args)
+
+    def _activations(self, floats: int) -> Tensor:
+        """A buffer for a forward pass's saved activations (the last released one if it fits)."""
+        spare, self._spare_activations = self._spare_activations, None
+        return spare if spare is not None and spare.numel() == floats else torch.empty(floats)
+
+    def release(self, activations: Tensor) -> None:
+        """Hands back the activations of a pass whose backward has run (for the next pass)."""
+        self._spare_activations = activations
 
     def forward(
         self, params: Tensor, obs: Tensor, keep: bool, threads: int
@@ -715,9 +744,11 @@ class _Im2colPlan:
         members = params.shape[0]
         groups, n = obs.shape[:2]
         q = torch.empty(members, n, self.n_cells)
-        saved = torch.empty(members * _qnet_kernels.saved_floats(self._net, n)) if keep else None
-        _qnet_kernels.forward(
-            self._net,
+        saved = None
+        if keep:
+            saved = self._activations(members * _qnet_kernels.saved_floats(self._net, n))
+        self._run(
+            _qnet_kernels.forward,
             _check(params),
             _check(obs),
             q.data_ptr(),
@@ -726,6 +757,7 @@ class _Im2colPlan:
             groups,
             n,
             threads,
+            sizes=(members, n, threads),
         )
         return q, saved
 
@@ -733,8 +765,8 @@ class _Im2colPlan:
         """``(K, P)`` gradient of ``params`` given the ``(K, N, H*W)`` gradient ``grad_q``."""
         members, n = grad_q.shape[:2]
         grad = torch.empty(members, self.n_params)
-        _qnet_kernels.backward(
-            self._net,
+        self._run(
+            _qnet_kernels.backward,
             _check(params),
             _check(saved),
             _check(grad_q.contiguous()),
@@ -742,6 +774,7 @@ class _Im2colPlan:
             members,
             n,
             threads,
+            sizes=(members, n, threads),
         )
         return grad
 
@@ -780,8 +813,11 @@ class _Im2colFunction(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx: Any, grad_q: Tensor) -> tuple[Tensor, None, None, None]:
+        if ctx.activations is None:
+            raise QNetError("the im2col backend's backward runs once per forward pass")
         (params,) = ctx.saved_tensors
         grad = ctx.plan.backward(params.detach(), ctx.activations, grad_q, ctx.threads)
+        ctx.plan.release(ctx.activations)
         ctx.activations = None
         return grad, None, None, None
 
