@@ -54,7 +54,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -441,28 +441,48 @@ class ReplayBuffer:
             self._tail += 1
         return obs_id
 
-    def _decode(self, obs_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(B, C, H, W) float32 observations and (B, H*W) bool free masks of stored states."""
+    def _decode(
+        self, obs_ids: np.ndarray, out: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(B, C, H, W) float32 observations (in ``out`` if given) and (B, H*W) bool free masks."""
         slots = obs_ids % self.obs_capacity
         n = slots.size
         static = self._static_id[slots]
-        obs = np.zeros((n, self.channels, self._dynamic.shape[2]), dtype=np.float32)
+        shape = (n, self.channels, *self.grid_shape)
+        if out is None:
+            out = np.empty(shape, dtype=np.float32)
+        elif out.shape != shape or out.dtype != np.float32:
+            raise RLearningError(f"cannot decode {shape} float32 observations into {out.shape}")
+        obs = out.reshape(n, self.channels, -1)  # a view: out is C-contiguous per sample
         obs[:, OBSTACLE_CHANNEL] = self._static_obstacles[static]
+        obs[:, ROBOT_CHANNEL] = 0.0
         obs[np.arange(n), ROBOT_CHANNEL, self._robot[slots]] = 1.0
         obs[:, 2:] = self._dynamic[slots]
-        return obs.reshape(n, self.channels, *self.grid_shape), self._static_free[static]
+        return out, self._static_free[static]
 
-    def sample(self, rng: np.random.Generator, batch_size: int) -> ReplayBatch:
+    def sample(
+        self,
+        rng: np.random.Generator,
+        batch_size: int,
+        obs_out: np.ndarray | None = None,
+        next_obs_out: np.ndarray | None = None,
+    ) -> ReplayBatch:
         """``batch_size`` transitions drawn uniformly with replacement.
 
+        Args:
+            rng: the random stream of the draw.
+            batch_size: transitions drawn.
+            obs_out, next_obs_out: ``(B, C, H, W)`` float32 arrays to decode the states and
+                next states into (they become the batch's ``obs`` and ``next_obs``), or None.
+
         Raises:
-            RLearningError: the buffer is empty.
+            RLearningError: the buffer is empty, or an output array of the wrong shape.
         """
         if len(self) == 0:
             raise RLearningError("cannot sample from an empty replay buffer")
         rows = (self._tail + rng.integers(0, len(self), size=batch_size)) % self.capacity
-        obs, free = self._decode(self._obs_id[rows])
-        next_obs, next_free = self._decode(self._next_id[rows])
+        obs, free = self._decode(self._obs_id[rows], obs_out)
+        next_obs, next_free = self._decode(self._next_id[rows], next_obs_out)
         return ReplayBatch(
             obs=obs,
             actions=self._action[rows],
@@ -556,11 +576,27 @@ class TensorBatch:
     next_free: Tensor
 
     @classmethod
-    def stack(cls, batches: Sequence[ReplayBatch], device: torch.device) -> TensorBatch:
-        """One ``ReplayBatch`` per member, stacked and moved to ``device``."""
+    def stack(
+        cls,
+        batches: Sequence[ReplayBatch],
+        device: torch.device,
+        stacked: Mapping[str, np.ndarray] | None = None,
+    ) -> TensorBatch:
+        """One ``ReplayBatch`` per member, stacked and moved to ``device``.
+
+        Args:
+            batches: the members' batches.
+            device: where the tensors go.
+            stacked: fields already stacked (e.g. observations decoded into one array), by name.
+        """
+        stacked = {} if stacked is None else stacked
         return cls(
             **{
-                f.name: torch.from_numpy(np.stack([getattr(b, f.name) for b in batches])).to(device)
+                f.name: torch.from_numpy(
+                    stacked[f.name]
+                    if f.name in stacked
+                    else np.stack([getattr(b, f.name) for b in batches])
+                ).to(device)
                 for f in fields(ReplayBatch)
             }
         )
@@ -1106,17 +1142,27 @@ class GroupTrainer:
         for inst in members:
             if inst.segment_step == 0:
                 inst.begin_segment()
-        obs_now = torch.from_numpy(np.stack([inst.obs for inst in members])).to(self.device)
         free_now = torch.from_numpy(np.stack([inst.info["action_mask"] for inst in members]))
         learning = len(members[0].buffer) >= cfg.learning_starts
         if learning:
+            # Line 7, decoded straight into the network's inputs: row k holds member k's
+            # current state (for line 5), then the next states of its batch (for line 8).
+            shape = (len(members), cfg.batch_size, self.channels, *self.grid_shape)
+            obs = np.empty(shape, dtype=np.float32)
+            inputs = np.empty((shape[0], shape[1] + 1, *shape[2:]), dtype=np.float32)
+            drawn = []
+            for k, inst in enumerate(members):
+                inputs[k, 0] = inst.obs
+                drawn.append(inst.buffer.sample(inst.rng, cfg.batch_size, obs[k], inputs[k, 1:]))
             batch = TensorBatch.stack(
-                [inst.buffer.sample(inst.rng, cfg.batch_size) for inst in members], self.device
+                drawn, self.device, {"obs": obs, "next_obs": inputs[:, 1:]}
             )
-            inputs = torch.cat([obs_now[:, None], batch.next_obs], dim=1)
-            q_online, q_target = next_state_values(self.net, self.target, inputs)
+            q_online, q_target = next_state_values(
+                self.net, self.target, torch.from_numpy(inputs).to(self.device)
+            )
             q_now = q_online[:, 0]
         else:
+            obs_now = torch.from_numpy(np.stack([inst.obs for inst in members])).to(self.device)
             with torch.no_grad():
                 q_now = self.net(obs_now[:, None])[:, 0]
         greedy = masked_argmax(q_now, free_now.to(self.device)).tolist()
