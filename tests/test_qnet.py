@@ -127,6 +127,19 @@ def test_members_are_independent_and_groups_share_inputs(
             torch.testing.assert_close(q[m], alone(obs[m % groups][None])[0], rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("backend", ["im2col", "conv"])
+def test_parameters_in_several_tensors_act_as_their_concatenation(backend):
+    net = QNet((13, 9), 3, SMALL, seeds=(1, 2), backend=backend)
+    target = net.params.detach() + 0.01
+    obs = torch.rand(2, 3, 3, 13, 9, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        apart = net(obs, (net.params, target))
+        joined = net(obs, torch.cat([net.params, target]))
+    assert torch.equal(apart, joined)
+    with pytest.raises(QNetError, match="do not fit"):
+        net(obs, (net.params, target[:, :-1]))
+
+
 def test_same_seed_same_weights_other_seed_other_weights():
     a, b, c = (QNet((20, 20), 3, seeds=(s,)).params for s in (5, 5, 6))
     assert torch.equal(a, b) and not torch.equal(a, c)

@@ -402,7 +402,7 @@ static SavedView saved_view(const Net *n, float *block, idx n_samples, idx s0) {
 
 typedef struct {
     const Net *net;
-    const float *params;   /* (K, P) */
+    const float **params;  /* K members' P parameters each */
     const float *obs;      /* (G, N, c0, n0) */
     float *q;              /* (K, N, n0) */
     float *saved;          /* K blocks of N samples, or NULL */
@@ -433,7 +433,7 @@ static void image_rows(const Net *n, idx *rows, idx ns) {
 static void forward_task(Pass *pass, idx member, idx s0, idx ns, float *scratch,
                          idx *cell_rows) {
     const Net *n = pass->net;
-    const float *p = pass->params + member * n->n_params;
+    const float *p = pass->params[member];
     const idx *off = n->offset;
     const idx N = pass->samples;
     idx sizes[N_SAVED];
@@ -691,7 +691,7 @@ static void *worker(void *arg) {
             continue;
         }
         if (wt_member != member) {
-            transpose_weights(n, pass->params + member * n->n_params, wt);
+            transpose_weights(n, pass->params[member], wt);
             wt_member = member;
         }
         float *g = chunk == 0 ? pass->grad + member * n->n_params
@@ -830,20 +830,40 @@ static PyObject *workspace_floats(PyObject *self, PyObject *args) {
                               partial);
 }
 
+/* The parameter address of every member, from a tuple of integers (PyMem_Free it). */
+static const float **member_params(PyObject *addresses) {
+    const Py_ssize_t members = PyTuple_GET_SIZE(addresses);
+    const float **params = PyMem_Malloc((size_t)(members > 0 ? members : 1) * sizeof(*params));
+    if (params == NULL) {
+        PyErr_NoMemory();
+        return NULL;
+    }
+    for (Py_ssize_t m = 0; m < members; m++) {
+        params[m] = (const float *)PyLong_AsSsize_t(PyTuple_GET_ITEM(addresses, m));
+    }
+    if (PyErr_Occurred()) {
+        PyMem_Free(params);
+        return NULL;
+    }
+    return params;
+}
+
 static PyObject *forward(PyObject *self, PyObject *args) {
-    PyObject *capsule;
-    Py_ssize_t params, obs, q, saved, workspace, members, groups, samples;
+    PyObject *capsule, *addresses;
+    Py_ssize_t obs, q, saved, workspace, groups, samples;
     int threads;
-    if (!PyArg_ParseTuple(args, "Onnnnnnnni", &capsule, &workspace, &params, &obs, &q, &saved,
-                          &members, &groups, &samples, &threads)) {
+    if (!PyArg_ParseTuple(args, "OnO!nnnnni", &capsule, &workspace, &PyTuple_Type, &addresses,
+                          &obs, &q, &saved, &groups, &samples, &threads)) {
         return NULL;
     }
     const Net *n = get_net(capsule);
-    if (n == NULL) {
+    const float **params = n != NULL ? member_params(addresses) : NULL;
+    if (params == NULL) {
         return NULL;
     }
+    const idx members = PyTuple_GET_SIZE(addresses);
     Pass pass = {.net = n,
-                 .params = (const float *)params,
+                 .params = params,
                  .obs = (const float *)obs,
                  .q = (float *)q,
                  .saved = (float *)saved,
@@ -856,26 +876,29 @@ static PyObject *forward(PyObject *self, PyObject *args) {
     Py_BEGIN_ALLOW_THREADS
     run_pass(&pass);
     Py_END_ALLOW_THREADS
+    PyMem_Free(params);
     Py_RETURN_NONE;
 }
 
 static PyObject *backward(PyObject *self, PyObject *args) {
-    PyObject *capsule;
-    Py_ssize_t params, saved, grad_q, grad, workspace, members, samples;
+    PyObject *capsule, *addresses;
+    Py_ssize_t saved, grad_q, grad, workspace, samples;
     int threads;
-    if (!PyArg_ParseTuple(args, "Onnnnnnni", &capsule, &workspace, &params, &saved, &grad_q,
-                          &grad, &members, &samples, &threads)) {
+    if (!PyArg_ParseTuple(args, "OnO!nnnni", &capsule, &workspace, &PyTuple_Type, &addresses,
+                          &saved, &grad_q, &grad, &samples, &threads)) {
         return NULL;
     }
     const Net *n = get_net(capsule);
-    if (n == NULL) {
+    const float **params = n != NULL ? member_params(addresses) : NULL;
+    if (params == NULL) {
         return NULL;
     }
+    const idx members = PyTuple_GET_SIZE(addresses);
     const idx chunks = (samples + CHUNK - 1) / CHUNK;
     float *partial = (float *)workspace +
                      threads_used(threads, members * chunks) * thread_floats(n);
     Pass pass = {.net = n,
-                 .params = (const float *)params,
+                 .params = params,
                  .saved = (float *)saved,
                  .grad_q = (const float *)grad_q,
                  .grad = (float *)grad,
@@ -899,6 +922,7 @@ static PyObject *backward(PyObject *self, PyObject *args) {
         }
     }
     Py_END_ALLOW_THREADS
+    PyMem_Free(params);
     Py_RETURN_NONE;
 }
 
@@ -951,9 +975,9 @@ static PyMethodDef methods[] = {
     {"workspace_floats", workspace_floats, METH_VARARGS,
      "workspace_floats(net, members, samples, threads): floats of a pass's workspace."},
     {"forward", forward, METH_VARARGS,
-     "forward(net, workspace, params, obs, q, saved, members, groups, samples, threads)."},
+     "forward(net, workspace, member_params, obs, q, saved, groups, samples, threads)."},
     {"backward", backward, METH_VARARGS,
-     "backward(net, workspace, params, saved, grad_q, grad, members, samples, threads)."},
+     "backward(net, workspace, member_params, saved, grad_q, grad, samples, threads)."},
     {"masked_argmax", masked_argmax, METH_VARARGS,
      "masked_argmax(q, mask, out, rows, cells) -> False if a row has no free cell."},
     {"has_avx2", has_avx2, METH_NOARGS, "Whether the products use the AVX2/FMA kernel."},

@@ -382,7 +382,7 @@ class QNet(nn.Module):
         small = self.n_cells <= IM2COL_MAX_CELLS
         return "im2col" if device.type == "cpu" and small else "conv"
 
-    def forward(self, obs: Tensor, params: Tensor | None = None) -> Tensor:
+    def forward(self, obs: Tensor, params: Tensor | Sequence[Tensor] | None = None) -> Tensor:
         """Q-values of every cell.
 
         Args:
@@ -390,7 +390,9 @@ class QNet(nn.Module):
                 members sees group ``m % G`` (K must be a multiple of G: ``G = K`` gives every
                 member its own inputs, ``G = 1`` one set of inputs to all, and ``G = K / 2``
                 the same inputs to a network and its target network stacked after it).
-            params: ``(K, P)`` parameters (default: this network's own, ``self.params``).
+            params: ``(K, P)`` parameters (default: this network's own, ``self.params``), or
+                several ``(K_i, P)`` tensors whose members are taken in order (a network and its
+                target network without concatenating them).
 
         Returns:
             ``(K, N, H*W)`` Q-values (obstacle cells included: mask them when choosing).
@@ -398,11 +400,24 @@ class QNet(nn.Module):
         Raises:
             QNetError: ``obs`` or ``params`` of the wrong shape.
         """
-        params = self.params if params is None else params
-        self._check_inputs(obs, params)
-        if self.backend_for(obs.device) == "im2col":
-            return self._forward_im2col(obs, params)
-        return self._forward_conv(obs, params)
+        parts = [self.params] if params is None else [params] if torch.is_tensor(params) else params
+        for part in parts:
+            self._check_inputs(obs, part, divides=False)
+        members = sum(int(part.shape[0]) for part in parts)
+        self._check_groups(obs, members)
+        compiled = self.backend_for(obs.device) == "im2col"
+        if compiled and not (torch.is_grad_enabled() and any(p.requires_grad for p in parts)):
+            with torch.no_grad():
+                q, _ = self._plan.forward(
+                    [p.detach() for p in parts], obs.contiguous(), False, self._threads()
+                )
+            return q
+        joined = parts[0] if len(parts) == 1 else torch.cat(list(parts))
+        if compiled:
+            if obs.requires_grad:
+                raise QNetError("the im2col backend differentiates the parameters only")
+            return _Im2colFunction.apply(joined, obs.contiguous(), self._plan, self._threads())
+        return self._forward_conv(obs, joined)
 
     def forward_vjp(self, obs: Tensor) -> tuple[Tensor, Callable[[Tensor], Tensor]]:
         """Q-values of this network's own parameters and their vector-Jacobian product.
@@ -425,7 +440,7 @@ class QNet(nn.Module):
             threads = self._threads()
             params = self.params.detach()
             version = params._version
-            q, saved = self._plan.forward(params, obs.contiguous(), True, threads)
+            q, saved = self._plan.forward([params], obs.contiguous(), True, threads)
 
             def vjp(grad_q: Tensor) -> Tensor:
                 nonlocal saved
@@ -445,28 +460,22 @@ class QNet(nn.Module):
 
     # -- im2col backend ------------------------------------------------------------------------
 
-    def _forward_im2col(self, obs: Tensor, params: Tensor) -> Tensor:
-        obs = obs.contiguous()
-        if torch.is_grad_enabled() and params.requires_grad:
-            if obs.requires_grad:
-                raise QNetError("the im2col backend differentiates the parameters only")
-            return _Im2colFunction.apply(params, obs, self._plan, self._threads())
-        with torch.no_grad():
-            q, _ = self._plan.forward(params.detach(), obs, False, self._threads())
-        return q
-
-    def _check_inputs(self, obs: Tensor, params: Tensor) -> None:
+    def _check_inputs(self, obs: Tensor, params: Tensor, divides: bool = True) -> None:
         if params.dim() != 2 or params.shape[1] != self.layout.size:
             raise QNetError(
                 f"parameters of shape {tuple(params.shape)} do not fit the network "
                 f"(want (K, {self.layout.size}))"
             )
+        if divides:
+            self._check_groups(obs, int(params.shape[0]))
+
+    def _check_groups(self, obs: Tensor, members: int) -> None:
         expected = (self.in_channels, *self.grid_shape)
-        if obs.dim() != 5 or tuple(obs.shape[2:]) != expected or params.shape[0] % obs.shape[0]:
+        if obs.dim() != 5 or tuple(obs.shape[2:]) != expected or members % obs.shape[0]:
             raise QNetError(
                 f"observations of shape {tuple(obs.shape)} do not fit the network with "
-                f"{params.shape[0]} members (want (G, N, {expected[0]}, {expected[1]}, "
-                f"{expected[2]}) with G dividing {params.shape[0]})"
+                f"{members} members (want (G, N, {expected[0]}, {expected[1]}, "
+                f"{expected[2]}) with G dividing {members})"
             )
 
     def _threads(self) -> int:
@@ -720,7 +729,14 @@ class _Im2colPlan:
         self._workspace = torch.empty(0)
         self._spare_activations: Tensor | None = None
 
-    def _run(self, kernel: Callable[..., None], *args: int, sizes: tuple[int, int, int]) -> None:
+    def _member_addresses(self, params: Sequence[Tensor]) -> tuple[int, ...]:
+        """The address of every member's parameters in ``params`` (each ``(K_i, P)``)."""
+        row_bytes = self.n_params * 4
+        return tuple(
+            _check(part) + m * row_bytes for part in params for m in range(part.shape[0])
+        )
+
+    def _run(self, kernel: Callable[..., None], *args: Any, sizes: tuple[int, int, int]) -> None:
         """Runs a compiled pass with this plan's workspace (one pass at a time)."""
         with self._lock:
             floats = _qnet_kernels.workspace_floats(self._net, *sizes)
@@ -738,10 +754,18 @@ class _Im2colPlan:
         self._spare_activations = activations
 
     def forward(
-        self, params: Tensor, obs: Tensor, keep: bool, threads: int
+        self, params: Sequence[Tensor], obs: Tensor, keep: bool, threads: int
     ) -> tuple[Tensor, Tensor | None]:
-        """``(K, N, H*W)`` Q-values, and the activations for ``backward`` when ``keep``."""
-        members = params.shape[0]
+        """``(K, N, H*W)`` Q-values, and the activations for ``backward`` when ``keep``.
+
+        Args:
+            params: ``(K_i, P)`` parameter tensors, their members taken in order.
+            obs: ``(G, N, C, H, W)`` contiguous observations.
+            keep: save the activations (the backward pass needs them).
+            threads: threads of the compiled pass.
+        """
+        addresses = self._member_addresses(params)
+        members = len(addresses)
         groups, n = obs.shape[:2]
         q = torch.empty(members, n, self.n_cells)
         saved = None
@@ -749,11 +773,10 @@ class _Im2colPlan:
             saved = self._activations(members * _qnet_kernels.saved_floats(self._net, n))
         self._run(
             _qnet_kernels.forward,
-            _check(params),
+            addresses,
             _check(obs),
             q.data_ptr(),
             0 if saved is None else saved.data_ptr(),
-            members,
             groups,
             n,
             threads,
@@ -767,11 +790,10 @@ class _Im2colPlan:
         grad = torch.empty(members, self.n_params)
         self._run(
             _qnet_kernels.backward,
-            _check(params),
+            self._member_addresses([params]),
             _check(saved),
             _check(grad_q.contiguous()),
             grad.data_ptr(),
-            members,
             n,
             threads,
             sizes=(members, n, threads),
@@ -805,7 +827,7 @@ class _Im2colFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx: Any, params: Tensor, obs: Tensor, plan: _Im2colPlan, threads: int) -> Tensor:
-        q, saved = plan.forward(params.detach(), obs, True, threads)
+        q, saved = plan.forward([params.detach()], obs, True, threads)
         # Saved through autograd, so that changing the parameters before backward is an error.
         ctx.save_for_backward(params)
         ctx.plan, ctx.activations, ctx.threads = plan, saved, threads

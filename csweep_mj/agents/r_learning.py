@@ -714,7 +714,7 @@ def next_state_values(net: QNet, target_params: Tensor, next_obs: Tensor) -> tup
     """
     members = net.members
     with torch.no_grad():
-        q = net(next_obs, torch.cat([net.params, target_params]))
+        q = net(next_obs, (net.params, target_params))
     return q[:members], q[members:]
 
 
