@@ -126,10 +126,11 @@ def _random_batch(net: QNet, batch_size: int, seed: int) -> TensorBatch:
     )
 
 
+@pytest.mark.parametrize("backend", ["im2col", "conv"])
 @pytest.mark.parametrize("mode", ["telescoping", "smdp-rate"])
-def test_update_takes_one_adam_step_on_the_squared_td_error_and_syncs_every_tau(mode):
+def test_update_takes_one_adam_step_on_the_squared_td_error_and_syncs_every_tau(mode, backend):
     config = RLearningConfig(reward=mode, learning_rate=1e-3, delta=0.05, target_sync_steps=3)
-    net = QNet((8, 8), 3, SMALL_NET, seeds=(0, 1))
+    net = QNet((8, 8), 3, SMALL_NET, seeds=(0, 1), backend=backend)
     target = net.params.detach().clone() + 0.01
     optimizer = torch.optim.Adam([net.params], lr=config.learning_rate)
     batch = _random_batch(net, 6, seed=0)
