@@ -457,6 +457,14 @@ def test_a_killed_run_resumes_and_ends_bit_for_bit_like_an_unbroken_run(tmp_path
         train(dataclasses.replace(config, seed=9), tmp_path / "again.pt")
 
 
+def test_training_gives_the_same_weights_for_any_thread_count(tmp_path):
+    config = _tiny_config(tmp_path, eval_interval_steps=100, learning_starts=50, max_steps=200)
+    one = train(config, tmp_path / "one.pt")
+    two = train(dataclasses.replace(config, threads=2), tmp_path / "two.pt")
+    assert one.evaluations == two.evaluations
+    assert torch.equal(load_policy(one.policy_path).params, load_policy(two.policy_path).params)
+
+
 def test_group_drops_a_finished_instance_and_keeps_the_others_state(tmp_path):
     configs = [_tiny_config(tmp_path, seed=s, learning_starts=50, max_steps=200) for s in (1, 2, 3)]
     trainer = GroupTrainer(configs, [tmp_path / f"p{s}.pt" for s in (1, 2, 3)])

@@ -180,7 +180,8 @@ class RLearningConfig:
         device: torch device ("cpu", "cuda", "cuda:1", ...).
         threads: CPU threads (the network's compiled passes, or torch's, see
             ``GroupTrainer.cpu_threads``); 2 for the two cores of the reference machine, 1 when
-            other work shares the cores (a busy core stalls every two-thread pass).
+            other work shares the cores (a busy core stalls every two-thread pass). With the
+            compiled passes the run does not depend on it, bit for bit.
         replay_dtype: storage type of the replay buffer's uncertainty values ("float16" halves
             the memory at a rounding of 2^-11).
         report_every_steps: steps between progress reports (500: a few a second at most).
