@@ -131,14 +131,15 @@ def _policy_path(pattern: object, args: argparse.Namespace, instance: int) -> Pa
 
 
 def _add_threads_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--threads", type=_positive_int, default=1, help="torch CPU threads for dps-max")
+    p.add_argument("--threads", type=_positive_int, default=1, help="CPU threads for dps-max")
 
 
 def _set_inference_threads(args: argparse.Namespace) -> None:
-    """Torch CPU threads for DPS-max's network (``--threads``), where a run uses it.
+    """CPU threads for DPS-max's network (``--threads``), where a run uses it.
 
-    A decision is one batch-1 forward pass, which a second thread only slows down (and stalls
-    badly when another process holds the other core).
+    A decision is one batch-1 forward pass: one task of the compiled pass, which more threads
+    cannot share, and torch's operations (the conv backend) that a second thread only slows down
+    (badly when another process holds the other core).
     """
     if getattr(args, "agent", "dps-max") == "dps-max":
         import torch
@@ -644,7 +645,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--max-steps", type=_positive_int, default=None, help="training-step cap")
     tr.add_argument("--eval-interval", type=_positive_int, default=None, help="steps per eval")
     tr.add_argument("--patience", type=_positive_int, default=None, help="evals w/o progress")
-    tr.add_argument("--threads", type=_positive_int, default=None, help="torch CPU threads")
+    tr.add_argument(
+        "--threads", type=_positive_int, default=None, help="CPU threads (default 2; same weights)"
+    )
     tr.add_argument("--device", default="cpu", help="cpu or cuda")
     tr.set_defaults(func=_cmd_grid_train)
 
