@@ -225,6 +225,14 @@ def test_forward_vjp_gives_the_values_and_gradient_of_autograd(backend):
     torch.testing.assert_close(vjp(weights), want_grad, rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.parametrize("backend", ["im2col", "conv"])
+def test_an_empty_batch_gives_no_values_and_a_zero_gradient(backend):
+    net = QNet((13, 9), 3, SMALL, seeds=(1, 2), backend=backend)
+    q, vjp = net.forward_vjp(torch.zeros(2, 0, 3, 13, 9))
+    assert q.shape == (2, 0, 13 * 9)
+    assert torch.equal(vjp(q), torch.zeros_like(net.params))
+
+
 def test_forward_vjp_refuses_parameters_changed_before_its_product():
     net = QNet((20, 20), 3, backend="im2col")
     _, vjp = net.forward_vjp(torch.rand(1, 2, 3, 20, 20))

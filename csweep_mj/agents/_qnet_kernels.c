@@ -704,6 +704,9 @@ static void *worker(void *arg) {
 /* Runs the pass's tasks on its threads (this one included). */
 static void run_pass(Pass *pass) {
     const int n_threads = threads_used(pass->n_threads, pass->members * pass->chunks);
+    if (n_threads == 0) {
+        return; /* no samples */
+    }
     pthread_t threads[MAX_THREADS];
     Worker workers[MAX_THREADS];
     for (int t = 0; t < n_threads; t++) {
@@ -910,6 +913,9 @@ static PyObject *backward(PyObject *self, PyObject *args) {
                  .n_threads = threads,
                  .workspace = (float *)workspace};
     Py_BEGIN_ALLOW_THREADS
+    if (chunks == 0) {
+        memset((float *)grad, 0, (size_t)(members * n->n_params) * sizeof(float));
+    }
     run_pass(&pass);
     /* Each member's gradient: its first chunk's, plus the others' in chunk order. */
     for (idx m = 0; m < members; m++) {

@@ -517,7 +517,8 @@ class QNet(nn.Module):
                 h = F.max_pool2d(h, cfg.pool)
         c3 = self.geo.channels[3]
         h4, w4 = sides[4]
-        flat = h.reshape(n, members, c3, h4, w4).permute(1, 0, 3, 4, 2).reshape(members, n, -1)
+        flat = h.reshape(n, members, c3, h4, w4).permute(1, 0, 3, 4, 2)
+        flat = flat.reshape(members, n, self.geo.bottleneck_size)
         h = self._fully_connected(flat, p)
         h = h.view(members, n, h4, w4, c3).permute(1, 0, 4, 2, 3).reshape(n, members * c3, h4, w4)
         h = h.contiguous(memory_format=memory)
@@ -542,7 +543,7 @@ class QNet(nn.Module):
                     groups=members,
                 )
             )
-        h = h.reshape(n, members, -1, *sides[2])
+        h = h.reshape(n, members, self.geo.channels[1], *sides[2])
         q = _deconv_fold(
             h, cfg.conv1, sides[0], p["deconv1.weight"], p["deconv1.bias"], upsample_to=sides[1]
         )
@@ -584,7 +585,7 @@ def _deconv_fold(
     if upsample_to is not None:
         cols = F.interpolate(cols, size=upsample_to, mode="nearest")
     out = F.fold(
-        cols.reshape(n, members * c_out * k * k, -1),
+        cols.reshape(n, members * c_out * k * k, cols.shape[2] * cols.shape[3]),
         side_out,
         k,
         padding=spec.padding,
