@@ -322,6 +322,18 @@ enum {
 
 enum { T_G2, T_S2, T_G3, T_S3, T_G1D, T_S1D, N_TABLES };
 
+/*
+ * One convolution's geometry. Its patches are (out_cells * taps) rows of c_in values; the
+ * transposed convolution that mirrors it maps (out_cells, c_out) maps back to (in_cells, c_in).
+ */
+typedef struct {
+    idx in_cells, c_in;    /* its input map */
+    idx out_cells, c_out;  /* its output map */
+    idx taps;              /* k * k */
+    Table gather;          /* per patch row: the input cell it reads */
+    Table scatter;         /* per input cell: the patch rows that read it */
+} Conv;
+
 #define N_DIMS 22
 
 typedef struct {
@@ -335,7 +347,8 @@ typedef struct {
     idx *tap_off;               /* (t1 * c0): offset of each conv1 patch entry in a padded image */
     idx *cell_off;              /* (n1): offset of each conv1 output cell's first tap */
     idx offset[N_SLOTS];
-    Table tables[N_TABLES];
+    Conv conv2, conv3;          /* deconv2 and deconv3 run them the other way round */
+    Conv up1;                   /* deconv1 the other way round: grid (1 channel) -> pooled cells */
 } Net;
 
 /* Saved activations of one sample, in floats (an int32 argmax counts as one float). */
@@ -421,6 +434,78 @@ typedef struct {
     float *scratch;        /* this thread's slice of the workspace */
 } Worker;
 
+/* out = relu(patches . w + bias) of ns input maps, the patches gathered into patches. */
+static void conv_forward(const Conv *c, idx ns, const float *in, const float *w,
+                         const float *bias, float *patches, float *out) {
+    const idx k = c->taps * c->c_in;
+    for (idx b = 0; b < ns; b++) {
+        gather_rows(patches + b * c->out_cells * k, in + b * c->in_cells * c->c_in, c->gather,
+                    c->out_cells * c->taps, c->c_in, NULL, 0);
+    }
+    gemm(ns * c->out_cells, c->c_out, k, matrix(patches, k, 1), w, c->c_out, out, c->c_out, bias,
+         0, 1);
+}
+
+/*
+ * The transposed convolution mirroring c on ns (out_cells, c_out) maps h: the products h . w
+ * (into prod), then each input cell the bias plus the products that land on it, ReLU if asked.
+ */
+static void deconv_forward(const Conv *c, idx ns, const float *h, const float *w,
+                           const float *bias, int relu, float *prod, float *out) {
+    const idx k = c->taps * c->c_in;
+    gemm(ns * c->out_cells, k, c->c_out, matrix(h, c->c_out, 1), w, k, prod, k, NULL, 0, 0);
+    for (idx b = 0; b < ns; b++) {
+        gather_rows(out + b * c->in_cells * c->c_in, prod + b * c->out_cells * k, c->scatter,
+                    c->in_cells, c->c_in, bias, relu);
+    }
+}
+
+/*
+ * The gradients of a product layer out = relu(in . w + b) over rows rows: grad (of out, made
+ * the gradient before the ReLU in place; no ReLU when out is NULL), then the bias (if g_b),
+ * the weight and the input: grad_in = grad . w^T with w_t = w^T.
+ */
+static void dense_backward(idx rows, idx k, idx n_out, const float *in, const float *out,
+                           float *grad, const float *w_t, float *g_w, float *g_b,
+                           float *grad_in) {
+    if (out != NULL) {
+        relu_grad(grad, out, rows * n_out);
+    }
+    if (g_b != NULL) {
+        column_sums(g_b, grad, rows, n_out);
+    }
+    gemm(k, n_out, rows, matrix(in, 1, k), grad, n_out, g_w, n_out, NULL, 0, 0);
+    gemm(rows, k, n_out, matrix(grad, n_out, 1), w_t, k, grad_in, k, NULL, 0, 0);
+}
+
+/* conv_forward's gradients: grad (of out) -> bias, weight, and grad_in (of in) via gpatch. */
+static void conv_backward(const Conv *c, idx ns, const float *patches, const float *out,
+                          float *grad, const float *w_t, float *g_w, float *g_b, float *gpatch,
+                          float *grad_in) {
+    const idx k = c->taps * c->c_in;
+    dense_backward(ns * c->out_cells, k, c->c_out, patches, out, grad, w_t, g_w, g_b, gpatch);
+    for (idx b = 0; b < ns; b++) {
+        gather_rows(grad_in + b * c->in_cells * c->c_in, gpatch + b * c->out_cells * k,
+                    c->scatter, c->in_cells, c->c_in, NULL, 0);
+    }
+}
+
+/*
+ * deconv_forward's gradients, from grad (of its output, after any ReLU's gradient): bias,
+ * weight, and grad_h (of h) via the gathered product gradients gprod.
+ */
+static void deconv_backward(const Conv *c, idx ns, const float *h, const float *grad,
+                            const float *w_t, float *g_w, float *g_b, float *gprod,
+                            float *grad_h) {
+    const idx k = c->taps * c->c_in;
+    column_sums(g_b, grad, ns * c->in_cells, c->c_in);
+    for (idx b = 0; b < ns; b++) {
+        gather_rows(gprod + b * c->out_cells * k, grad + b * c->in_cells * c->c_in, c->gather,
+                    c->out_cells * c->taps, c->c_in, NULL, 0);
+    }
+    dense_backward(ns * c->out_cells, c->c_out, k, h, NULL, gprod, w_t, g_w, NULL, grad_h);
+}
+
 /* rows[b * n1 + cell]: where conv1's patch row of cell starts in ns stored padded images. */
 static void image_rows(const Net *n, idx *rows, idx ns) {
     for (idx b = 0; b < ns; b++) {
@@ -478,43 +563,19 @@ static void forward_task(Pass *pass, idx member, idx s0, idx ns, float *scratch,
     for (idx i = 0; i < ns * sizes[S_H1]; i++) {
         v.at[S_H1][i] = v.at[S_H1][i] > 0.0f ? v.at[S_H1][i] : 0.0f;
     }
-    for (idx b = 0; b < ns; b++) {
-        gather_rows(v.at[S_PATCHES2] + b * sizes[S_PATCHES2], v.at[S_H1] + b * sizes[S_H1],
-                    n->tables[T_G2], n->n3 * n->t2, n->c1, NULL, 0);
-    }
-    gemm(ns * n->n3, n->c2, n->t2 * n->c1, matrix(v.at[S_PATCHES2], n->t2 * n->c1, 1), p + off[W2],
-         n->c2, v.at[S_H2], n->c2, p + off[B2], 0, 1);
-    for (idx b = 0; b < ns; b++) {
-        gather_rows(v.at[S_PATCHES3] + b * sizes[S_PATCHES3], v.at[S_H2] + b * sizes[S_H2],
-                    n->tables[T_G3], n->n4 * n->t3, n->c2, NULL, 0);
-    }
-    gemm(ns * n->n4, n->c3, n->t3 * n->c2, matrix(v.at[S_PATCHES3], n->t3 * n->c2, 1), p + off[W3],
-         n->c3, v.at[S_H3], n->c3, p + off[B3], 0, 1);
+    conv_forward(&n->conv2, ns, v.at[S_H1], p + off[W2], p + off[B2], v.at[S_PATCHES2],
+                 v.at[S_H2]);
+    conv_forward(&n->conv3, ns, v.at[S_H2], p + off[W3], p + off[B3], v.at[S_PATCHES3],
+                 v.at[S_H3]);
     const idx flat = n->n4 * n->c3;
     gemm(ns, n->fc, flat, matrix(v.at[S_H3], flat, 1), p + off[WF1], n->fc, v.at[S_F1], n->fc,
          p + off[BF1], 0, 1);
     gemm(ns, flat, n->fc, matrix(v.at[S_F1], n->fc, 1), p + off[WF2], flat, v.at[S_F2], flat,
          p + off[BF2], 0, 1);
-    /* Transposed convolutions: products, then the overlap sums onto the bias. */
-    gemm(ns * n->n4, n->t3 * n->c2, n->c3, matrix(v.at[S_F2], n->c3, 1), p + off[WD3],
-         n->t3 * n->c2, prod3, n->t3 * n->c2, NULL, 0, 0);
-    for (idx b = 0; b < ns; b++) {
-        gather_rows(v.at[S_H6] + b * sizes[S_H6], prod3 + b * n->n4 * n->t3 * n->c2,
-                    n->tables[T_S3], n->n3, n->c2, p + off[BD3], 1);
-    }
-    gemm(ns * n->n3, n->t2 * n->c1, n->c2, matrix(v.at[S_H6], n->c2, 1), p + off[WD2],
-         n->t2 * n->c1, prod2, n->t2 * n->c1, NULL, 0, 0);
-    for (idx b = 0; b < ns; b++) {
-        gather_rows(v.at[S_H7] + b * sizes[S_H7], prod2 + b * n->n3 * n->t2 * n->c1,
-                    n->tables[T_S2], n->n2, n->c1, p + off[BD2], 1);
-    }
-    gemm(ns * n->n2, n->t1, n->c1, matrix(v.at[S_H7], n->c1, 1), p + off[WD1], n->t1, prod1, n->t1,
-         NULL, 0, 0);
-    float *q = pass->q + (member * N + s0) * n->n0;
-    for (idx b = 0; b < ns; b++) {
-        gather_rows(q + b * n->n0, prod1 + b * n->n2 * n->t1, n->tables[T_S1D], n->n0, 1,
-                    p + off[BD1], 0);
-    }
+    deconv_forward(&n->conv3, ns, v.at[S_F2], p + off[WD3], p + off[BD3], 1, prod3, v.at[S_H6]);
+    deconv_forward(&n->conv2, ns, v.at[S_H6], p + off[WD2], p + off[BD2], 1, prod2, v.at[S_H7]);
+    deconv_forward(&n->up1, ns, v.at[S_H7], p + off[WD1], p + off[BD1], 0, prod1,
+                   pass->q + (member * N + s0) * n->n0);
 }
 
 /*
@@ -555,70 +616,23 @@ static void backward_task(Pass *pass, idx member, idx s0, idx ns, float *g, floa
     float *gpatch3 = gprod3;
     float *gpatch2 = gprod2;
 
-    /* deconv1 (no ReLU): bias, products on the pooled cells, weight, input. */
-    column_sums(g + off[BD1], gq, ns * n->n0, 1);
-    for (idx b = 0; b < ns; b++) {
-        gather_rows(gprod1 + b * n->n2 * n->t1, gq + b * n->n0, n->tables[T_G1D], n->n2 * n->t1,
-                    1, NULL, 0);
-    }
-    gemm(n->c1, n->t1, ns * n->n2, matrix(v.at[S_H7], 1, n->c1), gprod1, n->t1, g + off[WD1],
-         n->t1, NULL, 0, 0);
-    gemm(ns * n->n2, n->c1, n->t1, matrix(gprod1, n->t1, 1), wd1t, n->c1, grad_h7, n->c1, NULL, 0,
-         0);
+    /* The transposed convolutions (the last one without a ReLU), fc2 and fc1, conv3, conv2. */
+    deconv_backward(&n->up1, ns, v.at[S_H7], gq, wd1t, g + off[WD1], g + off[BD1], gprod1,
+                    grad_h7);
     relu_grad(grad_h7, v.at[S_H7], ns * sizes[S_H7]);
-    /* deconv2. */
-    column_sums(g + off[BD2], grad_h7, ns * n->n2, n->c1);
-    for (idx b = 0; b < ns; b++) {
-        gather_rows(gprod2 + b * n->n3 * n->t2 * n->c1, grad_h7 + b * sizes[S_H7],
-                    n->tables[T_G2], n->n3 * n->t2, n->c1, NULL, 0);
-    }
-    gemm(n->c2, n->t2 * n->c1, ns * n->n3, matrix(v.at[S_H6], 1, n->c2), gprod2, n->t2 * n->c1,
-         g + off[WD2], n->t2 * n->c1, NULL, 0, 0);
-    gemm(ns * n->n3, n->c2, n->t2 * n->c1, matrix(gprod2, n->t2 * n->c1, 1), wd2t, n->c2, grad_h6,
-         n->c2, NULL, 0, 0);
+    deconv_backward(&n->conv2, ns, v.at[S_H6], grad_h7, wd2t, g + off[WD2], g + off[BD2], gprod2,
+                    grad_h6);
     relu_grad(grad_h6, v.at[S_H6], ns * sizes[S_H6]);
-    /* deconv3 (its input is fc2's output seen as an (n4, c3) map). */
-    column_sums(g + off[BD3], grad_h6, ns * n->n3, n->c2);
-    for (idx b = 0; b < ns; b++) {
-        gather_rows(gprod3 + b * n->n4 * n->t3 * n->c2, grad_h6 + b * sizes[S_H6],
-                    n->tables[T_G3], n->n4 * n->t3, n->c2, NULL, 0);
-    }
-    gemm(n->c3, n->t3 * n->c2, ns * n->n4, matrix(v.at[S_F2], 1, n->c3), gprod3, n->t3 * n->c2,
-         g + off[WD3], n->t3 * n->c2, NULL, 0, 0);
-    gemm(ns * n->n4, n->c3, n->t3 * n->c2, matrix(gprod3, n->t3 * n->c2, 1), wd3t, n->c3, grad_f2,
-         n->c3, NULL, 0, 0);
-    /* fc2, fc1. */
-    relu_grad(grad_f2, v.at[S_F2], ns * flat);
-    column_sums(g + off[BF2], grad_f2, ns, flat);
-    gemm(n->fc, flat, ns, matrix(v.at[S_F1], 1, n->fc), grad_f2, flat, g + off[WF2], flat, NULL, 0,
-         0);
-    gemm(ns, n->fc, flat, matrix(grad_f2, flat, 1), wf2t, n->fc, grad_f1, n->fc, NULL, 0, 0);
-    relu_grad(grad_f1, v.at[S_F1], ns * n->fc);
-    column_sums(g + off[BF1], grad_f1, ns, n->fc);
-    gemm(flat, n->fc, ns, matrix(v.at[S_H3], 1, flat), grad_f1, n->fc, g + off[WF1], n->fc, NULL,
-         0, 0);
-    gemm(ns, flat, n->fc, matrix(grad_f1, n->fc, 1), wf1t, flat, grad_h3, flat, NULL, 0, 0);
-    /* conv3, conv2: ReLU, bias, weight, patches, overlap sums back onto the input map. */
-    relu_grad(grad_h3, v.at[S_H3], ns * flat);
-    column_sums(g + off[B3], grad_h3, ns * n->n4, n->c3);
-    gemm(n->t3 * n->c2, n->c3, ns * n->n4, matrix(v.at[S_PATCHES3], 1, n->t3 * n->c2), grad_h3,
-         n->c3, g + off[W3], n->c3, NULL, 0, 0);
-    gemm(ns * n->n4, n->t3 * n->c2, n->c3, matrix(grad_h3, n->c3, 1), w3t, n->t3 * n->c2, gpatch3,
-         n->t3 * n->c2, NULL, 0, 0);
-    for (idx b = 0; b < ns; b++) {
-        gather_rows(grad_h2 + b * sizes[S_H2], gpatch3 + b * n->n4 * n->t3 * n->c2,
-                    n->tables[T_S3], n->n3, n->c2, NULL, 0);
-    }
-    relu_grad(grad_h2, v.at[S_H2], ns * sizes[S_H2]);
-    column_sums(g + off[B2], grad_h2, ns * n->n3, n->c2);
-    gemm(n->t2 * n->c1, n->c2, ns * n->n3, matrix(v.at[S_PATCHES2], 1, n->t2 * n->c1), grad_h2,
-         n->c2, g + off[W2], n->c2, NULL, 0, 0);
-    gemm(ns * n->n3, n->t2 * n->c1, n->c2, matrix(grad_h2, n->c2, 1), w2t, n->t2 * n->c1, gpatch2,
-         n->t2 * n->c1, NULL, 0, 0);
-    for (idx b = 0; b < ns; b++) {
-        gather_rows(grad_h1 + b * sizes[S_H1], gpatch2 + b * n->n3 * n->t2 * n->c1,
-                    n->tables[T_S2], n->n2, n->c1, NULL, 0);
-    }
+    deconv_backward(&n->conv3, ns, v.at[S_F2], grad_h6, wd3t, g + off[WD3], g + off[BD3], gprod3,
+                    grad_f2);
+    dense_backward(ns, n->fc, flat, v.at[S_F1], v.at[S_F2], grad_f2, wf2t, g + off[WF2],
+                   g + off[BF2], grad_f1);
+    dense_backward(ns, flat, n->fc, v.at[S_H3], v.at[S_F1], grad_f1, wf1t, g + off[WF1],
+                   g + off[BF1], grad_h3);
+    conv_backward(&n->conv3, ns, v.at[S_PATCHES3], v.at[S_H3], grad_h3, w3t, g + off[W3],
+                  g + off[B3], gpatch3, grad_h2);
+    conv_backward(&n->conv2, ns, v.at[S_PATCHES2], v.at[S_H2], grad_h2, w2t, g + off[W2],
+                  g + off[B2], gpatch2, grad_h1);
     /* conv1: ReLU, max-pool, bias, weight (the observations need no gradient). */
     relu_grad(grad_h1, v.at[S_H1], ns * sizes[S_H1]);
     memset(grad_z1, 0, (size_t)(ns * n->n1 * n->c1) * sizeof(float));
@@ -767,11 +781,17 @@ static PyObject *net_new(PyObject *self, PyObject *args) {
     for (int i = 0; i < N_SLOTS; i++) {
         n->offset[i] = PyLong_AsSsize_t(PyTuple_GET_ITEM(offsets, i));
     }
+    Table t[N_TABLES];
     for (int i = 0; i < N_TABLES; i++) {
-        n->tables[i].entries =
-            (const int32_t *)PyLong_AsSsize_t(PyTuple_GET_ITEM(tables, 2 * i));
-        n->tables[i].width = PyLong_AsSsize_t(PyTuple_GET_ITEM(tables, 2 * i + 1));
+        t[i].entries = (const int32_t *)PyLong_AsSsize_t(PyTuple_GET_ITEM(tables, 2 * i));
+        t[i].width = PyLong_AsSsize_t(PyTuple_GET_ITEM(tables, 2 * i + 1));
     }
+    const Conv conv2 = {n->n2, n->c1, n->n3, n->c2, n->t2, t[T_G2], t[T_S2]};
+    const Conv conv3 = {n->n3, n->c2, n->n4, n->c3, n->t3, t[T_G3], t[T_S3]};
+    const Conv up1 = {n->n0, 1, n->n2, n->c1, n->t1, t[T_G1D], t[T_S1D]};
+    n->conv2 = conv2;
+    n->conv3 = conv3;
+    n->up1 = up1;
     if (PyErr_Occurred()) {
         free_net(n);
         return NULL;
