@@ -242,6 +242,13 @@ def test_forward_vjp_refuses_parameters_changed_before_its_product():
         vjp(torch.ones(1, 2, 400))
 
 
+def test_forward_vjp_refuses_a_gradient_of_another_shape():
+    net = QNet((20, 20), 3, backend="im2col")
+    _, vjp = net.forward_vjp(torch.rand(1, 2, 3, 20, 20))
+    with pytest.raises(QNetError, match="shape"):
+        vjp(torch.ones(1, 3, 400))
+
+
 def test_im2col_backward_runs_once_per_forward_pass():
     # Its saved activations are handed back to the next pass after the first backward.
     net = QNet((20, 20), 3, backend="im2col")

@@ -446,6 +446,11 @@ class QNet(nn.Module):
                 nonlocal saved
                 if saved is None:
                     raise QNetError("a forward_vjp product can be taken once")
+                if grad_q.shape != q.shape:
+                    raise QNetError(
+                        f"a gradient of shape {tuple(grad_q.shape)} for Q-values of shape "
+                        f"{tuple(q.shape)}"
+                    )
                 if params._version != version:
                     raise QNetError("the parameters changed between forward_vjp and its product")
                 grad = self._plan.backward(params, saved, grad_q, threads)
