@@ -988,10 +988,6 @@ static PyObject *masked_argmax(PyObject *self, PyObject *args) {
     Py_RETURN_TRUE;
 }
 
-static PyObject *has_avx2(PyObject *self, PyObject *args) {
-    return PyBool_FromLong(gemm != gemm_plain);
-}
-
 static PyMethodDef methods[] = {
     {"net_new", net_new, METH_VARARGS,
      "net_new(dims, offsets, tables): the compiled network (a capsule; the caller keeps the "
@@ -1006,7 +1002,6 @@ static PyMethodDef methods[] = {
      "backward(net, workspace, member_params, saved, grad_q, grad, samples, threads)."},
     {"masked_argmax", masked_argmax, METH_VARARGS,
      "masked_argmax(q, mask, out, rows, cells) -> False if a row has no free cell."},
-    {"has_avx2", has_avx2, METH_NOARGS, "Whether the products use the AVX2/FMA kernel."},
     {NULL, NULL, 0, NULL},
 };
 
