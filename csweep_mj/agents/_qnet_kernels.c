@@ -180,14 +180,6 @@ typedef struct {
 static void gather_rows(float *dst, const float *src, Table table, idx n_rows, idx row_len,
                         const float *bias, int relu) {
     const idx width = table.width;
-    if (row_len == 1 && width == 1 && bias == NULL && !relu) {
-        /* A plain gather of single values (the first layer's patches). */
-        for (idx j = 0; j < n_rows; j++) {
-            const int32_t from = table.entries[j];
-            dst[j] = from >= 0 ? src[from] : 0.0f;
-        }
-        return;
-    }
     if (row_len == 1) {
         for (idx j = 0; j < n_rows; j++) {
             const int32_t *e = table.entries + j * width;
@@ -390,10 +382,43 @@ static idx scratch_per_sample(const Net *n) {
     return forward > backward ? forward : backward;
 }
 
-/* Floats of the transposed weights the backward pass multiplies by. */
+/* The weights the backward pass multiplies by transposed, in the order they are stored. */
+enum { X_WD1, X_WD2, X_WD3, X_WF2, X_WF1, X_W3, X_W2, N_TRANSPOSED };
+
+/* Transposed weight i: its parameter slot and the (rows, cols) of the weight itself. */
+static void transposed_shape(const Net *n, int i, int *slot, idx *rows, idx *cols) {
+    const idx flat = n->n4 * n->c3;
+    const int slots[N_TRANSPOSED] = {WD1, WD2, WD3, WF2, WF1, W3, W2};
+    const idx r[N_TRANSPOSED] = {n->c1, n->c2, n->c3, n->fc, flat, n->t3 * n->c2, n->t2 * n->c1};
+    const idx c[N_TRANSPOSED] = {n->t1, n->t2 * n->c1, n->t3 * n->c2, flat, n->fc, n->c3, n->c2};
+    *slot = slots[i];
+    *rows = r[i];
+    *cols = c[i];
+}
+
+/* Floats of all transposed weights. */
 static idx transposed_size(const Net *n) {
-    return n->c1 * n->t1 + n->c2 * n->t2 * n->c1 + n->c3 * n->t3 * n->c2 +
-           2 * n->fc * n->n4 * n->c3 + n->c3 * n->t3 * n->c2 + n->c2 * n->t2 * n->c1;
+    idx total = 0;
+    for (int i = 0; i < N_TRANSPOSED; i++) {
+        int slot;
+        idx rows, cols;
+        transposed_shape(n, i, &slot, &rows, &cols);
+        total += rows * cols;
+    }
+    return total;
+}
+
+/* Each transposed weight of member parameters p into wt, and where each one starts (at). */
+static void transpose_weights(const Net *n, const float *p, float *wt,
+                              const float *at[N_TRANSPOSED]) {
+    for (int i = 0; i < N_TRANSPOSED; i++) {
+        int slot;
+        idx rows, cols;
+        transposed_shape(n, i, &slot, &rows, &cols);
+        transpose(wt, p + n->offset[slot], rows, cols);
+        at[i] = wt;
+        wt += rows * cols;
+    }
 }
 
 typedef struct {
@@ -580,10 +605,10 @@ static void forward_task(Pass *pass, idx member, idx s0, idx ns, float *scratch,
 
 /*
  * The gradient of one member's parameters from samples [s0, s0 + ns) into g (P floats, every
- * value written), given the transposed weights wt of that member.
+ * value written), given the transposed weights wt of that member (by X_ index).
  */
 static void backward_task(Pass *pass, idx member, idx s0, idx ns, float *g, float *scratch,
-                          const float *wt, idx *cell_rows) {
+                          const float *const wt[N_TRANSPOSED], idx *cell_rows) {
     const Net *n = pass->net;
     const idx *off = n->offset;
     const idx N = pass->samples;
@@ -592,14 +617,6 @@ static void backward_task(Pass *pass, idx member, idx s0, idx ns, float *g, floa
     saved_sizes(n, sizes);
     SavedView v = saved_view(n, pass->saved + member * N * saved_per_sample(n), N, s0);
     const float *gq = pass->grad_q + (member * N + s0) * n->n0;
-    /* Transposed weights, in transposed_size's order. */
-    const float *wd1t = wt;
-    const float *wd2t = wd1t + n->c1 * n->t1;
-    const float *wd3t = wd2t + n->c2 * n->t2 * n->c1;
-    const float *wf2t = wd3t + n->c3 * n->t3 * n->c2;
-    const float *wf1t = wf2t + n->fc * flat;
-    const float *w3t = wf1t + n->fc * flat;
-    const float *w2t = w3t + n->c3 * n->t3 * n->c2;
     /* Temporaries. */
     float *gprod1 = scratch;
     float *grad_h7 = gprod1 + ns * n->n2 * n->t1;
@@ -617,21 +634,21 @@ static void backward_task(Pass *pass, idx member, idx s0, idx ns, float *g, floa
     float *gpatch2 = gprod2;
 
     /* The transposed convolutions (the last one without a ReLU), fc2 and fc1, conv3, conv2. */
-    deconv_backward(&n->up1, ns, v.at[S_H7], gq, wd1t, g + off[WD1], g + off[BD1], gprod1,
+    deconv_backward(&n->up1, ns, v.at[S_H7], gq, wt[X_WD1], g + off[WD1], g + off[BD1], gprod1,
                     grad_h7);
     relu_grad(grad_h7, v.at[S_H7], ns * sizes[S_H7]);
-    deconv_backward(&n->conv2, ns, v.at[S_H6], grad_h7, wd2t, g + off[WD2], g + off[BD2], gprod2,
-                    grad_h6);
+    deconv_backward(&n->conv2, ns, v.at[S_H6], grad_h7, wt[X_WD2], g + off[WD2], g + off[BD2],
+                    gprod2, grad_h6);
     relu_grad(grad_h6, v.at[S_H6], ns * sizes[S_H6]);
-    deconv_backward(&n->conv3, ns, v.at[S_F2], grad_h6, wd3t, g + off[WD3], g + off[BD3], gprod3,
-                    grad_f2);
-    dense_backward(ns, n->fc, flat, v.at[S_F1], v.at[S_F2], grad_f2, wf2t, g + off[WF2],
+    deconv_backward(&n->conv3, ns, v.at[S_F2], grad_h6, wt[X_WD3], g + off[WD3], g + off[BD3],
+                    gprod3, grad_f2);
+    dense_backward(ns, n->fc, flat, v.at[S_F1], v.at[S_F2], grad_f2, wt[X_WF2], g + off[WF2],
                    g + off[BF2], grad_f1);
-    dense_backward(ns, flat, n->fc, v.at[S_H3], v.at[S_F1], grad_f1, wf1t, g + off[WF1],
+    dense_backward(ns, flat, n->fc, v.at[S_H3], v.at[S_F1], grad_f1, wt[X_WF1], g + off[WF1],
                    g + off[BF1], grad_h3);
-    conv_backward(&n->conv3, ns, v.at[S_PATCHES3], v.at[S_H3], grad_h3, w3t, g + off[W3],
+    conv_backward(&n->conv3, ns, v.at[S_PATCHES3], v.at[S_H3], grad_h3, wt[X_W3], g + off[W3],
                   g + off[B3], gpatch3, grad_h2);
-    conv_backward(&n->conv2, ns, v.at[S_PATCHES2], v.at[S_H2], grad_h2, w2t, g + off[W2],
+    conv_backward(&n->conv2, ns, v.at[S_PATCHES2], v.at[S_H2], grad_h2, wt[X_W2], g + off[W2],
                   g + off[B2], gpatch2, grad_h1);
     /* conv1: ReLU, max-pool, bias, weight (the observations need no gradient). */
     relu_grad(grad_h1, v.at[S_H1], ns * sizes[S_H1]);
@@ -648,25 +665,6 @@ static void backward_task(Pass *pass, idx member, idx s0, idx ns, float *g, floa
     const Operand patches1_t = {v.at[S_IMAGE], 0, 0, n->tap_off, cell_rows};
     gemm(n->t1 * n->c0, n->c1, ns * n->n1, patches1_t, grad_z1, n->c1, g + off[W1], n->c1, NULL,
          0, 0);
-}
-
-/* The transposed weights of one member, in transposed_size's order. */
-static void transpose_weights(const Net *n, const float *p, float *wt) {
-    const idx *off = n->offset;
-    const idx flat = n->n4 * n->c3;
-    transpose(wt, p + off[WD1], n->c1, n->t1);
-    wt += n->c1 * n->t1;
-    transpose(wt, p + off[WD2], n->c2, n->t2 * n->c1);
-    wt += n->c2 * n->t2 * n->c1;
-    transpose(wt, p + off[WD3], n->c3, n->t3 * n->c2);
-    wt += n->c3 * n->t3 * n->c2;
-    transpose(wt, p + off[WF2], n->fc, flat);
-    wt += n->fc * flat;
-    transpose(wt, p + off[WF1], flat, n->fc);
-    wt += n->fc * flat;
-    transpose(wt, p + off[W3], n->t3 * n->c2, n->c3);
-    wt += n->c3 * n->t3 * n->c2;
-    transpose(wt, p + off[W2], n->t2 * n->c1, n->c2);
 }
 
 /*
@@ -689,8 +687,9 @@ static void *worker(void *arg) {
     float *scratch = ((Worker *)arg)->scratch;
     const Net *n = pass->net;
     const idx tasks = pass->members * pass->chunks;
-    float *wt = scratch + CHUNK * (scratch_per_sample(n) + saved_per_sample(n));
-    idx *cell_rows = (idx *)(wt + transposed_size(n) + (transposed_size(n) & 1));
+    float *transposed = scratch + CHUNK * (scratch_per_sample(n) + saved_per_sample(n));
+    idx *cell_rows = (idx *)(transposed + transposed_size(n) + (transposed_size(n) & 1));
+    const float *wt[N_TRANSPOSED];
     idx wt_member = -1;
     for (;;) {
         const idx task = __atomic_fetch_add(&pass->next_task, 1, __ATOMIC_SEQ_CST);
@@ -705,7 +704,7 @@ static void *worker(void *arg) {
             continue;
         }
         if (wt_member != member) {
-            transpose_weights(n, pass->params[member], wt);
+            transpose_weights(n, pass->params[member], transposed, wt);
             wt_member = member;
         }
         float *g = chunk == 0 ? pass->grad + member * n->n_params
@@ -853,8 +852,15 @@ static PyObject *workspace_floats(PyObject *self, PyObject *args) {
                               partial);
 }
 
-/* The parameter address of every member, from a tuple of integers (PyMem_Free it). */
-static const float **member_params(PyObject *addresses) {
+/*
+ * A pass's network (from its capsule) and the parameter address of every member (from a tuple
+ * of integers; PyMem_Free it), or NULL with an exception set.
+ */
+static const float **pass_inputs(PyObject *capsule, PyObject *addresses, const Net **net) {
+    *net = get_net(capsule);
+    if (*net == NULL) {
+        return NULL;
+    }
     const Py_ssize_t members = PyTuple_GET_SIZE(addresses);
     const float **params = PyMem_Malloc((size_t)(members > 0 ? members : 1) * sizeof(*params));
     if (params == NULL) {
@@ -879,8 +885,8 @@ static PyObject *forward(PyObject *self, PyObject *args) {
                           &obs, &q, &saved, &groups, &samples, &threads)) {
         return NULL;
     }
-    const Net *n = get_net(capsule);
-    const float **params = n != NULL ? member_params(addresses) : NULL;
+    const Net *n;
+    const float **params = pass_inputs(capsule, addresses, &n);
     if (params == NULL) {
         return NULL;
     }
@@ -911,8 +917,8 @@ static PyObject *backward(PyObject *self, PyObject *args) {
                           &saved, &grad_q, &grad, &samples, &threads)) {
         return NULL;
     }
-    const Net *n = get_net(capsule);
-    const float **params = n != NULL ? member_params(addresses) : NULL;
+    const Net *n;
+    const float **params = pass_inputs(capsule, addresses, &n);
     if (params == NULL) {
         return NULL;
     }
