@@ -402,7 +402,7 @@ class QNet(nn.Module):
         """
         parts = [self.params] if params is None else [params] if torch.is_tensor(params) else params
         for part in parts:
-            self._check_inputs(obs, part, divides=False)
+            self._check_params(part)
         members = sum(int(part.shape[0]) for part in parts)
         self._check_groups(obs, members)
         compiled = self.backend_for(obs.device) == "im2col"
@@ -435,7 +435,8 @@ class QNet(nn.Module):
         Raises:
             QNetError: ``obs`` of the wrong shape.
         """
-        self._check_inputs(obs, self.params)
+        self._check_params(self.params)
+        self._check_groups(obs, self.members)
         if self.backend_for(obs.device) == "im2col":
             threads = self._threads()
             params = self.params.detach()
@@ -454,7 +455,6 @@ class QNet(nn.Module):
                 if params._version != version:
                     raise QNetError("the parameters changed between forward_vjp and its product")
                 grad = self._plan.backward(params, saved, grad_q, threads)
-                self._plan.release(saved)
                 saved = None
                 return grad
 
@@ -465,14 +465,12 @@ class QNet(nn.Module):
 
     # -- im2col backend ------------------------------------------------------------------------
 
-    def _check_inputs(self, obs: Tensor, params: Tensor, divides: bool = True) -> None:
+    def _check_params(self, params: Tensor) -> None:
         if params.dim() != 2 or params.shape[1] != self.layout.size:
             raise QNetError(
                 f"parameters of shape {tuple(params.shape)} do not fit the network "
                 f"(want (K, {self.layout.size}))"
             )
-        if divides:
-            self._check_groups(obs, int(params.shape[0]))
 
     def _check_groups(self, obs: Tensor, members: int) -> None:
         expected = (self.in_channels, *self.grid_shape)
@@ -751,13 +749,9 @@ class _Im2colPlan:
             kernel(self._net, self._workspace.data_ptr(), *args)
 
     def _activations(self, floats: int) -> Tensor:
-        """A buffer for a forward pass's saved activations (the last released one if it fits)."""
+        """A buffer for a forward pass's saved activations (the last consumed one if it fits)."""
         spare, self._spare_activations = self._spare_activations, None
         return spare if spare is not None and spare.numel() == floats else torch.empty(floats)
-
-    def release(self, activations: Tensor) -> None:
-        """Hands back the activations of a pass whose backward has run (for the next pass)."""
-        self._spare_activations = activations
 
     def forward(
         self, params: Sequence[Tensor], obs: Tensor, keep: bool, threads: int
@@ -791,7 +785,11 @@ class _Im2colPlan:
         return q, saved
 
     def backward(self, params: Tensor, saved: Tensor, grad_q: Tensor, threads: int) -> Tensor:
-        """``(K, P)`` gradient of ``params`` given the ``(K, N, H*W)`` gradient ``grad_q``."""
+        """``(K, P)`` gradient of ``params`` given the ``(K, N, H*W)`` gradient ``grad_q``.
+
+        Consumes ``saved``: it becomes the buffer of the next forward pass that saves (do not
+        run backward on it again).
+        """
         members, n = grad_q.shape[:2]
         grad = torch.empty(members, self.n_params)
         self._run(
@@ -804,6 +802,7 @@ class _Im2colPlan:
             threads,
             sizes=(members, n, threads),
         )
+        self._spare_activations = saved
         return grad
 
 
@@ -845,9 +844,11 @@ class _Im2colFunction(torch.autograd.Function):
             raise QNetError("the im2col backend's backward runs once per forward pass")
         (params,) = ctx.saved_tensors
         grad = ctx.plan.backward(params.detach(), ctx.activations, grad_q, ctx.threads)
-        ctx.plan.release(ctx.activations)
         ctx.activations = None
         return grad, None, None, None
+
+
+_NO_FREE_CELL = "a free-cell mask has no free cell"
 
 
 def masked_argmax(q: Tensor, free: Tensor) -> Tensor:
@@ -872,7 +873,6 @@ def masked_argmax(q: Tensor, free: Tensor) -> Tensor:
         raise QNetError(f"the free-cell mask must be bool, got {free.dtype}")
     if free.shape[-1] != q.shape[-1]:
         raise QNetError(f"mask of {free.shape[-1]} cells for Q-values of {q.shape[-1]} cells")
-    no_free = QNetError("a free-cell mask has no free cell")
     mask = free.expand_as(q)
     if q.device.type == "cpu" and q.dtype == torch.float32 and free.device.type == "cpu":
         values, mask = q.contiguous(), mask.contiguous()
@@ -881,10 +881,10 @@ def masked_argmax(q: Tensor, free: Tensor) -> Tensor:
         if not _qnet_kernels.masked_argmax(
             values.data_ptr(), mask.data_ptr(), best.data_ptr(), best.numel(), cells
         ):
-            raise no_free
+            raise QNetError(_NO_FREE_CELL)
         return best
     if not bool(mask.any(dim=-1).all()):
-        raise no_free
+        raise QNetError(_NO_FREE_CELL)
     scores = torch.where(
         mask, torch.nan_to_num(q, nan=-math.inf, posinf=math.inf, neginf=-math.inf), -math.inf
     )

@@ -581,23 +581,22 @@ class TensorBatch:
         cls,
         batches: Sequence[ReplayBatch],
         device: torch.device,
-        stacked: Mapping[str, np.ndarray] | None = None,
+        stacked: Mapping[str, Tensor] | None = None,
     ) -> TensorBatch:
         """One ``ReplayBatch`` per member, stacked and moved to ``device``.
 
         Args:
             batches: the members' batches.
             device: where the tensors go.
-            stacked: fields already stacked (e.g. observations decoded into one array), by name.
+            stacked: fields already stacked on ``device`` (e.g. observations decoded into the
+                network's input array), by name.
         """
         stacked = {} if stacked is None else stacked
         return cls(
             **{
-                f.name: torch.from_numpy(
-                    stacked[f.name]
-                    if f.name in stacked
-                    else np.stack([getattr(b, f.name) for b in batches])
-                ).to(device)
+                f.name: stacked[f.name]
+                if f.name in stacked
+                else torch.from_numpy(np.stack([getattr(b, f.name) for b in batches])).to(device)
                 for f in fields(ReplayBatch)
             }
         )
@@ -1155,12 +1154,12 @@ class GroupTrainer:
             for k, inst in enumerate(members):
                 inputs[k, 0] = inst.obs
                 drawn.append(inst.buffer.sample(inst.rng, cfg.batch_size, obs[k], inputs[k, 1:]))
+            states = torch.from_numpy(obs).to(self.device)
+            network_inputs = torch.from_numpy(inputs).to(self.device)
             batch = TensorBatch.stack(
-                drawn, self.device, {"obs": obs, "next_obs": inputs[:, 1:]}
+                drawn, self.device, {"obs": states, "next_obs": network_inputs[:, 1:]}
             )
-            q_online, q_target = next_state_values(
-                self.net, self.target, torch.from_numpy(inputs).to(self.device)
-            )
+            q_online, q_target = next_state_values(self.net, self.target, network_inputs)
             q_now = q_online[:, 0]
         else:
             obs_now = torch.from_numpy(np.stack([inst.obs for inst in members])).to(self.device)

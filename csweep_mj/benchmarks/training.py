@@ -58,14 +58,9 @@ def _trainer(tmp: str, members: int, **overrides: object) -> GroupTrainer:
 def _training_steps_per_s(members: int, steps: int, repeats: int, **overrides: object) -> float:
     """Training steps per second, summed over ``members`` instances trained as one group."""
     with TemporaryDirectory() as tmp:
-        return _steps_per_s(_trainer(tmp, members, **overrides), steps, repeats)
-
-
-def _steps_per_s(trainer: GroupTrainer, steps: int, repeats: int) -> float:
-    """Training steps per second of ``trainer``, summed over its instances."""
-    members = len(trainer.instances)
-    with trainer.cpu_threads():
-        return steps * members / median_seconds(lambda: trainer.train_steps(steps), repeats)
+        trainer = _trainer(tmp, members, **overrides)
+        with trainer.cpu_threads():
+            return steps * members / median_seconds(lambda: trainer.train_steps(steps), repeats)
 
 
 def _forward_ms(net: QNet, batch: int, repeats: int) -> float:
