@@ -212,6 +212,50 @@ def test_im2col_backend_over_many_sample_chunks_matches_torch_for_any_thread_cou
         assert torch.equal(q, runs[0][0]) and torch.equal(grad, runs[0][1])
 
 
+def gridworld_like_states(samples: int, grid_shape: tuple[int, int], seed: int) -> torch.Tensor:
+    """(samples, 3, H, W) states shaped like the gridworld's: one obstacle grid shared by every
+    sample, a one-hot robot cell, and a sparse uncertainty channel with values in (0, 1]."""
+    gen = torch.Generator().manual_seed(seed)
+    n_cells = math.prod(grid_shape)
+    obs = torch.zeros(samples, 3, n_cells)
+    obs[:, 0] = (torch.rand(n_cells, generator=gen) < 0.3).float()
+    obs[torch.arange(samples), 1, torch.randint(0, n_cells, (samples,), generator=gen)] = 1.0
+    seen = torch.rand(samples, n_cells, generator=gen) < 0.25
+    obs[:, 2] = torch.where(seen, torch.rand(samples, n_cells, generator=gen) + 1e-3, 0.0)
+    return obs.view(samples, 3, *grid_shape)
+
+
+@pytest.mark.parametrize(("config", "grid_shape"), [(GRID20_CONFIG, (20, 20)), (SMALL, (13, 9))])
+def test_im2col_backend_on_gridworld_like_states_matches_torch(config, grid_shape):
+    # A shared obstacle grid and a one-hot robot channel take the first layer's shortcuts.
+    obs = torch.stack([gridworld_like_states(37, grid_shape, seed) for seed in (8, 9)])
+    weights = torch.rand(2, 37, math.prod(grid_shape), generator=torch.Generator().manual_seed(5))
+    net = QNet(grid_shape, 3, config, seeds=(6, 7), backend="im2col")
+    q = net(obs)
+    (grad,) = torch.autograd.grad((q * weights).sum(), net.params)
+    want = torch.stack([reference_q(net, net.params[k], obs[k]) for k in range(2)])
+    (want_grad,) = torch.autograd.grad((want * weights).sum(), net.params)
+    torch.testing.assert_close(q, want, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(grad, want_grad, rtol=1e-4, atol=1e-5)
+
+
+def test_im2col_values_do_not_depend_on_the_other_samples_of_a_batch():
+    state = gridworld_like_states(1, (20, 20), 10)
+    uncertainty = state[0, 2].view(-1)
+    uncertainty[uncertainty.nonzero()[5:, 0]] = 0.0  # 5 cells: this channel goes the sparse way too
+    other_map = gridworld_like_states(1, (20, 20), 11)  # another obstacle grid
+    dense = torch.rand(1, 3, 20, 20, generator=torch.Generator().manual_seed(12))
+    net = QNet((20, 20), 3, seeds=(13,), backend="im2col")
+    with torch.no_grad():
+        alone = net(state[None])[0, 0]
+        for batch, position in (
+            (torch.cat([state, state]), 1),  # a repeated obstacle grid: its sums are copied
+            (torch.cat([other_map, state]), 1),  # an obstacle grid unlike the previous one
+            (torch.cat([state, dense]), 0),  # channels too full for the sparse way
+        ):
+            assert torch.equal(net(batch[None])[0, position], alone)
+
+
 @pytest.mark.parametrize("backend", ["im2col", "conv"])
 def test_forward_vjp_gives_the_values_and_gradient_of_autograd(backend):
     net = QNet((13, 9), 3, SMALL, seeds=(1, 2), backend=backend)

@@ -5,8 +5,9 @@
  *
  * Layers (per member, per sample; activations channels-last, a map is (cells, channels)):
  *
- *   conv1: product + bias of the patches of the zero-padded observation (read in place
- *          through offset tables) -> max-pool -> ReLU
+ *   conv1: bias + products of the patches of the zero-padded observation (read in place
+ *          through offset tables), channel by channel with shortcuts for a repeated obstacle
+ *          grid and a one-hot channel (conv1_forward) -> max-pool -> ReLU
  *   conv2, conv3: patches -> product + bias -> ReLU
  *   fc1, fc2: product + bias -> ReLU
  *   deconv3, deconv2: product -> overlap sums onto the output cells + bias -> ReLU
@@ -336,8 +337,11 @@ typedef struct {
     idx n_params;
     idx h0, w0, k1, s1, p1;     /* the input's side; conv1's kernel, stride and padding */
     idx hp, wp;                 /* the input's side with conv1's zero padding */
-    idx *tap_off;               /* (t1 * c0): offset of each conv1 patch entry in a padded image */
+    idx *tap_off;               /* (c0 * t1): offset of each conv1 patch entry in a padded image,
+                                   channel by channel */
     idx *cell_off;              /* (n1): offset of each conv1 output cell's first tap */
+    Table spread;               /* per padded-image cell (hp * wp): the (output cell, tap) pairs
+                                   of conv1 that read it, as (cell * c1, tap * c0 * c1) */
     idx offset[N_SLOTS];
     Conv conv2, conv3;          /* deconv2 and deconv3 run them the other way round */
     Conv up1;                   /* deconv1 the other way round: grid (1 channel) -> pooled cells */
@@ -531,6 +535,182 @@ static void deconv_backward(const Conv *c, idx ns, const float *h, const float *
     dense_backward(ns * c->out_cells, c->c_out, k, h, NULL, gprod, w_t, g_w, NULL, grad_h);
 }
 
+/*
+ * conv1 works channel by channel, in channel order, each adding its products to the bias:
+ *
+ * - the first channel (the obstacle grid) is usually the same in every sample of a member, and
+ *   a sample whose first channel equals the previous sample's copies its partial sums;
+ * - a channel with at most t1 non-zero cells in every sample (the robot's one-hot cell) adds
+ *   the products of its non-zero cells only, each to the conv1 cells that read it;
+ * - any other channel is one product over the patches of the zero-padded images.
+ *
+ * Every way adds, to each output value, the same fused multiply-adds in the same order (an
+ * increasing image cell is an increasing tap), leaving out only products by zero, so no value
+ * depends on the way a channel went nor on the other samples of the chunk.
+ */
+static int few_nonzero(const Net *n, const float *images, idx ns, idx c) {
+    const idx padded = n->hp * n->wp;
+    for (idx b = 0; b < ns; b++) {
+        const float *x = images + (b * n->c0 + c) * padded;
+        idx nonzero = 0;
+        for (idx i = 0; i < padded; i++) {
+            nonzero += x[i] != 0.0f;
+        }
+        if (nonzero > n->t1) {
+            return 0;
+        }
+    }
+    return 1;
+}
+
+/* Whether padded image b's channel c equals image b - 1's. */
+static int same_channel_as_previous(const Net *n, const float *images, idx b, idx c) {
+    const idx padded = n->hp * n->wp;
+    const float *x = images + (b * n->c0 + c) * padded;
+    return memcmp(x, x - n->c0 * padded, (size_t)padded * sizeof(float)) == 0;
+}
+
+/*
+ * For every non-zero cell of channel c of ns padded images (in image order) and every
+ * (output cell, tap) pair of conv1 that reads it: dst row += value * src row (c1 values, one
+ * fused multiply-add each). Forward (weight_to_cells): src is the weight, by row tap * c0 + c,
+ * and dst the output, by row b * n1 + cell; backward the other way round, from the output
+ * gradient to the weight gradient.
+ */
+/* Whether x[0 .. n) are all zero (either sign), without a branch per value. */
+static inline int all_zero(const float *x, idx n) {
+    uint32_t bits = 0;
+    for (idx i = 0; i < n; i++) {
+        uint32_t u;
+        memcpy(&u, x + i, sizeof(u));
+        bits |= u & 0x7fffffffu;
+    }
+    return bits == 0;
+}
+
+typedef void (*spread_fn)(const Net *n, const float *images, idx ns, idx c, const float *src,
+                          float *dst, int weight_to_cells);
+
+#define SPREAD_LOOP(AXPY)                                                                  \
+    const idx padded = n->hp * n->wp, width = n->spread.width, c1 = n->c1;                 \
+    for (idx b = 0; b < ns; b++) {                                                         \
+        const float *x = images + (b * n->c0 + c) * padded;                                \
+        const idx cell_base = b * n->n1 * c1, tap_base = c * c1;                            \
+        for (idx i0 = 0; i0 < padded; i0 += 8) {                                           \
+            const idx end = i0 + 8 < padded ? i0 + 8 : padded;                             \
+            if (all_zero(x + i0, end - i0)) {                                              \
+                continue;                                                                  \
+            }                                                                              \
+            for (idx i = i0; i < end; i++) {                                               \
+                if (x[i] == 0.0f) {                                                        \
+                    continue;                                                              \
+                }                                                                          \
+                const int32_t *e = n->spread.entries + 2 * i * width;                      \
+                for (idx j = 0; j < width && e[2 * j] >= 0; j++) {                         \
+                    const idx cell_row = cell_base + e[2 * j];                             \
+                    const idx tap_row = tap_base + e[2 * j + 1];                           \
+                    const float *from = src + (weight_to_cells ? tap_row : cell_row);     \
+                    float *to = dst + (weight_to_cells ? cell_row : tap_row);             \
+                    AXPY                                                                   \
+                }                                                                          \
+            }                                                                              \
+        }                                                                                  \
+    }
+
+static void spread_plain(const Net *n, const float *images, idx ns, idx c, const float *src,
+                         float *dst, int weight_to_cells) {
+    SPREAD_LOOP(for (idx k = 0; k < c1; k++) { to[k] = fmaf(x[i], from[k], to[k]); })
+}
+
+#if HAVE_X86
+__attribute__((target("avx2,fma"))) static void spread_avx2(const Net *n, const float *images,
+                                                           idx ns, idx c, const float *src,
+                                                           float *dst, int weight_to_cells) {
+    SPREAD_LOOP({
+        const __m256 v = _mm256_set1_ps(x[i]);
+        idx k = 0;
+        for (; k + 8 <= c1; k += 8) {
+            _mm256_storeu_ps(to + k, _mm256_fmadd_ps(v, _mm256_loadu_ps(from + k),
+                                                     _mm256_loadu_ps(to + k)));
+        }
+        for (; k < c1; k++) {
+            to[k] = fmaf(x[i], from[k], to[k]);
+        }
+    })
+}
+#endif
+#undef SPREAD_LOOP
+
+static spread_fn conv1_spread = spread_plain;
+
+/* z1 (ns * n1, c1) = conv1 of ns padded images before the ReLU. */
+static void conv1_forward(const Net *n, idx ns, const float *images, const idx *cell_rows,
+                          const float *w, const float *bias, float *z1) {
+    const idx map = n->n1 * n->c1;
+    for (idx b = 0; b < ns; b++) {
+        if (b > 0 && same_channel_as_previous(n, images, b, 0)) {
+            memcpy(z1 + b * map, z1 + (b - 1) * map, (size_t)map * sizeof(float));
+        } else {
+            const Operand patches = {images, 0, 0, cell_rows + b * n->n1, n->tap_off};
+            gemm(n->n1, n->c1, n->t1, patches, w, n->c0 * n->c1, z1 + b * map, n->c1, bias, 0,
+                 0);
+        }
+    }
+    for (idx c = 1; c < n->c0; c++) {
+        if (few_nonzero(n, images, ns, c)) {
+            conv1_spread(n, images, ns, c, w, z1, 1);
+        } else {
+            const Operand patches = {images, 0, 0, cell_rows, n->tap_off + c * n->t1};
+            gemm(ns * n->n1, n->c1, n->t1, patches, w + c * n->c1, n->c0 * n->c1, z1, n->c1,
+                 NULL, 1, 0);
+        }
+    }
+}
+
+/* Channel c's rows of conv1's weight gradient g_w from grad_z1 (ns * n1, c1). */
+static void conv1_channel_backward(const Net *n, idx ns, const float *images,
+                                   const idx *cell_rows, const float *grad_z1, float *g_w,
+                                   idx c) {
+    if (few_nonzero(n, images, ns, c)) {
+        for (idx t = 0; t < n->t1; t++) {
+            memset(g_w + (t * n->c0 + c) * n->c1, 0, (size_t)n->c1 * sizeof(float));
+        }
+        conv1_spread(n, images, ns, c, grad_z1, g_w, 0);
+    } else {
+        const Operand patches_t = {images, 0, 0, n->tap_off + c * n->t1, cell_rows};
+        gemm(n->t1, n->c1, ns * n->n1, patches_t, grad_z1, n->c1, g_w + c * n->c1,
+             n->c0 * n->c1, NULL, 0, 0);
+    }
+}
+
+/*
+ * g_w (t1 * c0, c1) = conv1's weight gradient from grad_z1 (ns * n1, c1). Where every sample's
+ * first channel is the same, that channel's gradient is one product with the sum of the
+ * samples' gradients, summed in sample order into grad_z1's first sample (so it goes last).
+ */
+static void conv1_backward(const Net *n, idx ns, const float *images, const idx *cell_rows,
+                           float *grad_z1, float *g_w) {
+    for (idx c = 1; c < n->c0; c++) {
+        conv1_channel_backward(n, ns, images, cell_rows, grad_z1, g_w, c);
+    }
+    idx same = 1;
+    while (same < ns && same_channel_as_previous(n, images, same, 0)) {
+        same++;
+    }
+    if (same < ns) {
+        conv1_channel_backward(n, ns, images, cell_rows, grad_z1, g_w, 0);
+        return;
+    }
+    const idx map = n->n1 * n->c1;
+    for (idx b = 1; b < ns; b++) {
+        for (idx i = 0; i < map; i++) {
+            grad_z1[i] += grad_z1[b * map + i];
+        }
+    }
+    const Operand patches_t = {images, 0, 0, n->tap_off, cell_rows};
+    gemm(n->t1, n->c1, n->n1, patches_t, grad_z1, n->c1, g_w, n->c0 * n->c1, NULL, 0, 0);
+}
+
 /* rows[b * n1 + cell]: where conv1's patch row of cell starts in ns stored padded images. */
 static void image_rows(const Net *n, idx *rows, idx ns) {
     for (idx b = 0; b < ns; b++) {
@@ -577,9 +757,7 @@ static void forward_task(Pass *pass, idx member, idx s0, idx ns, float *scratch,
         }
     }
     image_rows(n, cell_rows, ns);
-    const Operand patches1 = {v.at[S_IMAGE], 0, 0, cell_rows, n->tap_off};
-    gemm(ns * n->n1, n->c1, n->t1 * n->c0, patches1, p + off[W1], n->c1, z1, n->c1,
-         p + off[B1], 0, 0);
+    conv1_forward(n, ns, v.at[S_IMAGE], cell_rows, p + off[W1], p + off[B1], z1);
     for (idx b = 0; b < ns; b++) {
         /* Pooled before the ReLU: max(relu(z)) = relu(max(z)). */
         maxpool(v.at[S_H1] + b * sizes[S_H1], argmax1 + b * sizes[S_ARGMAX1],
@@ -662,9 +840,7 @@ static void backward_task(Pass *pass, idx member, idx s0, idx ns, float *g, floa
     }
     column_sums(g + off[B1], grad_z1, ns * n->n1, n->c1);
     image_rows(n, cell_rows, ns);
-    const Operand patches1_t = {v.at[S_IMAGE], 0, 0, n->tap_off, cell_rows};
-    gemm(n->t1 * n->c0, n->c1, ns * n->n1, patches1_t, grad_z1, n->c1, g + off[W1], n->c1, NULL,
-         0, 0);
+    conv1_backward(n, ns, v.at[S_IMAGE], cell_rows, grad_z1, g + off[W1]);
 }
 
 /*
@@ -744,6 +920,7 @@ static void run_pass(Pass *pass) {
 static void free_net(Net *n) {
     free(n->tap_off);
     free(n->cell_off);
+    free((int32_t *)n->spread.entries);
     free(n);
 }
 
@@ -806,13 +983,42 @@ static PyObject *net_new(PyObject *self, PyObject *args) {
     for (idx ky = 0; ky < n->k1; ky++) {
         for (idx kx = 0; kx < n->k1; kx++) {
             for (idx c = 0; c < n->c0; c++) {
-                n->tap_off[(ky * n->k1 + kx) * n->c0 + c] = (c * n->hp + ky) * n->wp + kx;
+                n->tap_off[c * n->t1 + ky * n->k1 + kx] = (c * n->hp + ky) * n->wp + kx;
             }
         }
     }
     for (idx oy = 0; oy < n->h1; oy++) {
         for (idx ox = 0; ox < n->w1; ox++) {
             n->cell_off[oy * n->w1 + ox] = oy * n->s1 * n->wp + ox * n->s1;
+        }
+    }
+    /* conv1's spread: a padded cell (py, px) is tap (py - s oy, px - s ox) of output (oy, ox). */
+    const idx per_side = (n->k1 + n->s1 - 1) / n->s1;
+    const idx width = per_side * per_side, padded = n->hp * n->wp;
+    int32_t *spread = malloc((size_t)(2 * padded * width) * sizeof(int32_t));
+    if (spread == NULL) {
+        free_net(n);
+        return PyErr_NoMemory();
+    }
+    n->spread.entries = spread;
+    n->spread.width = width;
+    for (idx py = 0; py < n->hp; py++) {
+        for (idx px = 0; px < n->wp; px++) {
+            int32_t *e = spread + 2 * (py * n->wp + px) * width;
+            idx used = 0;
+            for (idx oy = 0; oy < n->h1; oy++) {
+                for (idx ox = 0; ox < n->w1; ox++) {
+                    const idx ky = py - oy * n->s1, kx = px - ox * n->s1;
+                    if (ky >= 0 && ky < n->k1 && kx >= 0 && kx < n->k1) {
+                        e[2 * used] = (int32_t)((oy * n->w1 + ox) * n->c1);
+                        e[2 * used + 1] = (int32_t)((ky * n->k1 + kx) * n->c0 * n->c1);
+                        used++;
+                    }
+                }
+            }
+            for (; used < width; used++) {
+                e[2 * used] = e[2 * used + 1] = -1;
+            }
         }
     }
     PyObject *capsule = PyCapsule_New(n, "csweep_qnet", net_free);
@@ -1021,6 +1227,7 @@ PyMODINIT_FUNC PyInit__qnet_kernels(void) {
     __builtin_cpu_init();
     if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) {
         gemm = gemm_avx2;
+        conv1_spread = spread_avx2;
     }
 #endif
     return PyModule_Create(&module);
