@@ -195,7 +195,7 @@ def test_im2col_backend_gives_bit_identical_values_and_gradients_on_every_call()
 def test_im2col_backend_over_many_sample_chunks_matches_torch_for_any_thread_count(
     config, grid_shape
 ):
-    # 37 samples: the compiled passes split them into tasks of 16, 16 and 5 per member.
+    # 37 samples of 2 members: the compiled passes split each member's into tasks of 19 and 18.
     obs = torch.rand(2, 37, 3, *grid_shape, generator=torch.Generator().manual_seed(4))
     weights = torch.rand(2, 37, math.prod(grid_shape), generator=torch.Generator().manual_seed(5))
     runs = []

@@ -20,8 +20,8 @@
  * matrix products are one register-blocked kernel (gemm) with AVX2/FMA when the CPU has it
  * (checked at import), plain C otherwise.
  *
- * Work is split into tasks of one member and up to CHUNK samples; threads take tasks from a
- * shared counter. Every task writes its own outputs (and, backward, its own gradient buffer,
+ * Work is split into tasks of one member and a chunk of its samples (chunk_size); threads take
+ * tasks from a shared counter. Every task writes its own outputs (and, backward, its own gradient buffer,
  * reduced in task order afterwards), so results are bit-identical from run to run and for any
  * number of threads. Pointers arrive as integers (torch's data_ptr()); the Python side checks
  * dtypes, shapes and contiguity before calling.
@@ -43,7 +43,9 @@
 #define HAVE_X86 0
 #endif
 
-#define CHUNK 16  /* samples per task */
+#define MIN_CHUNK 16 /* samples per task, at least (unless the pass has fewer) */
+#define MAX_CHUNK 64 /* and at most */
+#define MIN_TASKS 4  /* tasks a pass is split into where MIN_CHUNK allows */
 #define MAX_THREADS 64
 
 typedef ptrdiff_t idx;
@@ -451,7 +453,7 @@ typedef struct {
     const float *grad_q;   /* (K, N, n0) */
     float *grad;           /* (K, P) */
     float *partial;        /* (tasks, P): gradients of every task but each member's first */
-    idx members, groups, samples, chunks;
+    idx members, groups, samples, chunk, chunks;
     int backward;
     int n_threads;
     float *workspace;      /* n_threads slices of thread_floats, then the partial gradients */
@@ -844,13 +846,26 @@ static void backward_task(Pass *pass, idx member, idx s0, idx ns, float *g, floa
 }
 
 /*
- * Floats of one thread's workspace: temporaries and (forward without saving) activations of
- * CHUNK samples, the transposed weights, and conv1's row offsets (idx, two floats each).
+ * Samples per task of a pass over members x samples: all of a member's samples where there are
+ * MIN_TASKS members or more, else as many as give MIN_TASKS tasks, within [MIN_CHUNK,
+ * MAX_CHUNK]. Longer tasks make longer products (a batch-32 group of 8 members runs about 6%
+ * faster in one task per member than in tasks of 16), and there are still tasks enough for
+ * two threads. It depends on the pass's shape only, not on the number of threads.
  */
-static idx thread_floats(const Net *n) {
+static idx chunk_size(idx members, idx samples) {
+    const idx splits = members >= MIN_TASKS ? 1 : (MIN_TASKS + members - 1) / members;
+    const idx chunk = (samples + splits - 1) / splits;
+    return chunk < MIN_CHUNK ? MIN_CHUNK : chunk > MAX_CHUNK ? MAX_CHUNK : chunk;
+}
+
+/*
+ * Floats of one thread's workspace for tasks of chunk samples: temporaries and (forward without
+ * saving) activations, the transposed weights, and conv1's row offsets (idx, two floats each).
+ */
+static idx thread_floats(const Net *n, idx chunk) {
     /* Even, so that the row offsets stay aligned in every thread's slice. */
-    return CHUNK * (scratch_per_sample(n) + saved_per_sample(n)) + transposed_size(n) +
-           (transposed_size(n) & 1) + 2 * CHUNK * n->n1;
+    return chunk * (scratch_per_sample(n) + saved_per_sample(n)) + transposed_size(n) +
+           (transposed_size(n) & 1) + 2 * chunk * n->n1;
 }
 
 static int threads_used(int threads, idx tasks) {
@@ -863,7 +878,7 @@ static void *worker(void *arg) {
     float *scratch = ((Worker *)arg)->scratch;
     const Net *n = pass->net;
     const idx tasks = pass->members * pass->chunks;
-    float *transposed = scratch + CHUNK * (scratch_per_sample(n) + saved_per_sample(n));
+    float *transposed = scratch + pass->chunk * (scratch_per_sample(n) + saved_per_sample(n));
     idx *cell_rows = (idx *)(transposed + transposed_size(n) + (transposed_size(n) & 1));
     const float *wt[N_TRANSPOSED];
     idx wt_member = -1;
@@ -873,8 +888,8 @@ static void *worker(void *arg) {
             break;
         }
         const idx member = task / pass->chunks, chunk = task % pass->chunks;
-        const idx s0 = chunk * CHUNK;
-        const idx ns = (s0 + CHUNK <= pass->samples ? CHUNK : pass->samples - s0);
+        const idx s0 = chunk * pass->chunk;
+        const idx ns = (s0 + pass->chunk <= pass->samples ? pass->chunk : pass->samples - s0);
         if (!pass->backward) {
             forward_task(pass, member, s0, ns, scratch, cell_rows);
             continue;
@@ -900,7 +915,7 @@ static void run_pass(Pass *pass) {
     Worker workers[MAX_THREADS];
     for (int t = 0; t < n_threads; t++) {
         workers[t].pass = pass;
-        workers[t].scratch = pass->workspace + t * thread_floats(pass->net);
+        workers[t].scratch = pass->workspace + t * thread_floats(pass->net, pass->chunk);
     }
     int started = 0;
     for (int t = 1; t < n_threads; t++) {
@@ -1052,9 +1067,10 @@ static PyObject *workspace_floats(PyObject *self, PyObject *args) {
     if (n == NULL) {
         return NULL;
     }
-    const idx chunks = (samples + CHUNK - 1) / CHUNK;
+    const idx chunk = chunk_size(members, samples);
+    const idx chunks = (samples + chunk - 1) / chunk;
     const idx partial = chunks > 1 ? members * chunks * n->n_params : 0;
-    return PyLong_FromSsize_t(threads_used(threads, members * chunks) * thread_floats(n) +
+    return PyLong_FromSsize_t(threads_used(threads, members * chunks) * thread_floats(n, chunk) +
                               partial);
 }
 
@@ -1097,6 +1113,7 @@ static PyObject *forward(PyObject *self, PyObject *args) {
         return NULL;
     }
     const idx members = PyTuple_GET_SIZE(addresses);
+    const idx chunk = chunk_size(members, samples);
     Pass pass = {.net = n,
                  .params = params,
                  .obs = (const float *)obs,
@@ -1105,7 +1122,8 @@ static PyObject *forward(PyObject *self, PyObject *args) {
                  .members = members,
                  .groups = groups,
                  .samples = samples,
-                 .chunks = (samples + CHUNK - 1) / CHUNK,
+                 .chunk = chunk,
+                 .chunks = (samples + chunk - 1) / chunk,
                  .n_threads = threads,
                  .workspace = (float *)workspace};
     Py_BEGIN_ALLOW_THREADS
@@ -1129,9 +1147,10 @@ static PyObject *backward(PyObject *self, PyObject *args) {
         return NULL;
     }
     const idx members = PyTuple_GET_SIZE(addresses);
-    const idx chunks = (samples + CHUNK - 1) / CHUNK;
+    const idx chunk = chunk_size(members, samples);
+    const idx chunks = (samples + chunk - 1) / chunk;
     float *partial = (float *)workspace +
-                     threads_used(threads, members * chunks) * thread_floats(n);
+                     threads_used(threads, members * chunks) * thread_floats(n, chunk);
     Pass pass = {.net = n,
                  .params = params,
                  .saved = (float *)saved,
@@ -1140,6 +1159,7 @@ static PyObject *backward(PyObject *self, PyObject *args) {
                  .partial = partial,
                  .members = members,
                  .samples = samples,
+                 .chunk = chunk,
                  .chunks = chunks,
                  .backward = 1,
                  .n_threads = threads,

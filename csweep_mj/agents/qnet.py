@@ -40,8 +40,12 @@ over the members. Two backends compute the same function from the same parameter
   multiplies first and sums the overlapping products into its output cells. One gather-sum
   loop, driven by tables built once per network, does every data movement and its gradient;
   one register-blocked product kernel (AVX2/FMA where the CPU has it) every matrix product.
-  The work is split into tasks of one member and 16 samples on ``threads`` threads, and each
-  task's gradient is summed in task order, so the result does not depend on the thread count.
+  The first layer goes channel by channel and takes two shortcuts that give the same values:
+  a sample whose obstacle grid equals the previous sample's copies its sums, and a channel
+  with few non-zero cells (the robot's one-hot cell) adds only their products. The work is
+  split into tasks of one member and 16 to 64 of its samples (the split depends on the numbers
+  of members and samples only) on ``threads`` threads, and each task's gradient is summed in
+  task order, so the result does not depend on the thread count.
   The pass enters autograd as one node (gradients for the parameters only). ``csweep bench``
   measures it against torch's convolutions.
 * ``"conv"`` (CUDA, and large grids on a CPU): grouped ``conv2d``, ``max_pool2d`` and
