@@ -171,6 +171,31 @@ static gemm_fn gemm = gemm_plain;
 
 /* -- data movement -------------------------------------------------------------------------- */
 
+/*
+ * Copies and clears of a few dozen floats (a map row, an image row), inline: a library call
+ * for each of them cost more than the copy (blocks of constant size compile to moves).
+ */
+static inline void copy_floats(float *dst, const float *src, idx n) {
+    idx i = 0;
+    for (; i + 8 <= n; i += 8) {
+        memcpy(dst + i, src + i, 8 * sizeof(float));
+    }
+    for (; i < n; i++) {
+        dst[i] = src[i];
+    }
+}
+
+static inline void zero_floats(float *dst, idx n) {
+    static const float zeros[8] = {0.0f};
+    idx i = 0;
+    for (; i + 8 <= n; i += 8) {
+        memcpy(dst + i, zeros, 8 * sizeof(float));
+    }
+    for (; i < n; i++) {
+        dst[i] = 0.0f;
+    }
+}
+
 typedef struct {
     const int32_t *entries; /* (rows, width), padded with -1 */
     idx width;
@@ -202,16 +227,16 @@ static void gather_rows(float *dst, const float *src, Table table, idx n_rows, i
         if (width == 1 && bias == NULL && !relu) {
             /* A plain gather of one row (a convolution's patches). */
             if (e[0] >= 0) {
-                memcpy(out, src + (idx)e[0] * row_len, (size_t)row_len * sizeof(float));
+                copy_floats(out, src + (idx)e[0] * row_len, row_len);
             } else {
-                memset(out, 0, (size_t)row_len * sizeof(float));
+                zero_floats(out, row_len);
             }
             continue;
         }
         if (bias != NULL) {
-            memcpy(out, bias, (size_t)row_len * sizeof(float));
+            copy_floats(out, bias, row_len);
         } else {
-            memset(out, 0, (size_t)row_len * sizeof(float));
+            zero_floats(out, row_len);
         }
         for (idx i = 0; i < width; i++) {
             if (e[i] < 0) {
@@ -675,7 +700,7 @@ static void conv1_channel_backward(const Net *n, idx ns, const float *images,
                                    idx c) {
     if (few_nonzero(n, images, ns, c)) {
         for (idx t = 0; t < n->t1; t++) {
-            memset(g_w + (t * n->c0 + c) * n->c1, 0, (size_t)n->c1 * sizeof(float));
+            zero_floats(g_w + (t * n->c0 + c) * n->c1, n->c1);
         }
         conv1_spread(n, images, ns, c, grad_z1, g_w, 0);
     } else {
@@ -753,8 +778,8 @@ static void forward_task(Pass *pass, idx member, idx s0, idx ns, float *scratch,
         memset(image, 0, (size_t)sizes[S_IMAGE] * sizeof(float));
         for (idx c = 0; c < n->c0; c++) {
             for (idx y = 0; y < n->h0; y++) {
-                memcpy(image + (c * n->hp + y + n->p1) * n->wp + n->p1,
-                       obs + (b * n->c0 + c) * n->n0 + y * n->w0, (size_t)n->w0 * sizeof(float));
+                copy_floats(image + (c * n->hp + y + n->p1) * n->wp + n->p1,
+                            obs + (b * n->c0 + c) * n->n0 + y * n->w0, n->w0);
             }
         }
     }
