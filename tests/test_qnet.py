@@ -355,7 +355,7 @@ q_values = st.floats(allow_nan=True, allow_infinity=True, width=32)
 
 
 @settings(max_examples=200, deadline=None)
-@given(data=st.data(), n_cells=st.integers(1, 12), batch=st.integers(1, 4))
+@given(data=st.data(), n_cells=st.integers(1, 40), batch=st.integers(1, 4))
 def test_masked_argmax_picks_the_best_free_cell_never_an_obstacle(data, n_cells, batch):
     q = torch.tensor(
         data.draw(
@@ -383,7 +383,8 @@ def test_masked_argmax_picks_the_best_free_cell_never_an_obstacle(data, n_cells,
     torch.testing.assert_close(
         masked_max(q, free), q.gather(1, best[:, None])[:, 0], equal_nan=True
     )
-    # The compiled pass (CPU float32) and the torch operations (any other dtype) tie-break alike.
+    # The compiled pass (CPU float32; eight cells at a time and the rest one by one) and the
+    # torch operations (any other dtype) tie-break alike.
     assert torch.equal(best, masked_argmax(q.double(), free))
 
 

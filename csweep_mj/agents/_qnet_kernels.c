@@ -1210,6 +1210,87 @@ static PyObject *backward(PyObject *self, PyObject *args) {
 }
 
 /*
+ * The first cell with the highest value among a row's free cells (NaN counts as -inf; with
+ * every free value -inf, the first free cell), or -1 when no cell is free.
+ */
+typedef idx (*row_argmax_fn)(const float *row, const uint8_t *free_row, idx cells);
+
+static idx row_argmax_plain(const float *row, const uint8_t *free_row, idx cells) {
+    idx best = -1;
+    float best_value = -INFINITY;
+    for (idx c = 0; c < cells; c++) {
+        if (!free_row[c]) {
+            continue;
+        }
+        const float value = isnan(row[c]) ? -INFINITY : row[c];
+        if (best < 0 || value > best_value) {
+            best = c;
+            best_value = value;
+        }
+    }
+    return best;
+}
+
+#if HAVE_X86
+/* Eight cells' values with NaN and occupied cells made -inf, and which of them are free. */
+__attribute__((target("avx2,fma"), always_inline)) static inline __m256 usable8(
+    const float *row, const uint8_t *free_row, __m256 *free8) {
+    int64_t bytes;
+    memcpy(&bytes, free_row, sizeof(bytes));
+    const __m256i flags = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(bytes));
+    *free8 = _mm256_castsi256_ps(_mm256_cmpgt_epi32(flags, _mm256_setzero_si256()));
+    const __m256 v = _mm256_loadu_ps(row);
+    const __m256 usable = _mm256_and_ps(*free8, _mm256_cmp_ps(v, v, _CMP_ORD_Q));
+    return _mm256_blendv_ps(_mm256_set1_ps(-INFINITY), v, usable);
+}
+
+/* The same in two passes, eight cells at a time: the highest free value, then its first cell. */
+__attribute__((target("avx2,fma"))) static idx row_argmax_avx2(const float *row,
+                                                             const uint8_t *free_row,
+                                                             idx cells) {
+    const idx whole = cells - cells % 8;
+    __m256 best8 = _mm256_set1_ps(-INFINITY), free8, any8 = _mm256_setzero_ps();
+    for (idx c = 0; c < whole; c += 8) {
+        best8 = _mm256_max_ps(best8, usable8(row + c, free_row + c, &free8));
+        any8 = _mm256_or_ps(any8, free8);
+    }
+    float lanes[8];
+    _mm256_storeu_ps(lanes, best8);
+    float best_value = -INFINITY;
+    int any_free = _mm256_movemask_ps(any8) != 0;
+    for (int i = 0; i < 8; i++) {
+        best_value = lanes[i] > best_value ? lanes[i] : best_value;
+    }
+    for (idx c = whole; c < cells; c++) {
+        if (free_row[c]) {
+            any_free = 1;
+            best_value = row[c] > best_value ? row[c] : best_value; /* NaN compares false */
+        }
+    }
+    if (!any_free) {
+        return -1;
+    }
+    const __m256 target = _mm256_set1_ps(best_value);
+    for (idx c = 0; c < whole; c += 8) {
+        const __m256 v = usable8(row + c, free_row + c, &free8);
+        const int hits = _mm256_movemask_ps(_mm256_and_ps(free8, _mm256_cmp_ps(v, target, _CMP_EQ_OQ)));
+        if (hits != 0) {
+            return c + __builtin_ctz((unsigned)hits);
+        }
+    }
+    for (idx c = whole; c < cells; c++) {
+        const float value = isnan(row[c]) ? -INFINITY : row[c];
+        if (free_row[c] && value == best_value) {
+            return c;
+        }
+    }
+    return -1; /* not reached: some free cell holds the highest value */
+}
+#endif
+
+static row_argmax_fn row_argmax = row_argmax_plain;
+
+/*
  * masked_argmax(q, mask, out, rows, cells): out[r] = the first cell with the highest value
  * among the row's free cells (NaN counts as -inf; with every free value -inf, the first free
  * cell). Returns False when a row has no free cell.
@@ -1223,20 +1304,7 @@ static PyObject *masked_argmax(PyObject *self, PyObject *args) {
     const uint8_t *mask = (const uint8_t *)mask_addr;
     int64_t *out = (int64_t *)out_addr;
     for (idx r = 0; r < rows; r++) {
-        const float *row = q + r * cells;
-        const uint8_t *free_row = mask + r * cells;
-        idx best = -1;
-        float best_value = -INFINITY;
-        for (idx c = 0; c < cells; c++) {
-            if (!free_row[c]) {
-                continue;
-            }
-            const float value = isnan(row[c]) ? -INFINITY : row[c];
-            if (best < 0 || value > best_value) {
-                best = c;
-                best_value = value;
-            }
-        }
+        const idx best = row_argmax(q + r * cells, mask + r * cells, cells);
         if (best < 0) {
             Py_RETURN_FALSE;
         }
@@ -1273,6 +1341,7 @@ PyMODINIT_FUNC PyInit__qnet_kernels(void) {
     if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) {
         gemm = gemm_avx2;
         conv1_spread = spread_avx2;
+        row_argmax = row_argmax_avx2;
     }
 #endif
     return PyModule_Create(&module);
