@@ -1,6 +1,9 @@
 """The DPS-max Q-network: both backends equal the plain torch layers, masking, presets, capacity."""
 
 import math
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -254,6 +257,42 @@ def test_im2col_values_do_not_depend_on_the_other_samples_of_a_batch():
             (torch.cat([state, dense]), 0),  # channels too full for the sparse way
         ):
             assert torch.equal(net(batch[None])[0, position], alone)
+
+
+_PORTABLE_RUN = """
+import sys, torch
+from csweep_mj.agents.qnet import QNet, masked_argmax
+obs, weights = torch.load(sys.argv[1])
+net = QNet((20, 20), 3, seeds=(6, 7), backend="im2col", threads=2)
+q = net(obs)
+(grad,) = torch.autograd.grad((q * weights).sum(), net.params)
+best = masked_argmax(q.detach(), obs[:, :, 0].flatten(2) < 0.5)
+torch.save((q.detach(), grad, best), sys.argv[2])
+"""
+
+
+def test_portable_c_kernels_give_the_same_bits_as_the_avx2_ones(tmp_path):
+    # CSWEEP_QNET_PORTABLE=1 keeps the plain C loops (what a CPU without AVX2 runs); both add the
+    # same fused multiply-adds in the same order. On a CPU without AVX2 both runs are plain.
+    sparse = torch.stack([gridworld_like_states(37, (20, 20), seed) for seed in (8, 9)])
+    # The first member's first task (20 samples) with few uncertainty cells: all sparse ways run.
+    sparse[0, :20, 2] *= sparse[0, :20, 2] > 0.95
+    assert int((sparse[0, :20, 2].flatten(1) != 0).sum(1).max()) <= 16
+    obs = torch.cat([sparse, torch.rand(2, 3, 3, 20, 20)], dim=1)
+    weights = torch.rand(2, 40, 400, generator=torch.Generator().manual_seed(5))
+    torch.save((obs, weights), tmp_path / "inputs.pt")
+    results = []
+    for portable in ("0", "1"):
+        env = {**os.environ, "CSWEEP_QNET_PORTABLE": portable}
+        out = tmp_path / f"out{portable}.pt"
+        subprocess.run(
+            [sys.executable, "-c", _PORTABLE_RUN, str(tmp_path / "inputs.pt"), str(out)],
+            env=env,
+            check=True,
+        )
+        results.append(torch.load(out))
+    for fast, portable in zip(*results, strict=True):
+        assert torch.equal(fast, portable)
 
 
 @pytest.mark.parametrize("backend", ["im2col", "conv"])

@@ -18,13 +18,14 @@
  * convolutions' patches, a transposed convolution's overlap sums, the upsampling folded into
  * the last one, and all their gradients (the same tables built the other way round). The
  * matrix products are one register-blocked kernel (gemm) with AVX2/FMA when the CPU has it
- * (checked at import), plain C otherwise.
+ * (checked at import; CSWEEP_QNET_PORTABLE=1 in the environment keeps the plain C), plain C
+ * otherwise; so are conv1's sparse channels and the masked argmax. Both give the same bits.
  *
  * Work is split into tasks of one member and a chunk of its samples (chunk_size); threads take
- * tasks from a shared counter. Every task writes its own outputs (and, backward, its own gradient buffer,
- * reduced in task order afterwards), so results are bit-identical from run to run and for any
- * number of threads. Pointers arrive as integers (torch's data_ptr()); the Python side checks
- * dtypes, shapes and contiguity before calling.
+ * tasks from a shared counter. Every task writes its own outputs (and, backward, its own
+ * gradient buffer, reduced in task order afterwards), so results are bit-identical from run to
+ * run and for any number of threads. Pointers arrive as integers (torch's data_ptr()); the
+ * Python side checks dtypes, shapes and contiguity before calling.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -597,13 +598,6 @@ static int same_channel_as_previous(const Net *n, const float *images, idx b, id
     return memcmp(x, x - n->c0 * padded, (size_t)padded * sizeof(float)) == 0;
 }
 
-/*
- * For every non-zero cell of channel c of ns padded images (in image order) and every
- * (output cell, tap) pair of conv1 that reads it: dst row += value * src row (c1 values, one
- * fused multiply-add each). Forward (weight_to_cells): src is the weight, by row tap * c0 + c,
- * and dst the output, by row b * n1 + cell; backward the other way round, from the output
- * gradient to the weight gradient.
- */
 /* Whether x[0 .. n) are all zero (either sign), without a branch per value. */
 static inline int all_zero(const float *x, idx n) {
     uint32_t bits = 0;
@@ -615,6 +609,13 @@ static inline int all_zero(const float *x, idx n) {
     return bits == 0;
 }
 
+/*
+ * For every non-zero cell of channel c of ns padded images (in image order) and every
+ * (output cell, tap) pair of conv1 that reads it: dst row += value * src row (c1 values, one
+ * fused multiply-add each). Forward (weight_to_cells): src is the weight, by row tap * c0 + c,
+ * and dst the output, by row b * n1 + cell; backward the other way round, from the output
+ * gradient to the weight gradient.
+ */
 typedef void (*spread_fn)(const Net *n, const float *images, idx ns, idx c, const float *src,
                           float *dst, int weight_to_cells);
 
@@ -1273,7 +1274,8 @@ __attribute__((target("avx2,fma"))) static idx row_argmax_avx2(const float *row,
     const __m256 target = _mm256_set1_ps(best_value);
     for (idx c = 0; c < whole; c += 8) {
         const __m256 v = usable8(row + c, free_row + c, &free8);
-        const int hits = _mm256_movemask_ps(_mm256_and_ps(free8, _mm256_cmp_ps(v, target, _CMP_EQ_OQ)));
+        const __m256 equal = _mm256_cmp_ps(v, target, _CMP_EQ_OQ);
+        const int hits = _mm256_movemask_ps(_mm256_and_ps(free8, equal));
         if (hits != 0) {
             return c + __builtin_ctz((unsigned)hits);
         }
@@ -1338,7 +1340,9 @@ static struct PyModuleDef module = {
 PyMODINIT_FUNC PyInit__qnet_kernels(void) {
 #if HAVE_X86
     __builtin_cpu_init();
-    if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) {
+    const char *portable = getenv("CSWEEP_QNET_PORTABLE");
+    if ((portable == NULL || strcmp(portable, "1") != 0) && __builtin_cpu_supports("avx2") &&
+        __builtin_cpu_supports("fma")) {
         gemm = gemm_avx2;
         conv1_spread = spread_avx2;
         row_argmax = row_argmax_avx2;
