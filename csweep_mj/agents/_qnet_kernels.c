@@ -956,6 +956,30 @@ static void run_pass(Pass *pass) {
     }
 }
 
+/*
+ * A pass over members x samples on threads: its split into tasks, and where in its workspace
+ * the threads' slices end (the partial gradients of a backward pass follow them). Every entry
+ * point sizes and reads the workspace through this one layout.
+ */
+static Pass pass_new(const Net *n, const float **params, idx members, idx samples, int threads,
+                     float *workspace) {
+    const idx chunk = chunk_size(members, samples);
+    Pass pass = {.net = n,
+                 .params = params,
+                 .members = members,
+                 .samples = samples,
+                 .chunk = chunk,
+                 .chunks = (samples + chunk - 1) / chunk,
+                 .n_threads = threads,
+                 .workspace = workspace};
+    return pass;
+}
+
+static idx thread_slices_floats(const Pass *pass) {
+    return threads_used(pass->n_threads, pass->members * pass->chunks) *
+           thread_floats(pass->net, pass->chunk);
+}
+
 /* -- Python interface ----------------------------------------------------------------------- */
 
 static void free_net(Net *n) {
@@ -1093,11 +1117,9 @@ static PyObject *workspace_floats(PyObject *self, PyObject *args) {
     if (n == NULL) {
         return NULL;
     }
-    const idx chunk = chunk_size(members, samples);
-    const idx chunks = (samples + chunk - 1) / chunk;
-    const idx partial = chunks > 1 ? members * chunks * n->n_params : 0;
-    return PyLong_FromSsize_t(threads_used(threads, members * chunks) * thread_floats(n, chunk) +
-                              partial);
+    const Pass pass = pass_new(n, NULL, members, samples, threads, NULL);
+    const idx partial = pass.chunks > 1 ? members * pass.chunks * n->n_params : 0;
+    return PyLong_FromSsize_t(thread_slices_floats(&pass) + partial);
 }
 
 /*
@@ -1138,20 +1160,12 @@ static PyObject *forward(PyObject *self, PyObject *args) {
     if (params == NULL) {
         return NULL;
     }
-    const idx members = PyTuple_GET_SIZE(addresses);
-    const idx chunk = chunk_size(members, samples);
-    Pass pass = {.net = n,
-                 .params = params,
-                 .obs = (const float *)obs,
-                 .q = (float *)q,
-                 .saved = (float *)saved,
-                 .members = members,
-                 .groups = groups,
-                 .samples = samples,
-                 .chunk = chunk,
-                 .chunks = (samples + chunk - 1) / chunk,
-                 .n_threads = threads,
-                 .workspace = (float *)workspace};
+    Pass pass = pass_new(n, params, PyTuple_GET_SIZE(addresses), samples, threads,
+                         (float *)workspace);
+    pass.obs = (const float *)obs;
+    pass.q = (float *)q;
+    pass.saved = (float *)saved;
+    pass.groups = groups;
     Py_BEGIN_ALLOW_THREADS
     run_pass(&pass);
     Py_END_ALLOW_THREADS
@@ -1173,23 +1187,13 @@ static PyObject *backward(PyObject *self, PyObject *args) {
         return NULL;
     }
     const idx members = PyTuple_GET_SIZE(addresses);
-    const idx chunk = chunk_size(members, samples);
-    const idx chunks = (samples + chunk - 1) / chunk;
-    float *partial = (float *)workspace +
-                     threads_used(threads, members * chunks) * thread_floats(n, chunk);
-    Pass pass = {.net = n,
-                 .params = params,
-                 .saved = (float *)saved,
-                 .grad_q = (const float *)grad_q,
-                 .grad = (float *)grad,
-                 .partial = partial,
-                 .members = members,
-                 .samples = samples,
-                 .chunk = chunk,
-                 .chunks = chunks,
-                 .backward = 1,
-                 .n_threads = threads,
-                 .workspace = (float *)workspace};
+    Pass pass = pass_new(n, params, members, samples, threads, (float *)workspace);
+    pass.saved = (float *)saved;
+    pass.grad_q = (const float *)grad_q;
+    pass.grad = (float *)grad;
+    pass.partial = pass.workspace + thread_slices_floats(&pass);
+    pass.backward = 1;
+    const idx chunks = pass.chunks;
     Py_BEGIN_ALLOW_THREADS
     if (chunks == 0) {
         memset((float *)grad, 0, (size_t)(members * n->n_params) * sizeof(float));
@@ -1199,7 +1203,7 @@ static PyObject *backward(PyObject *self, PyObject *args) {
     for (idx m = 0; m < members; m++) {
         float *g = (float *)grad + m * n->n_params;
         for (idx c = 1; c < chunks; c++) {
-            const float *part = partial + (m * chunks + c) * n->n_params;
+            const float *part = pass.partial + (m * chunks + c) * n->n_params;
             for (idx i = 0; i < n->n_params; i++) {
                 g[i] += part[i];
             }
