@@ -267,7 +267,8 @@ net = QNet((20, 20), 3, seeds=(6, 7), backend="im2col", threads=2)
 q = net(obs)
 (grad,) = torch.autograd.grad((q * weights).sum(), net.params)
 best = masked_argmax(q.detach(), obs[:, :, 0].flatten(2) < 0.5)
-torch.save((q.detach(), grad, best), sys.argv[2])
+td_pass = net.td_gradient(obs, best, weights[:, :, 0])
+torch.save((q.detach(), grad, best, *td_pass), sys.argv[2])
 """
 
 
@@ -295,50 +296,85 @@ def test_portable_c_kernels_give_the_same_bits_as_the_avx2_ones(tmp_path):
         assert torch.equal(fast, portable)
 
 
+def _td_batch(net, n, seed):
+    generator = torch.Generator().manual_seed(seed)
+    obs = torch.rand(net.members, n, net.in_channels, *net.grid_shape, generator=generator)
+    actions = torch.randint(0, net.n_cells, (net.members, n), generator=generator)
+    targets = torch.randn(net.members, n, generator=generator)
+    return obs, actions, targets
+
+
 @pytest.mark.parametrize("backend", ["im2col", "conv"])
-def test_forward_vjp_gives_the_values_and_gradient_of_autograd(backend):
+def test_td_gradient_gives_the_values_errors_and_gradient_of_autograd(backend):
     net = QNet((13, 9), 3, SMALL, seeds=(1, 2), backend=backend)
-    obs = torch.rand(2, 20, 3, 13, 9, generator=torch.Generator().manual_seed(8))
-    weights = torch.rand(2, 20, 13 * 9, generator=torch.Generator().manual_seed(9))
-    q, vjp = net.forward_vjp(obs)
-    assert not q.requires_grad
-    want = net(obs)
-    (want_grad,) = torch.autograd.grad((want * weights).sum(), net.params)
-    torch.testing.assert_close(q, want.detach(), rtol=0, atol=0)
-    torch.testing.assert_close(vjp(weights), want_grad, rtol=1e-6, atol=1e-7)
+    obs, actions, targets = _td_batch(net, 20, 8)
+    ran = []
+    q, td, grad = net.td_gradient(obs, actions, targets, meanwhile=lambda: ran.append(True))
+    assert ran == [True]
+    assert not (q.requires_grad or td.requires_grad or grad.requires_grad)
+    want_q = net(obs)
+    want_td = targets - want_q.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+    (want_grad,) = torch.autograd.grad(want_td.square().mean(dim=1).sum(), net.params)
+    torch.testing.assert_close(q, want_q.detach(), rtol=0, atol=0)
+    torch.testing.assert_close(td, want_td.detach(), rtol=0, atol=0)
+    torch.testing.assert_close(grad, want_grad, rtol=1e-6, atol=1e-7)
+
+
+def test_td_gradient_is_the_same_on_any_number_of_threads():
+    obs, actions, targets = _td_batch(QNet((20, 20), 3, seeds=(0, 1, 2)), 40, 3)
+    results = [
+        QNet((20, 20), 3, seeds=(0, 1, 2), backend="im2col", threads=threads).td_gradient(
+            obs, actions, targets
+        )
+        for threads in (1, 2, 3)
+    ]
+    for result in results[1:]:
+        for got, want in zip(result, results[0], strict=True):
+            assert torch.equal(got, want)
 
 
 @pytest.mark.parametrize("backend", ["im2col", "conv"])
 def test_an_empty_batch_gives_no_values_and_a_zero_gradient(backend):
     net = QNet((13, 9), 3, SMALL, seeds=(1, 2), backend=backend)
-    q, vjp = net.forward_vjp(torch.zeros(2, 0, 3, 13, 9))
-    assert q.shape == (2, 0, 13 * 9)
-    assert torch.equal(vjp(q), torch.zeros_like(net.params))
+    q, td, grad = net.td_gradient(*_td_batch(net, 0, 1))
+    assert q.shape == (2, 0, 13 * 9) and td.shape == (2, 0)
+    assert torch.equal(grad, torch.zeros_like(net.params))
 
 
-def test_forward_vjp_refuses_parameters_changed_before_its_product():
+@pytest.mark.parametrize("backend", ["im2col", "conv"])
+@pytest.mark.parametrize("action", [-1, 400])
+def test_td_gradient_refuses_an_action_outside_the_grid(backend, action):
+    net = QNet((20, 20), 3, backend=backend)
+    obs, actions, targets = _td_batch(net, 4, 2)
+    actions[0, 3] = action
+    with pytest.raises(QNetError, match="not a cell"):
+        net.td_gradient(obs, actions, targets)
+
+
+def test_a_pass_of_the_network_is_refused_while_its_own_pass_runs():
     net = QNet((20, 20), 3, backend="im2col")
-    _, vjp = net.forward_vjp(torch.rand(1, 2, 3, 20, 20))
-    with torch.no_grad():
-        net.params.add_(1.0)
-    with pytest.raises(QNetError, match="parameters changed"):
-        vjp(torch.ones(1, 2, 400))
+    batch = _td_batch(net, 4, 2)
+    with pytest.raises(QNetError, match="while its own pass runs"):
+        net.td_gradient(*batch, meanwhile=lambda: net(batch[0]))
 
 
-def test_forward_vjp_refuses_a_gradient_of_another_shape():
-    net = QNet((20, 20), 3, backend="im2col")
-    _, vjp = net.forward_vjp(torch.rand(1, 2, 3, 20, 20))
-    with pytest.raises(QNetError, match="shape"):
-        vjp(torch.ones(1, 3, 400))
+def test_td_gradient_finishes_its_pass_when_meanwhile_fails():
+    net = QNet((20, 20), 3, backend="im2col", threads=2)
+    batch = _td_batch(net, 32, 2)
+    want = net.td_gradient(*batch)
+
+    def fail() -> None:
+        raise RuntimeError("meanwhile failed")
+
+    with pytest.raises(RuntimeError, match="meanwhile failed"):
+        net.td_gradient(*batch, meanwhile=fail)
+    for got, expected in zip(net.td_gradient(*batch), want, strict=True):
+        assert torch.equal(got, expected)
 
 
 def test_im2col_backward_runs_once_per_forward_pass():
     # Its saved activations are handed back to the next pass after the first backward.
     net = QNet((20, 20), 3, backend="im2col")
-    _, vjp = net.forward_vjp(torch.rand(1, 2, 3, 20, 20))
-    vjp(torch.ones(1, 2, 400))
-    with pytest.raises(QNetError, match="once"):
-        vjp(torch.ones(1, 2, 400))
     q = net(torch.rand(1, 2, 3, 20, 20))
     q.sum().backward(retain_graph=True)
     with pytest.raises(QNetError, match="once"):

@@ -24,8 +24,14 @@
  * Work is split into tasks of one member and a chunk of its samples (chunk_size); threads take
  * tasks from a shared counter. Every task writes its own outputs (and, backward, its own
  * gradient buffer, reduced in task order afterwards), so results are bit-identical from run to
- * run and for any number of threads. Pointers arrive as integers (torch's data_ptr()); the
- * Python side checks dtypes, shapes and contiguity before calling.
+ * run and for any number of threads. A TD pass (td) runs forward, the TD errors and their
+ * loss gradient, and backward in each task, on that task's samples only.
+ *
+ * Each entry point starts a job: the pass's other threads start taking tasks at once and the
+ * call returns, so that the caller can do other work (Python stepping the worlds); finish then
+ * has the calling thread take the tasks left and waits for all. Pointers arrive as integers
+ * (torch's data_ptr()); the Python side checks dtypes, shapes and contiguity before calling
+ * and keeps every buffer alive until finish.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -479,8 +485,15 @@ typedef struct {
     const float *grad_q;   /* (K, N, n0) */
     float *grad;           /* (K, P) */
     float *partial;        /* (tasks, P): gradients of every task but each member's first */
+    /* A TD pass (td_start): its batch's actions and targets, its TD errors and the gradient of
+     * the Q-values it makes (the grad_q the backward half reads). */
+    const int64_t *actions; /* (K, N) */
+    const float *targets;   /* (K, N) */
+    float *td;              /* (K, N) */
+    float *td_grad_q;       /* (K, N, n0) */
     idx members, groups, samples, chunk, chunks;
     int backward;
+    int td_pass;
     int n_threads;
     float *workspace;      /* n_threads slices of thread_floats, then the partial gradients */
     int next_task;         /* the shared counter */
@@ -899,6 +912,25 @@ static int threads_used(int threads, idx tasks) {
     return used > tasks ? (int)tasks : used;
 }
 
+/*
+ * A TD pass's loss gradient for samples [s0, s0 + ns) of a member, from its Q-values: the TD
+ * error Delta_j = y_j - Q(s_j, a_j) and d/dQ of the mean squared error, -2 Delta_j / N at a_j
+ * and 0 at every other cell.
+ */
+static void td_rows(Pass *pass, idx member, idx s0, idx ns) {
+    const idx cells = pass->net->n0;
+    const float scale = (float)(-2.0 / (double)pass->samples);
+    for (idx j = s0; j < s0 + ns; j++) {
+        const idx row = member * pass->samples + j;
+        const idx action = (idx)pass->actions[row];
+        const float delta = pass->targets[row] - pass->q[row * cells + action];
+        float *g = pass->td_grad_q + row * cells;
+        pass->td[row] = delta;
+        zero_floats(g, cells);
+        g[action] = delta * scale;
+    }
+}
+
 static void *worker(void *arg) {
     Pass *pass = ((Worker *)arg)->pass;
     float *scratch = ((Worker *)arg)->scratch;
@@ -920,6 +952,11 @@ static void *worker(void *arg) {
             forward_task(pass, member, s0, ns, scratch, cell_rows);
             continue;
         }
+        if (pass->td_pass) {
+            /* The task's own samples only: their gradient needs no other task's values. */
+            forward_task(pass, member, s0, ns, scratch, cell_rows);
+            td_rows(pass, member, s0, ns);
+        }
         if (wt_member != member) {
             transpose_weights(n, pass->params[member], transposed, wt);
             wt_member = member;
@@ -931,28 +968,54 @@ static void *worker(void *arg) {
     return NULL;
 }
 
-/* Runs the pass's tasks on its threads (this one included). */
-static void run_pass(Pass *pass) {
-    const int n_threads = threads_used(pass->n_threads, pass->members * pass->chunks);
-    if (n_threads == 0) {
-        return; /* no samples */
-    }
+/* A pass's threads: all but the calling one run from start_threads to join_threads. */
+typedef struct {
     pthread_t threads[MAX_THREADS];
     Worker workers[MAX_THREADS];
-    for (int t = 0; t < n_threads; t++) {
-        workers[t].pass = pass;
-        workers[t].scratch = pass->workspace + t * thread_floats(pass->net, pass->chunk);
+    int n_workers, started;
+} Crew;
+
+/* Starts the pass's other threads (they take tasks at once); the pass must stay in place. */
+static void start_threads(Pass *pass, Crew *crew) {
+    crew->n_workers = threads_used(pass->n_threads, pass->members * pass->chunks);
+    crew->started = 0;
+    for (int t = 0; t < crew->n_workers; t++) {
+        crew->workers[t].pass = pass;
+        crew->workers[t].scratch = pass->workspace + t * thread_floats(pass->net, pass->chunk);
     }
-    int started = 0;
-    for (int t = 1; t < n_threads; t++) {
-        if (pthread_create(&threads[started], NULL, worker, &workers[t]) != 0) {
+    for (int t = 1; t < crew->n_workers; t++) {
+        if (pthread_create(&crew->threads[crew->started], NULL, worker, &crew->workers[t]) != 0) {
             break; /* fewer threads: the remaining ones take the tasks */
         }
-        started++;
+        crew->started++;
     }
-    worker(&workers[0]);
-    for (int t = 0; t < started; t++) {
-        pthread_join(threads[t], NULL);
+}
+
+/* The calling thread takes the tasks left, then waits for the others. */
+static void join_threads(Crew *crew) {
+    if (crew->n_workers == 0) {
+        return; /* no samples */
+    }
+    worker(&crew->workers[0]);
+    for (int t = 0; t < crew->started; t++) {
+        pthread_join(crew->threads[t], NULL);
+    }
+}
+
+/* Each member's gradient of a backward pass: its first chunk's, plus the others' in order. */
+static void sum_partials(const Pass *pass) {
+    const Net *n = pass->net;
+    if (pass->chunks == 0) {
+        memset(pass->grad, 0, (size_t)(pass->members * n->n_params) * sizeof(float));
+    }
+    for (idx m = 0; m < pass->members; m++) {
+        float *g = pass->grad + m * n->n_params;
+        for (idx c = 1; c < pass->chunks; c++) {
+            const float *part = pass->partial + (m * pass->chunks + c) * n->n_params;
+            for (idx i = 0; i < n->n_params; i++) {
+                g[i] += part[i];
+            }
+        }
     }
 }
 
@@ -1147,6 +1210,77 @@ static const float **pass_inputs(PyObject *capsule, PyObject *addresses, const N
     return params;
 }
 
+/*
+ * A pass running: its threads other than the caller's start at once and take tasks, so that
+ * Python can go on with other work; finish has the calling thread take the tasks left, waits
+ * for the others and sums a backward pass's partial gradients.
+ */
+typedef struct {
+    Pass pass;
+    Crew crew;
+    int finished;
+} Job;
+
+static void job_finish(Job *job) {
+    if (job->finished) {
+        return;
+    }
+    join_threads(&job->crew);
+    if (job->pass.backward) {
+        sum_partials(&job->pass);
+    }
+    job->finished = 1;
+}
+
+/* A job dropped before finish (an exception in between) still waits for its threads. */
+static void job_free(PyObject *capsule) {
+    Job *job = PyCapsule_GetPointer(capsule, "csweep_qnet_job");
+    if (job == NULL) {
+        return;
+    }
+    Py_BEGIN_ALLOW_THREADS
+    job_finish(job);
+    Py_END_ALLOW_THREADS
+    PyMem_Free((void *)job->pass.params);
+    PyMem_Free(job);
+}
+
+/*
+ * A job for a pass over the members at addresses (a tuple of integers), its Pass filled in by
+ * the caller before job_start; NULL with an exception set.
+ */
+static Job *job_new(PyObject *capsule, PyObject *addresses, idx samples, int threads,
+                    Py_ssize_t workspace) {
+    const Net *n;
+    const float **params = pass_inputs(capsule, addresses, &n);
+    if (params == NULL) {
+        return NULL;
+    }
+    Job *job = PyMem_Malloc(sizeof(Job));
+    if (job == NULL) {
+        PyMem_Free(params);
+        PyErr_NoMemory();
+        return NULL;
+    }
+    job->pass = pass_new(n, params, PyTuple_GET_SIZE(addresses), samples, threads,
+                         (float *)workspace);
+    job->finished = 0;
+    return job;
+}
+
+static PyObject *job_start(Job *job) {
+    start_threads(&job->pass, &job->crew);
+    PyObject *handle = PyCapsule_New(job, "csweep_qnet_job", job_free);
+    if (handle == NULL) {
+        Py_BEGIN_ALLOW_THREADS
+        job_finish(job);
+        Py_END_ALLOW_THREADS
+        PyMem_Free((void *)job->pass.params);
+        PyMem_Free(job);
+    }
+    return handle;
+}
+
 static PyObject *forward(PyObject *self, PyObject *args) {
     PyObject *capsule, *addresses;
     Py_ssize_t obs, q, saved, workspace, groups, samples;
@@ -1155,22 +1289,16 @@ static PyObject *forward(PyObject *self, PyObject *args) {
                           &obs, &q, &saved, &groups, &samples, &threads)) {
         return NULL;
     }
-    const Net *n;
-    const float **params = pass_inputs(capsule, addresses, &n);
-    if (params == NULL) {
+    Job *job = job_new(capsule, addresses, samples, threads, workspace);
+    if (job == NULL) {
         return NULL;
     }
-    Pass pass = pass_new(n, params, PyTuple_GET_SIZE(addresses), samples, threads,
-                         (float *)workspace);
-    pass.obs = (const float *)obs;
-    pass.q = (float *)q;
-    pass.saved = (float *)saved;
-    pass.groups = groups;
-    Py_BEGIN_ALLOW_THREADS
-    run_pass(&pass);
-    Py_END_ALLOW_THREADS
-    PyMem_Free(params);
-    Py_RETURN_NONE;
+    Pass *pass = &job->pass;
+    pass->obs = (const float *)obs;
+    pass->q = (float *)q;
+    pass->saved = (float *)saved;
+    pass->groups = groups;
+    return job_start(job);
 }
 
 static PyObject *backward(PyObject *self, PyObject *args) {
@@ -1181,36 +1309,73 @@ static PyObject *backward(PyObject *self, PyObject *args) {
                           &saved, &grad_q, &grad, &samples, &threads)) {
         return NULL;
     }
-    const Net *n;
-    const float **params = pass_inputs(capsule, addresses, &n);
-    if (params == NULL) {
+    Job *job = job_new(capsule, addresses, samples, threads, workspace);
+    if (job == NULL) {
         return NULL;
     }
-    const idx members = PyTuple_GET_SIZE(addresses);
-    Pass pass = pass_new(n, params, members, samples, threads, (float *)workspace);
-    pass.saved = (float *)saved;
-    pass.grad_q = (const float *)grad_q;
-    pass.grad = (float *)grad;
-    pass.partial = pass.workspace + thread_slices_floats(&pass);
-    pass.backward = 1;
-    const idx chunks = pass.chunks;
-    Py_BEGIN_ALLOW_THREADS
-    if (chunks == 0) {
-        memset((float *)grad, 0, (size_t)(members * n->n_params) * sizeof(float));
+    Pass *pass = &job->pass;
+    pass->saved = (float *)saved;
+    pass->grad_q = (const float *)grad_q;
+    pass->grad = (float *)grad;
+    pass->partial = pass->workspace + thread_slices_floats(pass);
+    pass->backward = 1;
+    return job_start(job);
+}
+
+static PyObject *td(PyObject *self, PyObject *args) {
+    PyObject *capsule, *addresses;
+    Py_ssize_t workspace, obs, actions, targets, q, errors, grad_q, saved, grad, groups, samples;
+    int threads;
+    if (!PyArg_ParseTuple(args, "OnO!nnnnnnnnnni", &capsule, &workspace, &PyTuple_Type,
+                          &addresses, &obs, &actions, &targets, &q, &errors, &grad_q, &saved,
+                          &grad, &groups, &samples, &threads)) {
+        return NULL;
     }
-    run_pass(&pass);
-    /* Each member's gradient: its first chunk's, plus the others' in chunk order. */
-    for (idx m = 0; m < members; m++) {
-        float *g = (float *)grad + m * n->n_params;
-        for (idx c = 1; c < chunks; c++) {
-            const float *part = pass.partial + (m * chunks + c) * n->n_params;
-            for (idx i = 0; i < n->n_params; i++) {
-                g[i] += part[i];
-            }
+    const Net *n = get_net(capsule);
+    if (n == NULL) {
+        return NULL;
+    }
+    const int64_t *taken = (const int64_t *)actions;
+    for (idx i = 0; i < PyTuple_GET_SIZE(addresses) * samples; i++) {
+        if (taken[i] < 0 || taken[i] >= n->n0) {
+            PyErr_Format(PyExc_ValueError, "td: action %lld is not a cell of the grid",
+                         (long long)taken[i]);
+            return NULL;
         }
     }
+    Job *job = job_new(capsule, addresses, samples, threads, workspace);
+    if (job == NULL) {
+        return NULL;
+    }
+    Pass *pass = &job->pass;
+    pass->obs = (const float *)obs;
+    pass->q = (float *)q;
+    pass->saved = (float *)saved;
+    pass->groups = groups;
+    pass->actions = taken;
+    pass->targets = (const float *)targets;
+    pass->td = (float *)errors;
+    pass->td_grad_q = (float *)grad_q;
+    pass->grad_q = (const float *)grad_q;
+    pass->grad = (float *)grad;
+    pass->partial = pass->workspace + thread_slices_floats(pass);
+    pass->backward = 1;
+    pass->td_pass = 1;
+    return job_start(job);
+}
+
+static PyObject *finish(PyObject *self, PyObject *args) {
+    PyObject *handle;
+    if (!PyArg_ParseTuple(args, "O", &handle)) {
+        return NULL;
+    }
+    Job *job = PyCapsule_GetPointer(handle, "csweep_qnet_job");
+    if (job == NULL) {
+        return NULL;
+    }
+    Py_BEGIN_ALLOW_THREADS
+    job_finish(job);
     Py_END_ALLOW_THREADS
-    PyMem_Free(params);
     Py_RETURN_NONE;
 }
 
@@ -1328,9 +1493,14 @@ static PyMethodDef methods[] = {
     {"workspace_floats", workspace_floats, METH_VARARGS,
      "workspace_floats(net, members, samples, threads): floats of a pass's workspace."},
     {"forward", forward, METH_VARARGS,
-     "forward(net, workspace, member_params, obs, q, saved, groups, samples, threads)."},
+     "forward(net, workspace, member_params, obs, q, saved, groups, samples, threads) -> job."},
     {"backward", backward, METH_VARARGS,
-     "backward(net, workspace, member_params, saved, grad_q, grad, samples, threads)."},
+     "backward(net, workspace, member_params, saved, grad_q, grad, samples, threads) -> job."},
+    {"td", td, METH_VARARGS,
+     "td(net, workspace, member_params, obs, actions, targets, q, td, grad_q, saved, grad, "
+     "groups, samples, threads) -> job: forward, TD errors, loss gradient and backward."},
+    {"finish", finish, METH_VARARGS,
+     "finish(job): this thread takes the job's tasks left; returns once all are done."},
     {"masked_argmax", masked_argmax, METH_VARARGS,
      "masked_argmax(q, mask, out, rows, cells) -> False if a row has no free cell."},
     {NULL, NULL, 0, NULL},

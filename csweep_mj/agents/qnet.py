@@ -386,7 +386,12 @@ class QNet(nn.Module):
         small = self.n_cells <= IM2COL_MAX_CELLS
         return "im2col" if device.type == "cpu" and small else "conv"
 
-    def forward(self, obs: Tensor, params: Tensor | Sequence[Tensor] | None = None) -> Tensor:
+    def forward(
+        self,
+        obs: Tensor,
+        params: Tensor | Sequence[Tensor] | None = None,
+        meanwhile: Callable[[], None] | None = None,
+    ) -> Tensor:
         """Q-values of every cell.
 
         Args:
@@ -397,6 +402,9 @@ class QNet(nn.Module):
             params: ``(K, P)`` parameters (default: this network's own, ``self.params``), or
                 several ``(K_i, P)`` tensors whose members are taken in order (a network and its
                 target network without concatenating them).
+            meanwhile: a function to run while the pass runs (it must not use this network):
+                the compiled backend's threads but this one start the pass, and this one
+                joins them after ``meanwhile``; elsewhere it runs after the pass is queued.
 
         Returns:
             ``(K, N, H*W)`` Q-values (obstacle cells included: mask them when choosing).
@@ -413,59 +421,81 @@ class QNet(nn.Module):
         if compiled and not (torch.is_grad_enabled() and any(p.requires_grad for p in parts)):
             with torch.no_grad():
                 q, _ = self._plan.forward(
-                    [p.detach() for p in parts], obs.contiguous(), False, self._threads()
+                    [p.detach() for p in parts],
+                    obs.contiguous(),
+                    False,
+                    self._threads(),
+                    meanwhile,
                 )
             return q
         joined = parts[0] if len(parts) == 1 else torch.cat(list(parts))
         if compiled:
             if obs.requires_grad:
                 raise QNetError("the im2col backend differentiates the parameters only")
-            return _Im2colFunction.apply(joined, obs.contiguous(), self._plan, self._threads())
-        return self._forward_conv(obs, joined)
+            q = _Im2colFunction.apply(joined, obs.contiguous(), self._plan, self._threads())
+        else:
+            q = self._forward_conv(obs, joined)
+        if meanwhile is not None:
+            meanwhile()
+        return q
 
-    def forward_vjp(self, obs: Tensor) -> tuple[Tensor, Callable[[Tensor], Tensor]]:
-        """Q-values of this network's own parameters and their vector-Jacobian product.
+    def td_gradient(
+        self,
+        obs: Tensor,
+        actions: Tensor,
+        targets: Tensor,
+        meanwhile: Callable[[], None] | None = None,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """A training update's forward and backward pass on the mean squared TD error.
 
-        A training update's forward and backward pass without an autograd graph (the im2col
-        backend runs its compiled passes directly; the conv backend goes through autograd).
+        Member k's loss is ``mean_j (y_kj - Q_k(s_kj, a_kj))^2``; the gradient is that of the
+        sum of the members' losses with respect to ``self.params`` (each member's own loss).
+        On the im2col backend the pass runs on its threads but this one, which runs
+        ``meanwhile`` (work independent of the network, e.g. stepping the worlds) and then
+        joins them; the conv backend runs ``meanwhile`` after queueing its work.
 
         Args:
-            obs: ``(G, N, C, H, W)`` observations, as for ``forward``.
+            obs: ``(G, N, C, H, W)`` states, as for ``forward``.
+            actions: ``(K, N)`` int64 cells ``a_kj``.
+            targets: ``(K, N)`` targets ``y_kj`` (no gradient flows into them).
+            meanwhile: a function to run while the pass runs (it must not use this network).
 
         Returns:
-            ``(K, N, H*W)`` Q-values without gradient, and the function that maps a gradient of
-            the Q-values to the ``(K, P)`` gradient of ``self.params`` (call it once).
+            ``Q(s, .)`` ``(K, N, H*W)``, the TD errors ``Delta = y - Q(s, a)`` ``(K, N)`` and
+            the ``(K, P)`` gradient, all without gradient.
 
         Raises:
-            QNetError: ``obs`` of the wrong shape.
+            QNetError: inputs of the wrong shape, or an action outside the grid.
         """
         self._check_params(self.params)
         self._check_groups(obs, self.members)
+        shape = (self.members, obs.shape[1])
+        if tuple(actions.shape) != shape or tuple(targets.shape) != shape:
+            raise QNetError(
+                f"actions {tuple(actions.shape)} and targets {tuple(targets.shape)} for a batch "
+                f"of {shape}"
+            )
+        actions, targets = actions.to(torch.int64).contiguous(), targets.detach().contiguous()
+        if bool(((actions < 0) | (actions >= self.n_cells)).any()):
+            raise QNetError(f"an action is not a cell of the {self.n_cells}-cell grid")
         if self.backend_for(obs.device) == "im2col":
-            threads = self._threads()
-            params = self.params.detach()
-            version = params._version
-            q, saved = self._plan.forward([params], obs.contiguous(), True, threads)
-
-            def vjp(grad_q: Tensor) -> Tensor:
-                nonlocal saved
-                if saved is None:
-                    raise QNetError("a forward_vjp product can be taken once")
-                if grad_q.shape != q.shape:
-                    raise QNetError(
-                        f"a gradient of shape {tuple(grad_q.shape)} for Q-values of shape "
-                        f"{tuple(q.shape)}"
-                    )
-                if params._version != version:
-                    raise QNetError("the parameters changed between forward_vjp and its product")
-                grad = self._plan.backward(params, saved, grad_q, threads)
-                saved = None
-                return grad
-
-            return q, vjp
+            return self._plan.td_gradient(
+                self.params.detach(), obs.contiguous(), actions, targets, self._threads(),
+                meanwhile,
+            )
         with torch.enable_grad():
             q = self._forward_conv(obs, self.params)
-        return q.detach(), lambda grad_q: torch.autograd.grad(q, self.params, grad_q)[0]
+            taken = actions.unsqueeze(-1)
+            td = targets - q.gather(-1, taken).squeeze(-1)
+            # d/dQ(s_j, a_j) of the mean squared error is -2 Delta_j / N; no other Q-value
+            # enters the loss.
+            grad_q = torch.zeros_like(q).scatter_(
+                -1, taken, (td.detach() * (-2.0 / max(td.shape[1], 1))).unsqueeze(-1)
+            )
+            (grad,) = torch.autograd.grad(q, self.params, grad_q)
+        if meanwhile is not None:
+            meanwhile()
+        return q.detach(), td.detach(), grad
 
     # -- im2col backend ------------------------------------------------------------------------
 
@@ -734,7 +764,9 @@ class _Im2colPlan:
         # Buffers kept from pass to pass: a training step would otherwise map and fault in
         # megabytes of fresh memory several times.
         self._lock = threading.Lock()
+        self._job_thread: int | None = None
         self._workspace = torch.empty(0)
+        self._grad_q = torch.empty(0)
         self._spare_activations: Tensor | None = None
 
     def _member_addresses(self, params: Sequence[Tensor]) -> tuple[int, ...]:
@@ -744,13 +776,33 @@ class _Im2colPlan:
             _check(part) + m * row_bytes for part in params for m in range(part.shape[0])
         )
 
-    def _run(self, kernel: Callable[..., None], *args: Any, sizes: tuple[int, int, int]) -> None:
-        """Runs a compiled pass with this plan's workspace (one pass at a time)."""
+    def _run(
+        self,
+        kernel: Callable[..., Any],
+        *args: Any,
+        sizes: tuple[int, int, int],
+        meanwhile: Callable[[], None] | None = None,
+    ) -> None:
+        """Runs a compiled pass with this plan's workspace (one pass at a time).
+
+        The pass's other threads start at once; ``meanwhile`` (if any) runs on this thread,
+        which then joins them on the tasks left.
+        """
+        if self._job_thread == threading.get_ident():
+            # From a pass's ``meanwhile``: it would wait for the lock that pass holds.
+            raise QNetError("the network cannot run a pass while its own pass runs")
         with self._lock:
             floats = _qnet_kernels.workspace_floats(self._net, *sizes)
             if self._workspace.numel() < floats:
                 self._workspace = torch.empty(floats)
-            kernel(self._net, self._workspace.data_ptr(), *args)
+            job = kernel(self._net, self._workspace.data_ptr(), *args)
+            self._job_thread = threading.get_ident()
+            try:
+                if meanwhile is not None:
+                    meanwhile()
+            finally:
+                self._job_thread = None
+                _qnet_kernels.finish(job)
 
     def _activations(self, floats: int) -> Tensor:
         """A buffer for a forward pass's saved activations (the last consumed one if it fits)."""
@@ -758,7 +810,12 @@ class _Im2colPlan:
         return spare if spare is not None and spare.numel() == floats else torch.empty(floats)
 
     def forward(
-        self, params: Sequence[Tensor], obs: Tensor, keep: bool, threads: int
+        self,
+        params: Sequence[Tensor],
+        obs: Tensor,
+        keep: bool,
+        threads: int,
+        meanwhile: Callable[[], None] | None = None,
     ) -> tuple[Tensor, Tensor | None]:
         """``(K, N, H*W)`` Q-values, and the activations for ``backward`` when ``keep``.
 
@@ -767,6 +824,7 @@ class _Im2colPlan:
             obs: ``(G, N, C, H, W)`` contiguous observations.
             keep: save the activations (the backward pass needs them).
             threads: threads of the compiled pass.
+            meanwhile: work for this thread while the pass runs, or None.
         """
         addresses = self._member_addresses(params)
         members = len(addresses)
@@ -785,6 +843,7 @@ class _Im2colPlan:
             n,
             threads,
             sizes=(members, n, threads),
+            meanwhile=meanwhile,
         )
         return q, saved
 
@@ -808,6 +867,53 @@ class _Im2colPlan:
         )
         self._spare_activations = saved
         return grad
+
+    def td_gradient(
+        self,
+        params: Tensor,
+        obs: Tensor,
+        actions: Tensor,
+        targets: Tensor,
+        threads: int,
+        meanwhile: Callable[[], None] | None,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """A TD pass: ``QNet.td_gradient`` on this backend, ``meanwhile`` run while it runs.
+
+        Args:
+            params: ``(K, P)`` parameters.
+            obs: ``(G, N, C, H, W)`` contiguous observations.
+            actions: ``(K, N)`` int64 contiguous actions.
+            targets: ``(K, N)`` float32 contiguous targets.
+            threads: threads of the compiled pass.
+            meanwhile: work for this thread while the others start the pass, or None.
+        """
+        members, n = actions.shape
+        q = torch.empty(members, n, self.n_cells)
+        td = torch.empty(members, n)
+        if self._grad_q.numel() != members * n * self.n_cells:
+            self._grad_q = torch.empty(members * n * self.n_cells)
+        grad_q = self._grad_q
+        grad = torch.empty(members, self.n_params)
+        saved = self._activations(members * _qnet_kernels.saved_floats(self._net, n))
+        self._run(
+            _qnet_kernels.td,
+            self._member_addresses([params]),
+            _check(obs),
+            _check(actions, torch.int64),
+            _check(targets),
+            q.data_ptr(),
+            td.data_ptr(),
+            grad_q.data_ptr(),
+            saved.data_ptr(),
+            grad.data_ptr(),
+            obs.shape[0],
+            n,
+            threads,
+            sizes=(members, n, threads),
+            meanwhile=meanwhile,
+        )
+        self._spare_activations = saved
+        return q, td, grad
 
 
 _ENGINE_SLOTS = (

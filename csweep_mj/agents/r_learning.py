@@ -54,7 +54,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -728,6 +728,7 @@ def r_learning_update(
     rho: Tensor,
     step: int,
     config: RLearningConfig,
+    meanwhile: Callable[[], None] | None = None,
 ) -> UpdateResult:
     """Lines 8-15 of Algorithm 1 on a drawn batch, for every member at once.
 
@@ -742,6 +743,8 @@ def r_learning_update(
         rho: (K,) current average-reward estimates (not modified).
         step: the training step t (1-based) this update belongs to.
         config: reward mode, delta, rho step size and tau.
+        meanwhile: work independent of the network (the next decisions' world steps) to run
+            while the network's pass runs (``QNet.td_gradient``), or None.
 
     Returns:
         Loss, new rho, TD errors and the near-greedy entries.
@@ -756,17 +759,12 @@ def r_learning_update(
         q_next_target,
         batch.next_free,
     ).detach()
-    q, vjp = net.forward_vjp(batch.obs)
-    actions = batch.actions.unsqueeze(-1)
-    q_taken = q.gather(-1, actions).squeeze(-1)
-    td = targets - q_taken
+    # Line 10's gradient step on the sum of the members' losses.
+    q, td, net.params.grad = net.td_gradient(batch.obs, batch.actions, targets, meanwhile)
     loss = td.square().mean(dim=1)
-    # Line 10's gradient step on the sum of the members' losses: d loss_k / d Q(s_j, a_j) is
-    # -2 td_j / B, and no other Q-value enters the loss.
-    grad_q = torch.zeros_like(q).scatter_(-1, actions, (td * (-2.0 / td.shape[1])).unsqueeze(-1))
-    net.params.grad = vjp(grad_q)
     optimizer.step()
     with torch.no_grad():
+        q_taken = q.gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1)
         q_best = masked_max(q, batch.free)
         near_greedy = (q_taken - q_best).abs() < config.delta
         new_rho, _ = rho_update(
@@ -1036,6 +1034,22 @@ class _Instance:
         )
 
 
+@dataclass(frozen=True)
+class _Draw:
+    """The start of a training step.
+
+    Attributes:
+        free_now: (K, H*W) bool free cells of the members' current states.
+        inputs: (K, 1 + B, C, H, W) the current states, then the batch's next states (the
+            network's line 5 and line 8 inputs); (K, 1, C, H, W) before learning starts.
+        batch: line 7's transitions, or None before learning starts.
+    """
+
+    free_now: Tensor
+    inputs: Tensor
+    batch: TensorBatch | None
+
+
 class GroupTrainer:
     """Trains K instances in lockstep, their K networks evaluated as one ``QNet`` call.
 
@@ -1132,59 +1146,89 @@ class GroupTrainer:
     # -- one training step ----------------------------------------------------------------------
 
     def train_steps(self, n_steps: int) -> None:
-        """Runs ``n_steps`` training steps of every training instance (no evaluation)."""
-        for _ in range(n_steps):
-            self._step()
+        """Runs ``n_steps`` training steps of every training instance (no evaluation).
 
-    def _step(self) -> None:
+        Each step's draw for the next step is made while its update runs (after its world
+        steps, in the same order as without), so nothing is left drawn between calls.
+        """
+        if n_steps <= 0:
+            return
+        draw = self._draw()
+        for remaining in range(n_steps - 1, -1, -1):
+            next_draw = self._step(draw, draw_next=remaining > 0)
+            if next_draw is None:
+                return
+            draw = next_draw
+
+    def _draw(self) -> _Draw:
+        """The start of a step: new segments where due, then line 7's batch once learning."""
         cfg = self.config
         members = self.members
         for inst in members:
             if inst.segment_step == 0:
                 inst.begin_segment()
         free_now = torch.from_numpy(np.stack([inst.info["action_mask"] for inst in members]))
-        learning = len(members[0].buffer) >= cfg.learning_starts
-        if learning:
-            # Line 7, decoded straight into the network's inputs: row k holds member k's
-            # current state (for line 5), then the next states of its batch (for line 8).
-            shape = (len(members), cfg.batch_size, self.channels, *self.grid_shape)
-            obs = np.empty(shape, dtype=np.float32)
-            inputs = np.empty((shape[0], shape[1] + 1, *shape[2:]), dtype=np.float32)
-            drawn = []
-            for k, inst in enumerate(members):
-                inputs[k, 0] = inst.obs
-                drawn.append(inst.buffer.sample(inst.rng, cfg.batch_size, obs[k], inputs[k, 1:]))
-            states = torch.from_numpy(obs).to(self.device)
-            network_inputs = torch.from_numpy(inputs).to(self.device)
-            batch = TensorBatch.stack(
-                drawn, self.device, {"obs": states, "next_obs": network_inputs[:, 1:]}
-            )
-            q_online, q_target = next_state_values(self.net, self.target, network_inputs)
+        if len(members[0].buffer) < cfg.learning_starts:
+            obs_now = torch.from_numpy(np.stack([inst.obs for inst in members]))
+            return _Draw(free_now, obs_now[:, None], None)
+        # Decoded straight into the network's inputs: row k holds member k's current state
+        # (for line 5), then the next states of its batch (for line 8).
+        shape = (len(members), cfg.batch_size, self.channels, *self.grid_shape)
+        obs = np.empty(shape, dtype=np.float32)
+        inputs = np.empty((shape[0], shape[1] + 1, *shape[2:]), dtype=np.float32)
+        drawn = []
+        for k, inst in enumerate(members):
+            inputs[k, 0] = inst.obs
+            drawn.append(inst.buffer.sample(inst.rng, cfg.batch_size, obs[k], inputs[k, 1:]))
+        network_inputs = torch.from_numpy(inputs).to(self.device)
+        batch = TensorBatch.stack(
+            drawn,
+            self.device,
+            {"obs": torch.from_numpy(obs).to(self.device), "next_obs": network_inputs[:, 1:]},
+        )
+        return _Draw(free_now, network_inputs, batch)
+
+    def _step(self, draw: _Draw, draw_next: bool) -> _Draw | None:
+        """One training step from its draw; returns the next step's draw if ``draw_next``."""
+        cfg = self.config
+        members = self.members
+        if draw.batch is not None:
+            q_online, q_target = next_state_values(self.net, self.target, draw.inputs)
             q_now = q_online[:, 0]
         else:
-            obs_now = torch.from_numpy(np.stack([inst.obs for inst in members])).to(self.device)
             with torch.no_grad():
-                q_now = self.net(obs_now[:, None])[:, 0]
-        greedy = masked_argmax(q_now, free_now.to(self.device)).tolist()
+                q_now = self.net(draw.inputs.to(self.device))[:, 0]
+        greedy = masked_argmax(q_now, draw.free_now.to(self.device)).tolist()
         epsilon = cfg.epsilon(self.step)
-        for inst, action in zip(members, greedy, strict=True):
-            inst.act_and_store(action, epsilon)
         self.step += 1
-        if learning:
+        next_draw: list[_Draw] = []
+
+        def act() -> None:
+            # Lines 5-6 of every member, then the next step's start: neither uses the network.
+            for inst, action in zip(members, greedy, strict=True):
+                inst.act_and_store(action, epsilon)
+            if draw_next:
+                next_draw.append(self._draw())
+
+        if draw.batch is not None:
             result = r_learning_update(
                 self.net,
                 self.target,
                 self.optimizer,
-                batch,
+                draw.batch,
                 q_online[:, 1:],
                 q_target[:, 1:],
                 self.rho,
                 self.step,
                 cfg,
+                meanwhile=act,
             )
             self.rho = result.rho
+        else:
+            act()
         for inst in members:
             inst.steps = self.step
+        return next_draw[0] if next_draw else None
 
     # -- the whole protocol ---------------------------------------------------------------------
 
