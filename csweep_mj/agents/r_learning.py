@@ -718,36 +718,41 @@ def next_state_values(net: QNet, target_params: Tensor, next_obs: Tensor) -> tup
     return q[:members], q[members:]
 
 
-def r_learning_update(
+@dataclass(frozen=True)
+class TdGradient:
+    """Lines 8-10 up to the gradient, per member.
+
+    Attributes:
+        q: (K, B, H*W) ``Q(s_j, .; theta)``.
+        td_errors: (K, B) ``Delta_j = y_j - Q(s_j, a_j; theta)``.
+        grad: (K, P) gradient of the summed members' mean squared TD errors.
+    """
+
+    q: Tensor
+    td_errors: Tensor
+    grad: Tensor
+
+
+def r_learning_gradient(
     net: QNet,
-    target_params: Tensor,
-    optimizer: torch.optim.Optimizer,
     batch: TensorBatch,
     q_next_online: Tensor,
     q_next_target: Tensor,
     rho: Tensor,
-    step: int,
     config: RLearningConfig,
     meanwhile: Callable[[], None] | None = None,
-) -> UpdateResult:
-    """Lines 8-15 of Algorithm 1 on a drawn batch, for every member at once.
+) -> TdGradient:
+    """Lines 8-10 of Algorithm 1 up to the gradient, for every member at once.
 
     Args:
-        net: the online network (its parameters take one optimiser step).
-        target_params: (K, P) target parameters (overwritten by theta when ``step`` is a
-            multiple of ``config.target_sync_steps``).
-        optimizer: the optimiser of ``net.params``.
+        net: the online network.
         batch: the drawn transitions (line 7).
         q_next_online: (K, B, H*W) ``Q(s', .; theta)``, see ``next_state_values``.
         q_next_target: (K, B, H*W) ``Q(s', .; theta^-)``.
-        rho: (K,) current average-reward estimates (not modified).
-        step: the training step t (1-based) this update belongs to.
-        config: reward mode, delta, rho step size and tau.
+        rho: (K,) current average-reward estimates.
+        config: reward mode.
         meanwhile: work independent of the network (the next decisions' world steps) to run
             while the network's pass runs (``QNet.td_gradient``), or None.
-
-    Returns:
-        Loss, new rho, TD errors and the near-greedy entries.
     """
     targets = td_targets(
         config.reward,
@@ -759,9 +764,40 @@ def r_learning_update(
         q_next_target,
         batch.next_free,
     ).detach()
-    # Line 10's gradient step on the sum of the members' losses.
-    q, td, net.params.grad = net.td_gradient(batch.obs, batch.actions, targets, meanwhile)
+    q, td, grad = net.td_gradient(batch.obs, batch.actions, targets, meanwhile)
+    return TdGradient(q=q, td_errors=td, grad=grad)
+
+
+def r_learning_step(
+    net: QNet,
+    target_params: Tensor,
+    optimizer: torch.optim.Optimizer,
+    batch: TensorBatch,
+    gradient: TdGradient,
+    rho: Tensor,
+    step: int,
+    config: RLearningConfig,
+) -> UpdateResult:
+    """Lines 10-15 of Algorithm 1 from the gradient: the parameter step, rho and tau.
+
+    Args:
+        net: the online network (its parameters take one optimiser step).
+        target_params: (K, P) target parameters (overwritten by theta when ``step`` is a
+            multiple of ``config.target_sync_steps``).
+        optimizer: the optimiser of ``net.params``.
+        batch: the drawn transitions (line 7).
+        gradient: ``r_learning_gradient`` of the batch.
+        rho: (K,) current average-reward estimates (not modified).
+        step: the training step t (1-based) this update belongs to.
+        config: reward mode, delta, rho step size and tau.
+
+    Returns:
+        Loss, new rho, TD errors and the near-greedy entries.
+    """
+    q, td = gradient.q, gradient.td_errors
     loss = td.square().mean(dim=1)
+    # Line 10's gradient step on the sum of the members' losses.
+    net.params.grad = gradient.grad
     optimizer.step()
     with torch.no_grad():
         q_taken = q.gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1)
@@ -779,6 +815,41 @@ def r_learning_update(
         if step % config.target_sync_steps == 0:
             target_params.copy_(net.params)
     return UpdateResult(loss=loss, rho=new_rho, td_errors=td, near_greedy=near_greedy)
+
+
+def r_learning_update(
+    net: QNet,
+    target_params: Tensor,
+    optimizer: torch.optim.Optimizer,
+    batch: TensorBatch,
+    q_next_online: Tensor,
+    q_next_target: Tensor,
+    rho: Tensor,
+    step: int,
+    config: RLearningConfig,
+) -> UpdateResult:
+    """Lines 8-15 of Algorithm 1 on a drawn batch, for every member at once.
+
+    ``r_learning_gradient`` then ``r_learning_step`` (the trainer runs other work between and
+    during them; see ``GroupTrainer``).
+
+    Args:
+        net: the online network (its parameters take one optimiser step).
+        target_params: (K, P) target parameters (overwritten by theta when ``step`` is a
+            multiple of ``config.target_sync_steps``).
+        optimizer: the optimiser of ``net.params``.
+        batch: the drawn transitions (line 7).
+        q_next_online: (K, B, H*W) ``Q(s', .; theta)``, see ``next_state_values``.
+        q_next_target: (K, B, H*W) ``Q(s', .; theta^-)``.
+        rho: (K,) current average-reward estimates (not modified).
+        step: the training step t (1-based) this update belongs to.
+        config: reward mode, delta, rho step size and tau.
+
+    Returns:
+        Loss, new rho, TD errors and the near-greedy entries.
+    """
+    gradient = r_learning_gradient(net, batch, q_next_online, q_next_target, rho, config)
+    return r_learning_step(net, target_params, optimizer, batch, gradient, rho, step, config)
 
 
 # -- the greedy agent -----------------------------------------------------------------------------
@@ -1043,11 +1114,13 @@ class _Draw:
         inputs: (K, 1 + B, C, H, W) the current states, then the batch's next states (the
             network's line 5 and line 8 inputs); (K, 1, C, H, W) before learning starts.
         batch: line 7's transitions, or None before learning starts.
+        q_target: (K, 1 + B, H*W) ``Q(inputs; theta^-)`` where already computed, else None.
     """
 
     free_now: Tensor
     inputs: Tensor
     batch: TensorBatch | None
+    q_target: Tensor | None = None
 
 
 class GroupTrainer:
@@ -1189,46 +1262,70 @@ class GroupTrainer:
         return _Draw(free_now, network_inputs, batch)
 
     def _step(self, draw: _Draw, draw_next: bool) -> _Draw | None:
-        """One training step from its draw; returns the next step's draw if ``draw_next``."""
+        """One training step from its draw; returns the next step's draw if ``draw_next``.
+
+        Work runs two at a time where it can, one of them a network pass on the threads but
+        this one: the worlds step and the next batch is drawn during the update's pass, and
+        the optimiser step runs during the next step's target-network pass (except where this
+        step syncs the target network). Every result is the same as one at a time.
+        """
         cfg = self.config
         members = self.members
-        if draw.batch is not None:
+        if draw.batch is None:
+            with torch.no_grad():
+                q_now = self.net(draw.inputs.to(self.device))[:, 0]
+        elif draw.q_target is None:
             q_online, q_target = next_state_values(self.net, self.target, draw.inputs)
             q_now = q_online[:, 0]
         else:
             with torch.no_grad():
-                q_now = self.net(draw.inputs.to(self.device))[:, 0]
+                q_online, q_target = self.net(draw.inputs), draw.q_target
+            q_now = q_online[:, 0]
         greedy = masked_argmax(q_now, draw.free_now.to(self.device)).tolist()
         epsilon = cfg.epsilon(self.step)
         self.step += 1
-        next_draw: list[_Draw] = []
+        drawn: list[_Draw] = []
 
         def act() -> None:
             # Lines 5-6 of every member, then the next step's start: neither uses the network.
             for inst, action in zip(members, greedy, strict=True):
                 inst.act_and_store(action, epsilon)
             if draw_next:
-                next_draw.append(self._draw())
+                drawn.append(self._draw())
 
-        if draw.batch is not None:
-            result = r_learning_update(
-                self.net,
-                self.target,
-                self.optimizer,
-                draw.batch,
-                q_online[:, 1:],
-                q_target[:, 1:],
-                self.rho,
-                self.step,
-                cfg,
-                meanwhile=act,
-            )
-            self.rho = result.rho
-        else:
+        if draw.batch is None:
             act()
+        else:
+            gradient = r_learning_gradient(
+                self.net, draw.batch, q_online[:, 1:], q_target[:, 1:], self.rho, cfg, act
+            )
+            results: list[UpdateResult] = []
+
+            def step_parameters() -> None:
+                results.append(
+                    r_learning_step(
+                        self.net,
+                        self.target,
+                        self.optimizer,
+                        draw.batch,
+                        gradient,
+                        self.rho,
+                        self.step,
+                        cfg,
+                    )
+                )
+
+            syncs = self.step % cfg.target_sync_steps == 0
+            if drawn and drawn[0].batch is not None and not syncs:
+                with torch.no_grad():
+                    q_target_next = self.net(drawn[0].inputs, self.target, step_parameters)
+                drawn[0] = replace(drawn[0], q_target=q_target_next)
+            else:
+                step_parameters()
+            self.rho = results[0].rho
         for inst in members:
             inst.steps = self.step
-        return next_draw[0] if next_draw else None
+        return drawn[0] if drawn else None
 
     # -- the whole protocol ---------------------------------------------------------------------
 
