@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 from csweep_mj.agents.qnet import (
     GRID20_CONFIG,
     PAPER_CONFIG,
+    AdamStep,
     ConvSpec,
     QNet,
     QNetConfig,
@@ -261,14 +262,18 @@ def test_im2col_values_do_not_depend_on_the_other_samples_of_a_batch():
 
 _PORTABLE_RUN = """
 import sys, torch
-from csweep_mj.agents.qnet import QNet, masked_argmax
+from csweep_mj.agents.qnet import AdamStep, QNet, masked_argmax
 obs, weights = torch.load(sys.argv[1])
 net = QNet((20, 20), 3, seeds=(6, 7), backend="im2col", threads=2)
 q = net(obs)
 (grad,) = torch.autograd.grad((q * weights).sum(), net.params)
 best = masked_argmax(q.detach(), obs[:, :, 0].flatten(2) < 0.5)
-td_pass = net.td_gradient(obs, best, weights[:, :, 0])
-torch.save((q.detach(), grad, best, *td_pass), sys.argv[2])
+moments = torch.zeros(2, *net.params.shape)
+for t in (1, 2):
+    td_pass = net.td_gradient(
+        obs, best, weights[:, :, t], adam=AdamStep(*moments, 1e-3, 0.9, 0.999, 1e-8, t)
+    )
+torch.save((q.detach(), grad, best, *td_pass, *moments, net.params.detach()), sys.argv[2])
 """
 
 
@@ -331,6 +336,42 @@ def test_td_gradient_is_the_same_on_any_number_of_threads():
     for result in results[1:]:
         for got, want in zip(result, results[0], strict=True):
             assert torch.equal(got, want)
+
+
+@pytest.mark.parametrize(
+    ("members", "grid", "threads"),
+    [(8, (20, 20), 2), (3, (13, 9), 2), (1, (20, 20), 1)],
+    ids=["one-task-per-member", "tasks-summed-after", "one-thread"],
+)
+def test_the_td_pass_takes_torch_adams_step_bit_for_bit(members, grid, threads):
+    # K * P is 0, 3 and 1 mod 8: torch's kernel takes the last ones one by one (and rounds
+    # them otherwise), and targets of many sizes make the two ways' roundings differ.
+    net = QNet(grid, 3, seeds=range(members), backend="im2col", threads=threads)
+    reference = torch.nn.Parameter(net.params.detach().clone())
+    optimizer = torch.optim.Adam([reference], lr=1e-3, fused=True)
+    moments = torch.zeros(2, *net.params.shape)
+    for t in range(1, 31):
+        obs, actions, targets = _td_batch(net, 8, t)
+        adam = AdamStep(*moments, 1e-3, 0.9, 0.999, 1e-8, t)
+        _, _, grad = net.td_gradient(obs, actions, targets * 10 ** (t % 5), adam=adam)
+        reference.grad = grad
+        optimizer.step()
+        state = optimizer.state[reference]
+        assert torch.equal(net.params.detach(), reference.detach())
+        assert torch.equal(moments[0], state["exp_avg"])
+        assert torch.equal(moments[1], state["exp_avg_sq"])
+
+
+def test_an_adam_step_in_the_td_pass_needs_the_im2col_backend_and_fitting_moments():
+    net = QNet((20, 20), 3, backend="conv")
+    moments = torch.zeros(2, *net.params.shape)
+    with pytest.raises(QNetError, match="im2col"):
+        net.td_gradient(*_td_batch(net, 2, 0), adam=AdamStep(*moments, 1e-3, 0.9, 0.999, 1e-8, 1))
+    net = QNet((20, 20), 3, backend="im2col")
+    with pytest.raises(QNetError, match="moments of shape"):
+        net.td_gradient(
+            *_td_batch(net, 2, 0), adam=AdamStep(*moments[:, :, 1:], 1e-3, 0.9, 0.999, 1e-8, 1)
+        )
 
 
 @pytest.mark.parametrize("backend", ["im2col", "conv"])

@@ -24,6 +24,8 @@ from csweep_mj.agents.r_learning import (
     WorldSpec,
     format_stats,
     next_state_values,
+    r_learning_gradient,
+    r_learning_step,
     r_learning_update,
     rho_update,
     td_targets,
@@ -163,6 +165,34 @@ def test_update_takes_one_adam_step_on_the_squared_td_error_and_syncs_every_tau(
     assert not torch.equal(target, net.params.detach())  # step 2: no sync
     r_learning_update(net, target, optimizer, batch, q_online, q_target, rho, 3, config)
     assert torch.equal(target, net.params.detach())  # step 3 = tau: synced
+
+
+@pytest.mark.parametrize("backend", ["im2col", "conv"])
+def test_an_update_whose_pass_steps_adam_gives_torchs_parameters_bit_for_bit(backend):
+    config = RLearningConfig(learning_rate=1e-3, target_sync_steps=2)
+    nets = [QNet((8, 8), 3, SMALL_NET, seeds=(0, 1), backend=backend) for _ in range(2)]
+    targets = [net.params.detach().clone() for net in nets]
+    optimizers = [torch.optim.Adam([net.params], lr=1e-3, fused=True) for net in nets]
+    rho = torch.tensor([0.02, -0.01])
+    for step in (1, 2, 3):
+        batch = _random_batch(nets[0], 6, seed=step)
+        q_next = [next_state_values(nets[i], targets[i], batch.next_obs) for i in (0, 1)]
+        by_torch = r_learning_update(
+            nets[0], targets[0], optimizers[0], batch, *q_next[0], rho, step, config
+        )
+        gradient = r_learning_gradient(
+            nets[1], batch, *q_next[1], rho, config, optimizer=optimizers[1]
+        )
+        assert gradient.stepped == (backend == "im2col")
+        in_pass = r_learning_step(
+            nets[1], targets[1], optimizers[1], batch, gradient, rho, step, config
+        )
+        assert torch.equal(nets[0].params, nets[1].params)
+        assert torch.equal(targets[0], targets[1])
+        assert torch.equal(by_torch.rho, in_pass.rho)
+        states = [optimizers[i].state[nets[i].params] for i in (0, 1)]
+        for name in ("step", "exp_avg", "exp_avg_sq"):
+            assert torch.equal(states[0][name], states[1][name])
 
 
 # -- replay buffer ---------------------------------------------------------------------------------

@@ -476,6 +476,77 @@ static SavedView saved_view(const Net *n, float *block, idx n_samples, idx s0) {
     return v;
 }
 
+/*
+ * One step of Adam on the K members' parameters (torch.optim.Adam with fused=True, without
+ * weight decay, amsgrad or maximize), with its rounding: that kernel takes the flattened
+ * (K, P) parameters eight at a time from the first and the last K*P mod 8 one by one, and the
+ * two ways round the second moment's sum differently. Scalars are its (float) roundings of
+ * the double coefficients.
+ */
+typedef struct {
+    float *exp_avg, *exp_avg_sq; /* (K, P), updated in place */
+    float lerp_weight;           /* 1 - beta1 */
+    float beta2, one_minus_beta2;
+    float bias_correction2_sqrt; /* sqrt(1 - beta2^t) */
+    float eps;
+    float step_size;             /* lr / (1 - beta1^t) */
+    idx vector_end;              /* K*P rounded down to a multiple of 8 */
+} Adam;
+
+typedef void (*adam_fn)(const Adam *a, float *param, const float *grad, idx first, idx count);
+
+/* The first moment: exp_avg.lerp_(grad, 1 - beta1), torch's two-sided form. */
+static inline float adam_lerp(const Adam *a, float m, float g) {
+    return fabsf(a->lerp_weight) < 0.5f ? fmaf(a->lerp_weight, g - m, m)
+                                        : fmaf(a->lerp_weight - 1.0f, g - m, g);
+}
+
+/* Elements [first, first + count) of the flattened parameters (param, grad at first). */
+static void adam_plain(const Adam *a, float *param, const float *grad, idx first, idx count) {
+    for (idx i = 0; i < count; i++) {
+        const idx at = first + i;
+        const float g = grad[i];
+        const float m = adam_lerp(a, a->exp_avg[at], g);
+        const float v = at < a->vector_end
+                            ? fmaf(a->one_minus_beta2 * g, g, a->exp_avg_sq[at] * a->beta2)
+                            : fmaf(a->exp_avg_sq[at], a->beta2, a->one_minus_beta2 * g * g);
+        a->exp_avg[at] = m;
+        a->exp_avg_sq[at] = v;
+        const float denom = sqrtf(v) / a->bias_correction2_sqrt + a->eps;
+        param[i] = param[i] + (-a->step_size * m) / denom;
+    }
+}
+
+#if HAVE_X86
+/* The same values, eight at a time where the kernel takes eight. */
+__attribute__((target("avx2,fma"))) static void adam_avx2(const Adam *a, float *param,
+                                                         const float *grad, idx first,
+                                                         idx count) {
+    const __m256 weight = _mm256_set1_ps(a->lerp_weight), beta2 = _mm256_set1_ps(a->beta2);
+    const __m256 one_minus_beta2 = _mm256_set1_ps(a->one_minus_beta2);
+    const __m256 correction = _mm256_set1_ps(a->bias_correction2_sqrt);
+    const __m256 eps = _mm256_set1_ps(a->eps), step = _mm256_set1_ps(-a->step_size);
+    idx i = 0;
+    if (fabsf(a->lerp_weight) < 0.5f) {
+        for (; i + 8 <= count && first + i + 8 <= a->vector_end; i += 8) {
+            float *m_at = a->exp_avg + first + i, *v_at = a->exp_avg_sq + first + i;
+            const __m256 g = _mm256_loadu_ps(grad + i), m0 = _mm256_loadu_ps(m_at);
+            const __m256 m = _mm256_fmadd_ps(weight, _mm256_sub_ps(g, m0), m0);
+            const __m256 v = _mm256_fmadd_ps(_mm256_mul_ps(one_minus_beta2, g), g,
+                                             _mm256_mul_ps(_mm256_loadu_ps(v_at), beta2));
+            _mm256_storeu_ps(m_at, m);
+            _mm256_storeu_ps(v_at, v);
+            const __m256 denom = _mm256_add_ps(_mm256_div_ps(_mm256_sqrt_ps(v), correction), eps);
+            _mm256_storeu_ps(param + i, _mm256_add_ps(_mm256_loadu_ps(param + i),
+                                                      _mm256_div_ps(_mm256_mul_ps(step, m), denom)));
+        }
+    }
+    adam_plain(a, param + i, grad + i, first + i, count - i);
+}
+#endif
+
+static adam_fn adam_step = adam_plain;
+
 typedef struct {
     const Net *net;
     const float **params;  /* K members' P parameters each */
@@ -491,6 +562,7 @@ typedef struct {
     const float *targets;   /* (K, N) */
     float *td;              /* (K, N) */
     float *td_grad_q;       /* (K, N, n0) */
+    Adam *adam;             /* a TD pass's parameter step, or NULL */
     idx members, groups, samples, chunk, chunks;
     int backward;
     int td_pass;
@@ -931,6 +1003,13 @@ static void td_rows(Pass *pass, idx member, idx s0, idx ns) {
     }
 }
 
+/* The Adam step of one member of a TD pass, from its summed gradient. */
+static void adam_member(const Pass *pass, idx member) {
+    const idx size = pass->net->n_params;
+    adam_step(pass->adam, (float *)pass->params[member], pass->grad + member * size,
+              member * size, size);
+}
+
 static void *worker(void *arg) {
     Pass *pass = ((Worker *)arg)->pass;
     float *scratch = ((Worker *)arg)->scratch;
@@ -964,6 +1043,10 @@ static void *worker(void *arg) {
         float *g = chunk == 0 ? pass->grad + member * n->n_params
                               : pass->partial + task * n->n_params;
         backward_task(pass, member, s0, ns, g, scratch, wt, cell_rows);
+        if (pass->adam != NULL && pass->chunks == 1) {
+            /* The member's whole gradient: its parameters step now (else after the sums). */
+            adam_member(pass, member);
+        }
     }
     return NULL;
 }
@@ -1218,6 +1301,7 @@ static const float **pass_inputs(PyObject *capsule, PyObject *addresses, const N
 typedef struct {
     Pass pass;
     Crew crew;
+    Adam adam;
     int finished;
 } Job;
 
@@ -1228,6 +1312,11 @@ static void job_finish(Job *job) {
     join_threads(&job->crew);
     if (job->pass.backward) {
         sum_partials(&job->pass);
+    }
+    if (job->pass.adam != NULL && job->pass.chunks != 1) {
+        for (idx m = 0; m < job->pass.members; m++) {
+            adam_member(&job->pass, m);
+        }
     }
     job->finished = 1;
 }
@@ -1323,17 +1412,37 @@ static PyObject *backward(PyObject *self, PyObject *args) {
 }
 
 static PyObject *td(PyObject *self, PyObject *args) {
-    PyObject *capsule, *addresses;
+    PyObject *capsule, *addresses, *adam;
     Py_ssize_t workspace, obs, actions, targets, q, errors, grad_q, saved, grad, groups, samples;
     int threads;
-    if (!PyArg_ParseTuple(args, "OnO!nnnnnnnnnni", &capsule, &workspace, &PyTuple_Type,
+    if (!PyArg_ParseTuple(args, "OnO!nnnnnnnnnniO", &capsule, &workspace, &PyTuple_Type,
                           &addresses, &obs, &actions, &targets, &q, &errors, &grad_q, &saved,
-                          &grad, &groups, &samples, &threads)) {
+                          &grad, &groups, &samples, &threads, &adam)) {
         return NULL;
     }
     const Net *n = get_net(capsule);
     if (n == NULL) {
         return NULL;
+    }
+    /* adam: None, or (exp_avg, exp_avg_sq, lr, beta1, beta2, eps, t) */
+    Adam step = {0};
+    if (adam != Py_None) {
+        Py_ssize_t exp_avg, exp_avg_sq, t;
+        double lr, beta1, beta2, eps;
+        if (!PyArg_ParseTuple(adam, "nnddddn", &exp_avg, &exp_avg_sq, &lr, &beta1, &beta2, &eps,
+                              &t)) {
+            return NULL;
+        }
+        const idx total = PyTuple_GET_SIZE(addresses) * n->n_params;
+        step.exp_avg = (float *)exp_avg;
+        step.exp_avg_sq = (float *)exp_avg_sq;
+        step.lerp_weight = (float)(1.0 - beta1);
+        step.beta2 = (float)beta2;
+        step.one_minus_beta2 = (float)(1.0 - beta2);
+        step.bias_correction2_sqrt = (float)sqrt(1.0 - pow(beta2, (double)t));
+        step.eps = (float)eps;
+        step.step_size = (float)(lr / (1.0 - pow(beta1, (double)t)));
+        step.vector_end = total - total % 8;
     }
     const int64_t *taken = (const int64_t *)actions;
     for (idx i = 0; i < PyTuple_GET_SIZE(addresses) * samples; i++) {
@@ -1361,6 +1470,10 @@ static PyObject *td(PyObject *self, PyObject *args) {
     pass->partial = pass->workspace + thread_slices_floats(pass);
     pass->backward = 1;
     pass->td_pass = 1;
+    if (adam != Py_None) {
+        job->adam = step;
+        pass->adam = &job->adam;
+    }
     return job_start(job);
 }
 
@@ -1498,7 +1611,8 @@ static PyMethodDef methods[] = {
      "backward(net, workspace, member_params, saved, grad_q, grad, samples, threads) -> job."},
     {"td", td, METH_VARARGS,
      "td(net, workspace, member_params, obs, actions, targets, q, td, grad_q, saved, grad, "
-     "groups, samples, threads) -> job: forward, TD errors, loss gradient and backward."},
+     "groups, samples, threads, adam) -> job: forward, TD errors, loss gradient, backward and "
+     "(adam: None or (exp_avg, exp_avg_sq, lr, beta1, beta2, eps, t)) an Adam step."},
     {"finish", finish, METH_VARARGS,
      "finish(job): this thread takes the job's tasks left; returns once all are done."},
     {"masked_argmax", masked_argmax, METH_VARARGS,
@@ -1519,6 +1633,7 @@ PyMODINIT_FUNC PyInit__qnet_kernels(void) {
         __builtin_cpu_supports("fma")) {
         gemm = gemm_avx2;
         conv1_spread = spread_avx2;
+        adam_step = adam_avx2;
         row_argmax = row_argmax_avx2;
     }
 #endif

@@ -82,6 +82,32 @@ class QNetError(ValueError):
 
 
 @dataclass(frozen=True)
+class AdamStep:
+    """Step ``t`` of Adam on a network's ``(K, P)`` parameters, taken inside its TD pass.
+
+    The update and rounding of ``torch.optim.Adam(fused=True)`` on a CPU, without weight
+    decay, amsgrad or maximize (the same bits; ``tests/test_qnet.py`` checks them).
+
+    Attributes:
+        exp_avg: ``(K, P)`` first moments, updated in place.
+        exp_avg_sq: ``(K, P)`` second moments, updated in place.
+        lr: step size.
+        beta1: first-moment decay.
+        beta2: second-moment decay.
+        eps: denominator term.
+        t: the step's number, 1 for the first.
+    """
+
+    exp_avg: Tensor
+    exp_avg_sq: Tensor
+    lr: float
+    beta1: float
+    beta2: float
+    eps: float
+    t: int
+
+
+@dataclass(frozen=True)
 class ConvSpec:
     """One encoder convolution (the decoder mirrors it with a transposed convolution).
 
@@ -445,6 +471,7 @@ class QNet(nn.Module):
         actions: Tensor,
         targets: Tensor,
         meanwhile: Callable[[], None] | None = None,
+        adam: AdamStep | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """A training update's forward and backward pass on the mean squared TD error.
 
@@ -459,13 +486,16 @@ class QNet(nn.Module):
             actions: ``(K, N)`` int64 cells ``a_kj``.
             targets: ``(K, N)`` targets ``y_kj`` (no gradient flows into them).
             meanwhile: a function to run while the pass runs (it must not use this network).
+            adam: an Adam step to take on ``self.params`` from the gradient, in the pass
+                (each member's once its gradient is complete; im2col backend only).
 
         Returns:
             ``Q(s, .)`` ``(K, N, H*W)``, the TD errors ``Delta = y - Q(s, a)`` ``(K, N)`` and
             the ``(K, P)`` gradient, all without gradient.
 
         Raises:
-            QNetError: inputs of the wrong shape, or an action outside the grid.
+            QNetError: inputs of the wrong shape, an action outside the grid, or an Adam step
+                with moments of another shape or on the conv backend.
         """
         self._check_params(self.params)
         self._check_groups(obs, self.members)
@@ -478,10 +508,20 @@ class QNet(nn.Module):
         actions, targets = actions.to(torch.int64).contiguous(), targets.detach().contiguous()
         if bool(((actions < 0) | (actions >= self.n_cells)).any()):
             raise QNetError(f"an action is not a cell of the {self.n_cells}-cell grid")
-        if self.backend_for(obs.device) == "im2col":
+        compiled = self.backend_for(obs.device) == "im2col"
+        if adam is not None:
+            if not compiled:
+                raise QNetError("an Adam step inside the TD pass needs the im2col backend")
+            for moment in (adam.exp_avg, adam.exp_avg_sq):
+                if moment.shape != self.params.shape:
+                    raise QNetError(
+                        f"Adam moments of shape {tuple(moment.shape)} for parameters of shape "
+                        f"{tuple(self.params.shape)}"
+                    )
+        if compiled:
             return self._plan.td_gradient(
                 self.params.detach(), obs.contiguous(), actions, targets, self._threads(),
-                meanwhile,
+                meanwhile, adam,
             )
         with torch.enable_grad():
             q = self._forward_conv(obs, self.params)
@@ -876,6 +916,7 @@ class _Im2colPlan:
         targets: Tensor,
         threads: int,
         meanwhile: Callable[[], None] | None,
+        adam: AdamStep | None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """A TD pass: ``QNet.td_gradient`` on this backend, ``meanwhile`` run while it runs.
 
@@ -886,6 +927,7 @@ class _Im2colPlan:
             targets: ``(K, N)`` float32 contiguous targets.
             threads: threads of the compiled pass.
             meanwhile: work for this thread while the others start the pass, or None.
+            adam: the Adam step to take on ``params`` (in place), or None.
         """
         members, n = actions.shape
         q = torch.empty(members, n, self.n_cells)
@@ -909,6 +951,17 @@ class _Im2colPlan:
             obs.shape[0],
             n,
             threads,
+            None
+            if adam is None
+            else (
+                _check(adam.exp_avg),
+                _check(adam.exp_avg_sq),
+                adam.lr,
+                adam.beta1,
+                adam.beta2,
+                adam.eps,
+                adam.t,
+            ),
             sizes=(members, n, threads),
             meanwhile=meanwhile,
         )

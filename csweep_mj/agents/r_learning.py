@@ -75,7 +75,7 @@ from csweep_mj.agents.checkpoint import (
     save_policy,
     world_identity,
 )
-from csweep_mj.agents.qnet import BACKENDS, QNet, masked_argmax, masked_max
+from csweep_mj.agents.qnet import BACKENDS, AdamStep, QNet, masked_argmax, masked_max
 from csweep_mj.core.events import N_LOCATIONS, EventSpec
 from csweep_mj.core.grid_map import load_grid_map
 from csweep_mj.core.gridworld import DEFAULT_MAP, GridWorld, GridWorldConfig
@@ -726,11 +726,52 @@ class TdGradient:
         q: (K, B, H*W) ``Q(s_j, .; theta)``.
         td_errors: (K, B) ``Delta_j = y_j - Q(s_j, a_j; theta)``.
         grad: (K, P) gradient of the summed members' mean squared TD errors.
+        stepped: the optimiser's step was taken in the network's pass already.
     """
 
     q: Tensor
     td_errors: Tensor
     grad: Tensor
+    stepped: bool = False
+
+
+def compiled_adam_step(net: QNet, optimizer: torch.optim.Optimizer) -> AdamStep | None:
+    """The optimiser's next step for the network's compiled TD pass to take, or None.
+
+    Where ``optimizer`` is ``torch.optim.Adam`` on ``net.params`` alone, without weight decay,
+    amsgrad or maximize, and ``net`` runs its im2col backend, the step is counted and its
+    moments created (torch's own initial state) here, and the pass takes it with torch's
+    rounding (``AdamStep``). Elsewhere torch's ``optimizer.step()`` takes it.
+    """
+    if not isinstance(optimizer, torch.optim.Adam) or len(optimizer.param_groups) != 1:
+        return None
+    group = optimizer.param_groups[0]
+    plain = (
+        not group["weight_decay"]
+        and not group["amsgrad"]
+        and not group["maximize"]
+        and isinstance(group["lr"], float)
+        and len(group["params"]) == 1
+        and group["params"][0] is net.params
+    )
+    if not plain or net.backend_for(net.params.device) != "im2col":
+        return None
+    state = optimizer.state[net.params]
+    if not state:
+        state["step"] = torch.tensor(0.0)
+        state["exp_avg"] = torch.zeros_like(net.params, memory_format=torch.preserve_format)
+        state["exp_avg_sq"] = torch.zeros_like(net.params, memory_format=torch.preserve_format)
+    state["step"] += 1
+    beta1, beta2 = group["betas"]
+    return AdamStep(
+        exp_avg=state["exp_avg"],
+        exp_avg_sq=state["exp_avg_sq"],
+        lr=group["lr"],
+        beta1=float(beta1),
+        beta2=float(beta2),
+        eps=float(group["eps"]),
+        t=int(state["step"]),
+    )
 
 
 def r_learning_gradient(
@@ -741,6 +782,7 @@ def r_learning_gradient(
     rho: Tensor,
     config: RLearningConfig,
     meanwhile: Callable[[], None] | None = None,
+    optimizer: torch.optim.Optimizer | None = None,
 ) -> TdGradient:
     """Lines 8-10 of Algorithm 1 up to the gradient, for every member at once.
 
@@ -753,6 +795,8 @@ def r_learning_gradient(
         config: reward mode.
         meanwhile: work independent of the network (the next decisions' world steps) to run
             while the network's pass runs (``QNet.td_gradient``), or None.
+        optimizer: the optimiser of ``net.params``, to step in the network's pass where it
+            can (``compiled_adam_step``; ``r_learning_step`` then leaves it), or None.
     """
     targets = td_targets(
         config.reward,
@@ -764,8 +808,9 @@ def r_learning_gradient(
         q_next_target,
         batch.next_free,
     ).detach()
-    q, td, grad = net.td_gradient(batch.obs, batch.actions, targets, meanwhile)
-    return TdGradient(q=q, td_errors=td, grad=grad)
+    adam = None if optimizer is None else compiled_adam_step(net, optimizer)
+    q, td, grad = net.td_gradient(batch.obs, batch.actions, targets, meanwhile, adam)
+    return TdGradient(q=q, td_errors=td, grad=grad, stepped=adam is not None)
 
 
 def r_learning_step(
@@ -798,7 +843,8 @@ def r_learning_step(
     loss = td.square().mean(dim=1)
     # Line 10's gradient step on the sum of the members' losses.
     net.params.grad = gradient.grad
-    optimizer.step()
+    if not gradient.stepped:
+        optimizer.step()
     with torch.no_grad():
         q_taken = q.gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1)
         q_best = masked_max(q, batch.free)
@@ -1297,7 +1343,14 @@ class GroupTrainer:
             act()
         else:
             gradient = r_learning_gradient(
-                self.net, draw.batch, q_online[:, 1:], q_target[:, 1:], self.rho, cfg, act
+                self.net,
+                draw.batch,
+                q_online[:, 1:],
+                q_target[:, 1:],
+                self.rho,
+                cfg,
+                meanwhile=act,
+                optimizer=self.optimizer,
             )
             results: list[UpdateResult] = []
 
