@@ -10,6 +10,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from csweep_mj.agents import _replay_kernels
 from csweep_mj.agents.checkpoint import load_policy
 from csweep_mj.agents.qnet import ConvSpec, QNet, QNetConfig, masked_argmax
 from csweep_mj.agents.r_learning import (
@@ -297,6 +298,30 @@ def test_replay_buffer_state_round_trips_and_float16_rounds_finely():
     assert np.abs(z.obs - x.obs).max() <= 2.0**-11 and not np.array_equal(z.obs, x.obs)
     with pytest.raises(RLearningError, match="does not fit"):
         ReplayBuffer(16, world.grid_shape, 3).load_state_dict(a.state_dict())
+
+
+def test_compiled_decoding_widens_every_float16_as_numpy_does():
+    # All 65,536 half-precision bit patterns (zeros, subnormals, infinities, NaN payloads) as
+    # the remaining channel of 164 states of 400 cells; their bits must equal numpy's.
+    dynamic = np.arange(2**16, dtype=np.uint32).astype(np.uint16)
+    dynamic = np.concatenate([dynamic, np.zeros(164 * 400 - dynamic.size, np.uint16)])
+    dynamic = dynamic.view(np.float16).reshape(164, 1, 400)
+    obstacles = (np.arange(2 * 400).reshape(2, 400) % 3 == 0).astype(np.float32)
+    static_id = (np.arange(164) % 2).astype(np.int32)
+    robot = ((np.arange(164) * 37) % 400).astype(np.int32)
+    slots = np.arange(164, dtype=np.int64)[::-1].copy()
+    out = np.empty((164, 3, 400), np.float32)
+    _replay_kernels.decode(out, 3, 400, obstacles, static_id, robot, dynamic, 1, slots)
+    want_robot = np.zeros((164, 400), np.float32)
+    want_robot[np.arange(164), robot[slots]] = 1.0
+    assert np.array_equal(out[:, 0], obstacles[static_id[slots]])
+    assert np.array_equal(out[:, 1], want_robot)
+    widened = dynamic[slots, 0].astype(np.float32)
+    assert np.array_equal(out[:, 2].view(np.uint32), widened.view(np.uint32))
+    with pytest.raises(ValueError, match="out of range"):
+        _replay_kernels.decode(out, 3, 400, obstacles, static_id, robot, dynamic, 1, slots + 1)
+    with pytest.raises(ValueError, match="wrong sizes"):
+        _replay_kernels.decode(out[1:], 3, 400, obstacles, static_id, robot, dynamic, 1, slots)
 
 
 def test_replay_buffer_refuses_misuse():

@@ -66,6 +66,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from csweep_mj import __version__
+from csweep_mj.agents import _replay_kernels
 from csweep_mj.agents.checkpoint import (
     Policy,
     PolicyMetadata,
@@ -445,7 +446,11 @@ class ReplayBuffer:
     def _decode(
         self, obs_ids: np.ndarray, out: np.ndarray | None
     ) -> tuple[np.ndarray, np.ndarray]:
-        """(B, C, H, W) float32 observations (in ``out`` if given) and (B, H*W) bool free masks."""
+        """(B, C, H, W) float32 observations (in ``out`` if given) and (B, H*W) bool free masks.
+
+        Compiled: the obstacle row, the one-hot robot row and the remaining channels of each
+        state straight into ``out`` (channels 0 and 1 are the obstacle and robot channels).
+        """
         slots = obs_ids % self.obs_capacity
         n = slots.size
         static = self._static_id[slots]
@@ -454,11 +459,20 @@ class ReplayBuffer:
             out = np.empty(shape, dtype=np.float32)
         elif out.shape != shape or out.dtype != np.float32:
             raise RLearningError(f"cannot decode {shape} float32 observations into {out.shape}")
-        obs = out.reshape(n, self.channels, -1)  # a view: out is C-contiguous per sample
-        obs[:, OBSTACLE_CHANNEL] = self._static_obstacles[static]
-        obs[:, ROBOT_CHANNEL] = 0.0
-        obs[np.arange(n), ROBOT_CHANNEL, self._robot[slots]] = 1.0
-        obs[:, 2:] = self._dynamic[slots]
+        if not out.flags.c_contiguous:
+            raise RLearningError("observations decode into a C-contiguous array only")
+        slots = np.ascontiguousarray(slots, dtype=np.int64)
+        _replay_kernels.decode(
+            out,
+            self.channels,
+            self.grid_shape[0] * self.grid_shape[1],
+            self._static_obstacles,
+            self._static_id,
+            self._robot,
+            self._dynamic,
+            int(self._dynamic.dtype == np.float16),
+            slots,
+        )
         return out, self._static_free[static]
 
     def sample(
@@ -523,6 +537,14 @@ class ReplayBuffer:
                     f"{array.dtype}, want {current.shape} {current.dtype})"
                 )
             setattr(self, f"_{name}", array.copy())
+        n_cells = self.grid_shape[0] * self.grid_shape[1]
+        if (
+            self._static_obstacles.dtype != np.float32
+            or self._static_obstacles.shape[0] != self._static_free.shape[0]
+            or not np.all((self._static_id >= 0) & (self._static_id < len(self._static_obstacles)))
+            or not np.all((self._robot >= 0) & (self._robot < n_cells))
+        ):
+            raise RLearningError("resume state's replay buffer is inconsistent")
         self._static_keys = {
             obstacles.tobytes() + free.tobytes(): i
             for i, (obstacles, free) in enumerate(
