@@ -46,8 +46,12 @@ over the members. Two backends compute the same function from the same parameter
   split into tasks of one member and 16 to 64 of its samples (the split depends on the numbers
   of members and samples only) on ``threads`` threads, and each task's gradient is summed in
   task order, so the result does not depend on the thread count.
-  The pass enters autograd as one node (gradients for the parameters only). ``csweep bench``
-  measures it against torch's convolutions.
+  The pass enters autograd as one node (gradients for the parameters only). A training
+  update's TD pass (``td_gradient``) runs forward, the TD errors, their loss gradient and
+  backward in each task, and can take the Adam step too (``AdamStep``, torch's rounding).
+  A pass starts on its threads but the calling one, which runs ``meanwhile`` (other work, such
+  as stepping the worlds) and then joins them. ``csweep bench`` measures it against torch's
+  convolutions.
 * ``"conv"`` (CUDA, and large grids on a CPU): grouped ``conv2d``, ``max_pool2d`` and
   ``conv_transpose2d`` in channels-last memory; the last, one-channel transposed convolution is
   a product and ``F.fold`` (torch's ``conv_transpose2d`` is several times slower there).

@@ -11,12 +11,13 @@ Algorithm 1, and where each line lives here:
 7. sample a batch from ``D``;
 8. ``q_max = Q(s_j+1, argmax_a Q(s_j+1, a; theta); theta^-)`` -- ``td_targets``;
 9. ``y_j = r_j - rho + q_max`` -- ``td_targets``;
-10. a gradient step on ``(y_j - Q(s_j, a_j; theta))^2`` -- ``r_learning_update``;
+10. a gradient step on ``(y_j - Q(s_j, a_j; theta))^2`` -- ``r_learning_gradient`` (the
+    gradient) and ``r_learning_step`` (the step), together ``r_learning_update``;
 11. ``Delta_j = y_j - Q(s_j, a_j; theta)`` -- the TD errors of the step's loss;
 12. ``Delta`` = mean of ``Delta_j`` over the entries with ``|Q(s_j, a_j) - max_a Q(s_j, a)| <
     delta`` -- ``rho_update``;
 13-14. if that set is not empty, ``rho += alpha * Delta`` -- ``rho_update``;
-15. every ``tau`` steps ``theta^- = theta`` -- ``r_learning_update``.
+15. every ``tau`` steps ``theta^- = theta`` -- ``r_learning_step``.
 
 Two implementation choices, both exact in what they compute: the network call that chooses
 ``a_t`` (line 5) also evaluates the batch's next states (line 8), so the batch of step ``t`` is
@@ -46,6 +47,14 @@ arguments continues from there and ends bit for bit where an unbroken run ends.
 
 ``GroupTrainer`` trains K instances in lockstep in one K-member network (one batched network
 call per step for all of them, independent parameters, optimiser moments, rho and data).
+
+Overlap (compiled backend). A network pass starts on its threads but the calling one, which
+does other work first and then joins them (``meanwhile`` of ``QNet.forward`` and
+``QNet.td_gradient``). Each step runs the network's TD pass (line 10's forward and backward,
+and the Adam step itself, ``compiled_adam_step``) while the worlds step (lines 5-6) and the
+next step's batch is drawn (line 7), and the next step's target-network pass while rho and
+tau are updated. The order of every random draw and the arithmetic are those of one thing at
+a time, so the results are the same bit for bit.
 """
 
 from __future__ import annotations
