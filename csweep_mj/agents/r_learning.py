@@ -1341,10 +1341,11 @@ class GroupTrainer:
     def _step(self, draw: _Draw, draw_next: bool) -> _Draw | None:
         """One training step from its draw; returns the next step's draw if ``draw_next``.
 
-        Work runs two at a time where it can, one of them a network pass on the threads but
-        this one: the worlds step and the next batch is drawn during the update's pass, and
-        the optimiser step runs during the next step's target-network pass (except where this
-        step syncs the target network). Every result is the same as one at a time.
+        Python work runs while a network pass runs on the other threads: the worlds' steps
+        and the next step's draw during the update's TD pass, and rho and tau (and, off the
+        compiled backend, the optimiser's step) during the next step's target-network pass,
+        except on a step that syncs the target network. Every result is the same as one
+        thing at a time.
         """
         cfg = self.config
         members = self.members
@@ -1370,12 +1371,13 @@ class GroupTrainer:
             if draw_next:
                 drawn.append(self._draw())
 
-        if draw.batch is None:
+        batch = draw.batch
+        if batch is None:
             act()
         else:
             gradient = r_learning_gradient(
                 self.net,
-                draw.batch,
+                batch,
                 q_online[:, 1:],
                 q_target[:, 1:],
                 self.rho,
@@ -1391,7 +1393,7 @@ class GroupTrainer:
                         self.net,
                         self.target,
                         self.optimizer,
-                        draw.batch,
+                        batch,
                         gradient,
                         self.rho,
                         self.step,
