@@ -537,8 +537,8 @@ __attribute__((target("avx2,fma"))) static void adam_avx2(const Adam *a, float *
             _mm256_storeu_ps(m_at, m);
             _mm256_storeu_ps(v_at, v);
             const __m256 denom = _mm256_add_ps(_mm256_div_ps(_mm256_sqrt_ps(v), correction), eps);
-            _mm256_storeu_ps(param + i, _mm256_add_ps(_mm256_loadu_ps(param + i),
-                                                      _mm256_div_ps(_mm256_mul_ps(step, m), denom)));
+            const __m256 change = _mm256_div_ps(_mm256_mul_ps(step, m), denom);
+            _mm256_storeu_ps(param + i, _mm256_add_ps(_mm256_loadu_ps(param + i), change));
         }
     }
     adam_plain(a, param + i, grad + i, first + i, count - i);
@@ -556,7 +556,7 @@ typedef struct {
     const float *grad_q;   /* (K, N, n0) */
     float *grad;           /* (K, P) */
     float *partial;        /* (tasks, P): gradients of every task but each member's first */
-    /* A TD pass (td_start): its batch's actions and targets, its TD errors and the gradient of
+    /* A TD pass (td): its batch's actions and targets, its TD errors and the gradient of
      * the Q-values it makes (the grad_q the backward half reads). */
     const int64_t *actions; /* (K, N) */
     const float *targets;   /* (K, N) */

@@ -90,7 +90,8 @@ static PyObject *decode(PyObject *self, PyObject *args) {
         PyBuffer_Release(held[i]);
     }
     if (!fits) {
-        PyErr_SetString(PyExc_ValueError, "decode: arrays of the wrong sizes or indices out of range");
+        PyErr_SetString(PyExc_ValueError,
+                        "decode: arrays of the wrong sizes or indices out of range");
         return NULL;
     }
     Py_RETURN_NONE;
