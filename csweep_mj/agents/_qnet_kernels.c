@@ -1370,6 +1370,15 @@ static PyObject *job_start(Job *job) {
     return handle;
 }
 
+/* A forward pass's observations (G groups), Q-values and saved activations (or 0). */
+static void set_forward_buffers(Pass *pass, Py_ssize_t obs, Py_ssize_t q, Py_ssize_t saved,
+                                Py_ssize_t groups) {
+    pass->obs = (const float *)obs;
+    pass->q = (float *)q;
+    pass->saved = (float *)saved;
+    pass->groups = groups;
+}
+
 static PyObject *forward(PyObject *self, PyObject *args) {
     PyObject *capsule, *addresses;
     Py_ssize_t obs, q, saved, workspace, groups, samples;
@@ -1382,11 +1391,7 @@ static PyObject *forward(PyObject *self, PyObject *args) {
     if (job == NULL) {
         return NULL;
     }
-    Pass *pass = &job->pass;
-    pass->obs = (const float *)obs;
-    pass->q = (float *)q;
-    pass->saved = (float *)saved;
-    pass->groups = groups;
+    set_forward_buffers(&job->pass, obs, q, saved, groups);
     return job_start(job);
 }
 
@@ -1457,10 +1462,7 @@ static PyObject *td(PyObject *self, PyObject *args) {
         return NULL;
     }
     Pass *pass = &job->pass;
-    pass->obs = (const float *)obs;
-    pass->q = (float *)q;
-    pass->saved = (float *)saved;
-    pass->groups = groups;
+    set_forward_buffers(pass, obs, q, saved, groups);
     pass->actions = taken;
     pass->targets = (const float *)targets;
     pass->td = (float *)errors;
