@@ -553,15 +553,13 @@ typedef struct {
     const float *obs;      /* (G, N, c0, n0) */
     float *q;              /* (K, N, n0) */
     float *saved;          /* K blocks of N samples, or NULL */
-    const float *grad_q;   /* (K, N, n0) */
+    float *grad_q;         /* (K, N, n0): read by backward, written first by a TD pass */
     float *grad;           /* (K, P) */
     float *partial;        /* (tasks, P): gradients of every task but each member's first */
-    /* A TD pass (td): its batch's actions and targets, its TD errors and the gradient of
-     * the Q-values it makes (the grad_q the backward half reads). */
+    /* A TD pass (td): its batch's actions and targets and its TD errors. */
     const int64_t *actions; /* (K, N) */
     const float *targets;   /* (K, N) */
     float *td;              /* (K, N) */
-    float *td_grad_q;       /* (K, N, n0) */
     Adam *adam;             /* a TD pass's parameter step, or NULL */
     idx members, groups, samples, chunk, chunks;
     int backward;
@@ -996,7 +994,7 @@ static void td_rows(Pass *pass, idx member, idx s0, idx ns) {
         const idx row = member * pass->samples + j;
         const idx action = (idx)pass->actions[row];
         const float delta = pass->targets[row] - pass->q[row * cells + action];
-        float *g = pass->td_grad_q + row * cells;
+        float *g = pass->grad_q + row * cells;
         pass->td[row] = delta;
         zero_floats(g, cells);
         g[action] = delta * scale;
@@ -1321,17 +1319,20 @@ static void job_finish(Job *job) {
     job->finished = 1;
 }
 
-/* A job dropped before finish (an exception in between) still waits for its threads. */
-static void job_free(PyObject *capsule) {
-    Job *job = PyCapsule_GetPointer(capsule, "csweep_qnet_job");
-    if (job == NULL) {
-        return;
-    }
+/* Waits for the job's threads if it was not finished (an exception in between), frees it. */
+static void job_dispose(Job *job) {
     Py_BEGIN_ALLOW_THREADS
     job_finish(job);
     Py_END_ALLOW_THREADS
     PyMem_Free((void *)job->pass.params);
     PyMem_Free(job);
+}
+
+static void job_free(PyObject *capsule) {
+    Job *job = PyCapsule_GetPointer(capsule, "csweep_qnet_job");
+    if (job != NULL) {
+        job_dispose(job);
+    }
 }
 
 /*
@@ -1361,11 +1362,7 @@ static PyObject *job_start(Job *job) {
     start_threads(&job->pass, &job->crew);
     PyObject *handle = PyCapsule_New(job, "csweep_qnet_job", job_free);
     if (handle == NULL) {
-        Py_BEGIN_ALLOW_THREADS
-        job_finish(job);
-        Py_END_ALLOW_THREADS
-        PyMem_Free((void *)job->pass.params);
-        PyMem_Free(job);
+        job_dispose(job);
     }
     return handle;
 }
@@ -1377,6 +1374,16 @@ static void set_forward_buffers(Pass *pass, Py_ssize_t obs, Py_ssize_t q, Py_ssi
     pass->q = (float *)q;
     pass->saved = (float *)saved;
     pass->groups = groups;
+}
+
+/* A backward pass's saved activations, Q-value gradient and parameter gradient. */
+static void set_backward_buffers(Pass *pass, Py_ssize_t saved, Py_ssize_t grad_q,
+                                 Py_ssize_t grad) {
+    pass->saved = (float *)saved;
+    pass->grad_q = (float *)grad_q;
+    pass->grad = (float *)grad;
+    pass->partial = pass->workspace + thread_slices_floats(pass);
+    pass->backward = 1;
 }
 
 static PyObject *forward(PyObject *self, PyObject *args) {
@@ -1407,12 +1414,7 @@ static PyObject *backward(PyObject *self, PyObject *args) {
     if (job == NULL) {
         return NULL;
     }
-    Pass *pass = &job->pass;
-    pass->saved = (float *)saved;
-    pass->grad_q = (const float *)grad_q;
-    pass->grad = (float *)grad;
-    pass->partial = pass->workspace + thread_slices_floats(pass);
-    pass->backward = 1;
+    set_backward_buffers(&job->pass, saved, grad_q, grad);
     return job_start(job);
 }
 
@@ -1463,14 +1465,10 @@ static PyObject *td(PyObject *self, PyObject *args) {
     }
     Pass *pass = &job->pass;
     set_forward_buffers(pass, obs, q, saved, groups);
+    set_backward_buffers(pass, saved, grad_q, grad);
     pass->actions = taken;
     pass->targets = (const float *)targets;
     pass->td = (float *)errors;
-    pass->td_grad_q = (float *)grad_q;
-    pass->grad_q = (const float *)grad_q;
-    pass->grad = (float *)grad;
-    pass->partial = pass->workspace + thread_slices_floats(pass);
-    pass->backward = 1;
     pass->td_pass = 1;
     if (adam != Py_None) {
         job->adam = step;
