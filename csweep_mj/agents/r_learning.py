@@ -732,20 +732,26 @@ class UpdateResult:
     near_greedy: Tensor
 
 
-def next_state_values(net: QNet, target_params: Tensor, next_obs: Tensor) -> tuple[Tensor, Tensor]:
+def next_state_values(
+    net: QNet,
+    target_params: Tensor,
+    next_obs: Tensor,
+    meanwhile: Callable[[], None] | None = None,
+) -> tuple[Tensor, Tensor]:
     """Line 8's two network calls in one: ``(Q(s', .; theta), Q(s', .; theta^-))``.
 
     Args:
         net: the online network (K members).
         target_params: (K, P) target parameters.
         next_obs: (K, B, C, H, W) next states.
+        meanwhile: work to run while the pass runs (``QNet.forward``), or None.
 
     Returns:
         Two (K, B, H*W) tensors, without gradient.
     """
     members = net.members
     with torch.no_grad():
-        q = net(next_obs, (net.params, target_params))
+        q = net(next_obs, (net.params, target_params), meanwhile)
     return q[:members], q[members:]
 
 
@@ -1191,13 +1197,14 @@ class _Draw:
         inputs: (K, 1 + B, C, H, W) the current states, then the batch's next states (the
             network's line 5 and line 8 inputs); (K, 1, C, H, W) before learning starts.
         batch: line 7's transitions, or None before learning starts.
-        q_target: (K, 1 + B, H*W) ``Q(inputs; theta^-)`` where already computed, else None.
+        q_values: ``(Q(inputs; theta), Q(inputs; theta^-))``, each (K, 1 + B, H*W), where
+            already computed, else None.
     """
 
     free_now: Tensor
     inputs: Tensor
     batch: TensorBatch | None
-    q_target: Tensor | None = None
+    q_values: tuple[Tensor, Tensor] | None = None
 
 
 class GroupTrainer:
@@ -1352,12 +1359,10 @@ class GroupTrainer:
         if draw.batch is None:
             with torch.no_grad():
                 q_now = self.net(draw.inputs.to(self.device))[:, 0]
-        elif draw.q_target is None:
-            q_online, q_target = next_state_values(self.net, self.target, draw.inputs)
-            q_now = q_online[:, 0]
         else:
-            with torch.no_grad():
-                q_online, q_target = self.net(draw.inputs), draw.q_target
+            q_online, q_target = draw.q_values or next_state_values(
+                self.net, self.target, draw.inputs
+            )
             q_now = q_online[:, 0]
         greedy = masked_argmax(q_now, draw.free_now.to(self.device)).tolist()
         epsilon = cfg.epsilon(self.step)
@@ -1401,11 +1406,16 @@ class GroupTrainer:
                     )
                 )
 
+            # The next step's network pass needs theta after this step (taken in the TD pass
+            # where it could be) and theta^- after this step's sync.
             syncs = self.step % cfg.target_sync_steps == 0
-            if drawn and drawn[0].batch is not None and not syncs:
-                with torch.no_grad():
-                    q_target_next = self.net(drawn[0].inputs, self.target, step_parameters)
-                drawn[0] = replace(drawn[0], q_target=q_target_next)
+            if drawn and drawn[0].batch is not None and gradient.stepped and not syncs:
+                drawn[0] = replace(
+                    drawn[0],
+                    q_values=next_state_values(
+                        self.net, self.target, drawn[0].inputs, step_parameters
+                    ),
+                )
             else:
                 step_parameters()
             self.rho = results[0].rho
