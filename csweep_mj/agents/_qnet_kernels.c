@@ -267,8 +267,11 @@ static void gather_rows(float *dst, const float *src, Table table, idx n_rows, i
  * (cell * channels + channel) of each maximum: the first in row-major window order; NaN wins,
  * as in torch.
  */
-static void maxpool(float *dst, int32_t *argmax, const float *src, idx height, idx width,
-                    idx channels, idx pool) {
+typedef void (*maxpool_fn)(float *dst, int32_t *argmax, const float *src, idx height,
+                           idx width, idx channels, idx pool);
+
+static void maxpool_plain(float *dst, int32_t *argmax, const float *src, idx height, idx width,
+                          idx channels, idx pool) {
     const idx h_out = height / pool, w_out = width / pool;
     for (idx oy = 0; oy < h_out; oy++) {
         for (idx ox = 0; ox < w_out; ox++) {
@@ -294,6 +297,47 @@ static void maxpool(float *dst, int32_t *argmax, const float *src, idx height, i
         }
     }
 }
+
+#if HAVE_X86
+/* The same, eight channels at a time where the channels come in eights. */
+__attribute__((target("avx2,fma"))) static void maxpool_avx2(float *dst, int32_t *argmax,
+                                                            const float *src, idx height,
+                                                            idx width, idx channels, idx pool) {
+    if (channels % 8 != 0) {
+        maxpool_plain(dst, argmax, src, height, width, channels, pool);
+        return;
+    }
+    const idx h_out = height / pool, w_out = width / pool;
+    const __m256i lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    for (idx oy = 0; oy < h_out; oy++) {
+        for (idx ox = 0; ox < w_out; ox++) {
+            const idx first = (oy * pool * width + ox * pool) * channels;
+            for (idx c = 0; c < channels; c += 8) {
+                __m256 best = _mm256_loadu_ps(src + first + c);
+                __m256i at = _mm256_add_epi32(_mm256_set1_epi32((int32_t)(first + c)), lanes);
+                for (idx dy = 0; dy < pool; dy++) {
+                    for (idx dx = (dy == 0); dx < pool; dx++) {
+                        const idx cell = (oy * pool + dy) * width + ox * pool + dx;
+                        const __m256 v = _mm256_loadu_ps(src + cell * channels + c);
+                        const __m256 wins = _mm256_cmp_ps(v, best, _CMP_NLE_UQ);
+                        const __m256i here = _mm256_add_epi32(
+                            _mm256_set1_epi32((int32_t)(cell * channels + c)), lanes);
+                        best = _mm256_blendv_ps(best, v, wins);
+                        at = _mm256_castps_si256(_mm256_blendv_ps(
+                            _mm256_castsi256_ps(at), _mm256_castsi256_ps(here), wins));
+                    }
+                }
+                _mm256_storeu_ps(dst + c, best);
+                _mm256_storeu_si256((__m256i *)(argmax + c), at);
+            }
+            dst += channels;
+            argmax += channels;
+        }
+    }
+}
+#endif
+
+static maxpool_fn maxpool = maxpool_plain;
 
 static void relu_grad(float *grad, const float *activation, idx n) {
     for (idx i = 0; i < n; i++) {
@@ -822,7 +866,8 @@ static void conv1_backward(const Net *n, idx ns, const float *images, const idx 
     gemm(n->t1, n->c1, n->n1, patches_t, grad_z1, n->c1, g_w, n->c0 * n->c1, NULL, 0, 0);
 }
 
-/* rows[b * n1 + cell]: where conv1's patch row of cell starts in ns stored padded images. */
+/* rows[b * n1 + cell]: where conv1's patch row of cell starts in ns stored padded images (the
+ * same for every task of a pass: each reads its images from its first). */
 static void image_rows(const Net *n, idx *rows, idx ns) {
     for (idx b = 0; b < ns; b++) {
         for (idx cell = 0; cell < n->n1; cell++) {
@@ -832,7 +877,7 @@ static void image_rows(const Net *n, idx *rows, idx ns) {
 }
 
 static void forward_task(Pass *pass, idx member, idx s0, idx ns, float *scratch,
-                         idx *cell_rows) {
+                         const idx *cell_rows) {
     const Net *n = pass->net;
     const float *p = pass->params[member];
     const idx *off = n->offset;
@@ -867,7 +912,6 @@ static void forward_task(Pass *pass, idx member, idx s0, idx ns, float *scratch,
             }
         }
     }
-    image_rows(n, cell_rows, ns);
     conv1_forward(n, ns, v.at[S_IMAGE], cell_rows, p + off[W1], p + off[B1], z1);
     for (idx b = 0; b < ns; b++) {
         /* Pooled before the ReLU: max(relu(z)) = relu(max(z)). */
@@ -897,7 +941,7 @@ static void forward_task(Pass *pass, idx member, idx s0, idx ns, float *scratch,
  * value written), given the transposed weights wt of that member (by X_ index).
  */
 static void backward_task(Pass *pass, idx member, idx s0, idx ns, float *g, float *scratch,
-                          const float *const wt[N_TRANSPOSED], idx *cell_rows) {
+                          const float *const wt[N_TRANSPOSED], const idx *cell_rows) {
     const Net *n = pass->net;
     const idx *off = n->offset;
     const idx N = pass->samples;
@@ -950,7 +994,6 @@ static void backward_task(Pass *pass, idx member, idx s0, idx ns, float *g, floa
         }
     }
     column_sums(g + off[B1], grad_z1, ns * n->n1, n->c1);
-    image_rows(n, cell_rows, ns);
     conv1_backward(n, ns, v.at[S_IMAGE], cell_rows, grad_z1, g + off[W1]);
 }
 
@@ -1017,6 +1060,7 @@ static void *worker(void *arg) {
     idx *cell_rows = (idx *)(transposed + transposed_size(n) + (transposed_size(n) & 1));
     const float *wt[N_TRANSPOSED];
     idx wt_member = -1;
+    image_rows(n, cell_rows, pass->chunk); /* every task's samples start at its first image */
     for (;;) {
         const idx task = __atomic_fetch_add(&pass->next_task, 1, __ATOMIC_SEQ_CST);
         if (task >= tasks) {
@@ -1635,6 +1679,7 @@ PyMODINIT_FUNC PyInit__qnet_kernels(void) {
         conv1_spread = spread_avx2;
         adam_step = adam_avx2;
         row_argmax = row_argmax_avx2;
+        maxpool = maxpool_avx2;
     }
 #endif
     return PyModule_Create(&module);
