@@ -377,13 +377,55 @@ static void column_sums(float *out, const float *m, idx rows, idx cols) {
 }
 
 /* dst (cols x rows) = src (rows x cols) transposed. */
-static void transpose(float *dst, const float *src, idx rows, idx cols) {
+typedef void (*transpose_fn)(float *dst, const float *src, idx rows, idx cols);
+
+/* Rows [i0, rows) and columns [j0, cols), and columns [0, j0) of rows [i0, rows). */
+static void transpose_rest(float *dst, const float *src, idx rows, idx cols, idx i0, idx j0) {
     for (idx i = 0; i < rows; i++) {
-        for (idx j = 0; j < cols; j++) {
+        for (idx j = i < i0 ? j0 : 0; j < cols; j++) {
             dst[j * rows + i] = src[i * cols + j];
         }
     }
 }
+
+static void transpose_plain(float *dst, const float *src, idx rows, idx cols) {
+    transpose_rest(dst, src, rows, cols, 0, 0);
+}
+
+#if HAVE_X86
+/* Blocks of 8 x 8 in registers, the edges element by element. */
+__attribute__((target("avx2,fma"))) static void transpose_avx2(float *dst, const float *src,
+                                                              idx rows, idx cols) {
+    const idx rows8 = rows - rows % 8, cols8 = cols - cols % 8;
+    for (idx i = 0; i < rows8; i += 8) {
+        for (idx j = 0; j < cols8; j += 8) {
+            __m256 r[8], t[8];
+            for (int k = 0; k < 8; k++) {
+                r[k] = _mm256_loadu_ps(src + (i + k) * cols + j);
+            }
+            for (int k = 0; k < 8; k += 2) {
+                t[k] = _mm256_unpacklo_ps(r[k], r[k + 1]);
+                t[k + 1] = _mm256_unpackhi_ps(r[k], r[k + 1]);
+            }
+            for (int k = 0; k < 8; k += 4) {
+                r[k] = _mm256_shuffle_ps(t[k], t[k + 2], _MM_SHUFFLE(1, 0, 1, 0));
+                r[k + 1] = _mm256_shuffle_ps(t[k], t[k + 2], _MM_SHUFFLE(3, 2, 3, 2));
+                r[k + 2] = _mm256_shuffle_ps(t[k + 1], t[k + 3], _MM_SHUFFLE(1, 0, 1, 0));
+                r[k + 3] = _mm256_shuffle_ps(t[k + 1], t[k + 3], _MM_SHUFFLE(3, 2, 3, 2));
+            }
+            for (int k = 0; k < 4; k++) {
+                _mm256_storeu_ps(dst + (j + k) * rows + i,
+                                 _mm256_permute2f128_ps(r[k], r[k + 4], 0x20));
+                _mm256_storeu_ps(dst + (j + k + 4) * rows + i,
+                                 _mm256_permute2f128_ps(r[k], r[k + 4], 0x31));
+            }
+        }
+    }
+    transpose_rest(dst, src, rows, cols, rows8, cols8);
+}
+#endif
+
+static transpose_fn transpose = transpose_plain;
 
 /* -- the network ---------------------------------------------------------------------------- */
 
@@ -404,6 +446,11 @@ typedef struct {
     Table gather;          /* per patch row: the input cell it reads */
     Table scatter;         /* per input cell: the patch rows that read it */
 } Conv;
+
+/* Spare floats for deconv_forward's sums over the samples at once (one output channel). */
+static idx deconv_spare(const Conv *c, idx ns) {
+    return ns * (c->out_cells * c->taps + c->in_cells + 1);
+}
 
 #define N_DIMS 22
 
@@ -457,7 +504,7 @@ static idx saved_per_sample(const Net *n) {
 /* Per-sample temporaries of a pass (floats): the largest of the forward and backward sets. */
 static idx scratch_per_sample(const Net *n) {
     const idx forward = n->n1 * n->c1 + n->n4 * n->t3 * n->c2 + n->n3 * n->t2 * n->c1 +
-                        n->n2 * n->t1;
+                        n->n2 * n->t1 + deconv_spare(&n->up1, 1);
     const idx backward = n->n2 * n->t1 + 2 * n->n2 * n->c1 + n->n3 * n->t2 * n->c1 +
                          2 * n->n3 * n->c2 + n->n4 * n->t3 * n->c2 + 2 * n->n4 * n->c3 +
                          n->fc + n->n1 * n->c1;
@@ -633,11 +680,27 @@ static void conv_forward(const Conv *c, idx ns, const float *in, const float *w,
 /*
  * The transposed convolution mirroring c on ns (out_cells, c_out) maps h: the products h . w
  * (into prod), then each input cell the bias plus the products that land on it, ReLU if asked.
+ *
+ * With one output channel (the Q-values) and spare space (deconv_spare floats), the sums run
+ * over the ns samples at once, on the products transposed to (out_cells * k, ns): each a
+ * row of the samples' values, in the same order as one sample at a time (a scalar sum per
+ * cell was a tenth of a forward pass).
  */
 static void deconv_forward(const Conv *c, idx ns, const float *h, const float *w,
-                           const float *bias, int relu, float *prod, float *out) {
+                           const float *bias, int relu, float *prod, float *out, float *spare) {
     const idx k = c->taps * c->c_in;
     gemm(ns * c->out_cells, k, c->c_out, matrix(h, c->c_out, 1), w, k, prod, k, NULL, 0, 0);
+    if (c->c_in == 1 && spare != NULL) {
+        float *prod_t = spare, *out_t = prod_t + ns * c->out_cells * k;
+        float *bias_t = out_t + ns * c->in_cells;
+        transpose(prod_t, prod, ns, c->out_cells * k);
+        for (idx b = 0; b < ns; b++) {
+            bias_t[b] = bias != NULL ? bias[0] : 0.0f;
+        }
+        gather_rows(out_t, prod_t, c->scatter, c->in_cells, ns, bias_t, relu);
+        transpose(out, out_t, c->in_cells, ns);
+        return;
+    }
     for (idx b = 0; b < ns; b++) {
         gather_rows(out + b * c->in_cells * c->c_in, prod + b * c->out_cells * k, c->scatter,
                     c->in_cells, c->c_in, bias, relu);
@@ -930,10 +993,12 @@ static void forward_task(Pass *pass, idx member, idx s0, idx ns, float *scratch,
          p + off[BF1], 0, 1);
     gemm(ns, flat, n->fc, matrix(v.at[S_F1], n->fc, 1), p + off[WF2], flat, v.at[S_F2], flat,
          p + off[BF2], 0, 1);
-    deconv_forward(&n->conv3, ns, v.at[S_F2], p + off[WD3], p + off[BD3], 1, prod3, v.at[S_H6]);
-    deconv_forward(&n->conv2, ns, v.at[S_H6], p + off[WD2], p + off[BD2], 1, prod2, v.at[S_H7]);
+    deconv_forward(&n->conv3, ns, v.at[S_F2], p + off[WD3], p + off[BD3], 1, prod3, v.at[S_H6],
+                   NULL);
+    deconv_forward(&n->conv2, ns, v.at[S_H6], p + off[WD2], p + off[BD2], 1, prod2, v.at[S_H7],
+                   NULL);
     deconv_forward(&n->up1, ns, v.at[S_H7], p + off[WD1], p + off[BD1], 0, prod1,
-                   pass->q + (member * N + s0) * n->n0);
+                   pass->q + (member * N + s0) * n->n0, prod1 + ns * n->n2 * n->t1);
 }
 
 /*
@@ -1680,6 +1745,7 @@ PyMODINIT_FUNC PyInit__qnet_kernels(void) {
         adam_step = adam_avx2;
         row_argmax = row_argmax_avx2;
         maxpool = maxpool_avx2;
+        transpose = transpose_avx2;
     }
 #endif
     return PyModule_Create(&module);
