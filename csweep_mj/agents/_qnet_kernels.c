@@ -754,6 +754,39 @@ static void deconv_backward(const Conv *c, idx ns, const float *h, const float *
 }
 
 /*
+ * deconv_backward of the Q-value layer (n->up1) where each sample's Q-value gradient is zero
+ * but at one cell (a TD pass: its action). Only the products that reach that cell have a
+ * gradient, each the cell's own; the weight and feature gradients add those alone, in the
+ * order of the dense products (by sample, then pooled cell, then tap), leaving out only
+ * products by zero. Values as deconv_backward's for finite features and weights.
+ */
+static void q_layer_backward_one_cell(const Net *n, idx ns, const float *h, const float *grad_q,
+                                      const int64_t *cells, const float *w_t, float *g_w,
+                                      float *g_b, float *grad_h) {
+    const Conv *c = &n->up1;
+    const idx k = c->taps, channels = c->c_out, width = c->scatter.width;
+    column_sums(g_b, grad_q, ns * c->in_cells, 1);
+    zero_floats(g_w, channels * k);
+    zero_floats(grad_h, ns * c->out_cells * channels);
+    for (idx b = 0; b < ns; b++) {
+        const idx cell = (idx)cells[b];
+        /* The gathered gradient of each product on the cell: 0 + that cell's, as the sum. */
+        const float value = 0.0f + grad_q[b * c->in_cells + cell];
+        const int32_t *e = c->scatter.entries + cell * width;
+        for (idx i = 0; i < width && e[i] >= 0; i++) {
+            const idx row = b * c->out_cells + e[i] / k, tap = e[i] % k;
+            const float *features = h + row * channels;
+            const float *weights = w_t + tap * channels;
+            float *to = grad_h + row * channels;
+            for (idx ch = 0; ch < channels; ch++) {
+                g_w[ch * k + tap] = fmaf(features[ch], value, g_w[ch * k + tap]);
+                to[ch] = fmaf(value, weights[ch], to[ch]);
+            }
+        }
+    }
+}
+
+/*
  * conv1 works channel by channel, in channel order, each adding its products to the bias:
  *
  * - the first channel (the obstacle grid) is usually the same in every sample of a member, and
@@ -1032,8 +1065,13 @@ static void backward_task(Pass *pass, idx member, idx s0, idx ns, float *g, floa
     float *gpatch2 = gprod2;
 
     /* The transposed convolutions (the last one without a ReLU), fc2 and fc1, conv3, conv2. */
-    deconv_backward(&n->up1, ns, v.at[S_H7], gq, wt[X_WD1], g + off[WD1], g + off[BD1], gprod1,
-                    grad_h7);
+    if (pass->td_pass) {
+        q_layer_backward_one_cell(n, ns, v.at[S_H7], gq, pass->actions + member * N + s0,
+                                  wt[X_WD1], g + off[WD1], g + off[BD1], grad_h7);
+    } else {
+        deconv_backward(&n->up1, ns, v.at[S_H7], gq, wt[X_WD1], g + off[WD1], g + off[BD1],
+                        gprod1, grad_h7);
+    }
     relu_grad(grad_h7, v.at[S_H7], ns * sizes[S_H7]);
     deconv_backward(&n->conv2, ns, v.at[S_H6], grad_h7, wt[X_WD2], g + off[WD2], g + off[BD2],
                     gprod2, grad_h6);
