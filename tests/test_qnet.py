@@ -338,6 +338,39 @@ def test_td_gradient_is_the_same_on_any_number_of_threads():
             assert torch.equal(got, want)
 
 
+@pytest.mark.parametrize(("grid", "config"), [((20, 20), None), ((13, 9), SMALL)])
+def test_td_pass_gradient_is_the_backward_pass_of_its_loss_bit_for_bit(grid, config):
+    # The TD pass adds, in its last layer, only the products that reach each action's cell; the
+    # plain backward pass adds every product (the others by zero). The bits must not differ.
+    net = QNet(grid, 3, config, seeds=(4, 5, 6), backend="im2col")
+    obs, actions, targets = _td_batch(net, 37, 11)
+    q, td, grad = net.td_gradient(obs, actions, targets)
+    loss_grad = torch.zeros_like(q).scatter_(
+        -1, actions.unsqueeze(-1), (td * (-2.0 / actions.shape[1])).unsqueeze(-1)
+    )
+    (want,) = torch.autograd.grad(net(obs), net.params, loss_grad)
+    assert torch.equal(grad, want)
+
+
+def test_max_pool_sends_the_gradient_to_the_first_of_tied_cells_as_torch():
+    # conv1's weights zero: every pre-activation of a channel is its bias, so every pooling
+    # window is a tie, and conv1's weight gradient shows which cell each window chose.
+    net = QNet((20, 20), 3, seeds=(3,), backend="im2col")
+    reference = QNet((20, 20), 3, seeds=(3,), backend="conv")
+    with torch.no_grad():
+        for model in (net, reference):
+            model.layout.split(model.params)["conv1.weight"].zero_()
+    obs = torch.rand(1, 6, 3, 20, 20, generator=torch.Generator().manual_seed(2))
+    weights = torch.rand(1, 6, 400, generator=torch.Generator().manual_seed(3))
+    grads = [
+        torch.autograd.grad((model(obs) * weights).sum(), model.params)[0]
+        for model in (net, reference)
+    ]
+    conv1 = [net.layout.split(g)["conv1.weight"] for g in grads]
+    assert conv1[0].abs().sum() > 0
+    torch.testing.assert_close(conv1[0], conv1[1], rtol=1e-4, atol=1e-6)
+
+
 @pytest.mark.parametrize(
     ("members", "grid", "threads"),
     [(8, (20, 20), 2), (3, (13, 9), 2), (1, (20, 20), 1)],
