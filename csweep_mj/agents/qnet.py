@@ -816,9 +816,8 @@ class _Im2colPlan:
     def _member_addresses(self, params: Sequence[Tensor]) -> tuple[int, ...]:
         """The address of every member's parameters in ``params`` (each ``(K_i, P)``)."""
         row_bytes = self.n_params * 4
-        return tuple(
-            _check(part) + m * row_bytes for part in params for m in range(part.shape[0])
-        )
+        bases = [(_check(part), part.shape[0]) for part in params]
+        return tuple(base + m * row_bytes for base, members in bases for m in range(members))
 
     def _run(
         self,

@@ -1364,13 +1364,13 @@ class GroupTrainer:
                 self.net, self.target, draw.inputs
             )
             q_now = q_online[:, 0]
-        greedy = masked_argmax(q_now, draw.free_now.to(self.device)).tolist()
         epsilon = cfg.epsilon(self.step)
         self.step += 1
         drawn: list[_Draw] = []
 
         def act() -> None:
             # Lines 5-6 of every member, then the next step's start: neither uses the network.
+            greedy = masked_argmax(q_now, draw.free_now.to(self.device)).tolist()
             for inst, action in zip(members, greedy, strict=True):
                 inst.act_and_store(action, epsilon)
             if draw_next:
