@@ -203,6 +203,17 @@ static inline void zero_floats(float *dst, idx n) {
     }
 }
 
+/* Whether x[0 .. n) are all zero (either sign), without a branch per value. */
+static inline int all_zero(const float *x, idx n) {
+    uint32_t bits = 0;
+    for (idx i = 0; i < n; i++) {
+        uint32_t u;
+        memcpy(&u, x + i, sizeof(u));
+        bits |= u & 0x7fffffffu;
+    }
+    return bits == 0;
+}
+
 typedef struct {
     const int32_t *entries; /* (rows, width), padded with -1 */
     idx width;
@@ -738,19 +749,78 @@ static void conv_backward(const Conv *c, idx ns, const float *patches, const flo
 }
 
 /*
+ * dense_backward's two products (no ReLU, no bias) for a gradient made mostly of zero blocks
+ * of `block` values: g_w (k x n_out) = in^T . grad and grad_in = grad . w^T over the blocks
+ * that are not all zero, each value's products in the dense order (by row, by column),
+ * leaving out only products by zero. A TD pass's second-to-last layer: its gradient comes
+ * from one cell per sample.
+ */
+typedef void (*sparse_backward_fn)(idx rows, idx k, idx n_out, idx block, const float *in,
+                                   const float *grad, const float *w_t, float *g_w,
+                                   float *grad_in);
+
+#define SPARSE_BACKWARD_LOOP                                                                \
+    zero_floats(g_w, k * n_out);                                                            \
+    for (idx r = 0; r < rows; r++) {                                                        \
+        const float *x = in + r * k, *gr = grad + r * n_out;                                \
+        float *gi = grad_in + r * k;                                                        \
+        zero_floats(gi, k);                                                                 \
+        for (idx j0 = 0; j0 < n_out; j0 += block) {                                         \
+            if (all_zero(gr + j0, block)) {                                                 \
+                continue;                                                                   \
+            }                                                                               \
+            for (idx i = 0; i < k; i++) {                                                   \
+                float *to = g_w + i * n_out + j0;                                           \
+                for (idx j = 0; j < block; j++) {                                           \
+                    to[j] = fmaf(x[i], gr[j0 + j], to[j]);                                  \
+                }                                                                           \
+            }                                                                               \
+            for (idx j = j0; j < j0 + block; j++) {                                         \
+                const float *w = w_t + j * k;                                               \
+                for (idx i = 0; i < k; i++) {                                               \
+                    gi[i] = fmaf(gr[j], w[i], gi[i]);                                       \
+                }                                                                           \
+            }                                                                               \
+        }                                                                                   \
+    }
+
+static void sparse_backward_plain(idx rows, idx k, idx n_out, idx block, const float *in,
+                                  const float *grad, const float *w_t, float *g_w,
+                                  float *grad_in) {
+    SPARSE_BACKWARD_LOOP
+}
+
+#if HAVE_X86
+/* The same loops, which the compiler vectorises with fused multiply-adds (the same bits). */
+__attribute__((target("avx2,fma"))) static void sparse_backward_avx2(
+    idx rows, idx k, idx n_out, idx block, const float *in, const float *grad, const float *w_t,
+    float *g_w, float *grad_in) {
+    SPARSE_BACKWARD_LOOP
+}
+#endif
+#undef SPARSE_BACKWARD_LOOP
+
+static sparse_backward_fn sparse_backward = sparse_backward_plain;
+
+/*
  * deconv_forward's gradients, from grad (of its output, after any ReLU's gradient): bias,
- * weight, and grad_h (of h) via the gathered product gradients gprod.
+ * weight, and grad_h (of h) via the gathered product gradients gprod; `sparse` where grad is
+ * mostly zero (sparse_backward).
  */
 static void deconv_backward(const Conv *c, idx ns, const float *h, const float *grad,
                             const float *w_t, float *g_w, float *g_b, float *gprod,
-                            float *grad_h) {
+                            float *grad_h, int sparse) {
     const idx k = c->taps * c->c_in;
     column_sums(g_b, grad, ns * c->in_cells, c->c_in);
     for (idx b = 0; b < ns; b++) {
         gather_rows(gprod + b * c->out_cells * k, grad + b * c->in_cells * c->c_in, c->gather,
                     c->out_cells * c->taps, c->c_in, NULL, 0);
     }
-    dense_backward(ns * c->out_cells, c->c_out, k, h, NULL, gprod, w_t, g_w, NULL, grad_h);
+    if (sparse) {
+        sparse_backward(ns * c->out_cells, c->c_out, k, c->c_in, h, gprod, w_t, g_w, grad_h);
+    } else {
+        dense_backward(ns * c->out_cells, c->c_out, k, h, NULL, gprod, w_t, g_w, NULL, grad_h);
+    }
 }
 
 /*
@@ -819,17 +889,6 @@ static int same_channel_as_previous(const Net *n, const float *images, idx b, id
     const idx padded = n->hp * n->wp;
     const float *x = images + (b * n->c0 + c) * padded;
     return memcmp(x, x - n->c0 * padded, (size_t)padded * sizeof(float)) == 0;
-}
-
-/* Whether x[0 .. n) are all zero (either sign), without a branch per value. */
-static inline int all_zero(const float *x, idx n) {
-    uint32_t bits = 0;
-    for (idx i = 0; i < n; i++) {
-        uint32_t u;
-        memcpy(&u, x + i, sizeof(u));
-        bits |= u & 0x7fffffffu;
-    }
-    return bits == 0;
 }
 
 /*
@@ -1070,14 +1129,14 @@ static void backward_task(Pass *pass, idx member, idx s0, idx ns, float *g, floa
                                   wt[X_WD1], g + off[WD1], g + off[BD1], grad_h7);
     } else {
         deconv_backward(&n->up1, ns, v.at[S_H7], gq, wt[X_WD1], g + off[WD1], g + off[BD1],
-                        gprod1, grad_h7);
+                        gprod1, grad_h7, 0);
     }
     relu_grad(grad_h7, v.at[S_H7], ns * sizes[S_H7]);
     deconv_backward(&n->conv2, ns, v.at[S_H6], grad_h7, wt[X_WD2], g + off[WD2], g + off[BD2],
-                    gprod2, grad_h6);
+                    gprod2, grad_h6, pass->td_pass);
     relu_grad(grad_h6, v.at[S_H6], ns * sizes[S_H6]);
     deconv_backward(&n->conv3, ns, v.at[S_F2], grad_h6, wt[X_WD3], g + off[WD3], g + off[BD3],
-                    gprod3, grad_f2);
+                    gprod3, grad_f2, 0);
     dense_backward(ns, n->fc, flat, v.at[S_F1], v.at[S_F2], grad_f2, wt[X_WF2], g + off[WF2],
                    g + off[BF2], grad_f1);
     dense_backward(ns, flat, n->fc, v.at[S_H3], v.at[S_F1], grad_f1, wt[X_WF1], g + off[WF1],
@@ -1784,6 +1843,7 @@ PyMODINIT_FUNC PyInit__qnet_kernels(void) {
         row_argmax = row_argmax_avx2;
         maxpool = maxpool_avx2;
         transpose = transpose_avx2;
+        sparse_backward = sparse_backward_avx2;
     }
 #endif
     return PyModule_Create(&module);
