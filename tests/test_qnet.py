@@ -17,6 +17,7 @@ from csweep_mj.agents.qnet import (
     PAPER_CONFIG,
     AdamStep,
     ConvSpec,
+    DoubleQTargets,
     QNet,
     QNetConfig,
     QNetError,
@@ -423,6 +424,57 @@ def test_td_gradient_refuses_an_action_outside_the_grid(backend, action):
     actions[0, 3] = action
     with pytest.raises(QNetError, match="not a cell"):
         net.td_gradient(obs, actions, targets)
+
+
+def _double_q_targets(net, n, seed):
+    # The next states' values as the trainer has them: rows 1.. of a (2K, 1 + N) pass.
+    generator = torch.Generator().manual_seed(seed)
+    k = net.members
+    values = torch.randn(2 * k, 1 + n, net.n_cells, generator=generator)
+    free = torch.rand(k, n, net.n_cells, generator=generator) > 0.4
+    offset = torch.randn(k, n, generator=generator)
+    return DoubleQTargets(offset, values[:k, 1:], values[k:, 1:], free)
+
+
+@pytest.mark.parametrize("backend", ["im2col", "conv"])
+def test_double_q_targets_finished_in_the_pass_equal_their_values(backend):
+    net = QNet((20, 20), 3, seeds=(1, 2, 3), backend=backend)
+    obs, actions, _ = _td_batch(net, 21, 4)
+    targets = _double_q_targets(net, 21, 5)
+    want_y = targets.offset + targets.q_next_target.gather(
+        -1, masked_argmax(targets.q_next_online, targets.next_free).unsqueeze(-1)
+    ).squeeze(-1)
+    torch.testing.assert_close(targets.evaluate(), want_y, rtol=0, atol=0)
+    deferred = net.td_gradient(obs, actions, targets)
+    given = net.td_gradient(obs, actions, want_y)
+    for got, want in zip(deferred, given, strict=True):
+        assert torch.equal(got, want)
+
+
+@pytest.mark.parametrize("backend", ["im2col", "conv"])
+def test_td_gradient_refuses_a_next_state_without_a_free_cell_and_keeps_its_parameters(backend):
+    net = QNet((20, 20), 3, seeds=(1, 2), backend=backend)
+    obs, actions, _ = _td_batch(net, 5, 4)
+    targets = _double_q_targets(net, 5, 6)
+    targets.next_free[1, 3] = False
+    before = net.params.detach().clone()
+    moments = torch.zeros(2, *net.params.shape)
+    adam = AdamStep(*moments, 1e-3, 0.9, 0.999, 1e-8, 1) if backend == "im2col" else None
+    with pytest.raises(QNetError, match="no free cell"):
+        net.td_gradient(obs, actions, targets, adam=adam)
+    assert torch.equal(net.params.detach(), before)
+    assert not moments.any()
+
+
+def test_double_q_targets_of_the_wrong_shape_are_refused():
+    net = QNet((20, 20), 3, seeds=(1, 2))
+    obs, actions, _ = _td_batch(net, 5, 4)
+    targets = _double_q_targets(net, 5, 6)
+    short = DoubleQTargets(
+        targets.offset, targets.q_next_online[:, :4], targets.q_next_target, targets.next_free
+    )
+    with pytest.raises(QNetError, match="next-state values"):
+        net.td_gradient(obs, actions, short)
 
 
 def test_a_pass_of_the_network_is_refused_while_its_own_pass_runs():

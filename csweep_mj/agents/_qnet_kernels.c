@@ -649,6 +649,100 @@ __attribute__((target("avx2,fma"))) static void adam_avx2(const Adam *a, float *
 
 static adam_fn adam_step = adam_plain;
 
+/*
+ * The first cell with the highest value among a row's free cells (NaN counts as -inf; with
+ * every free value -inf, the first free cell), or -1 when no cell is free.
+ */
+typedef idx (*row_argmax_fn)(const float *row, const uint8_t *free_row, idx cells);
+
+static idx row_argmax_plain(const float *row, const uint8_t *free_row, idx cells) {
+    idx best = -1;
+    float best_value = -INFINITY;
+    for (idx c = 0; c < cells; c++) {
+        if (!free_row[c]) {
+            continue;
+        }
+        const float value = isnan(row[c]) ? -INFINITY : row[c];
+        if (best < 0 || value > best_value) {
+            best = c;
+            best_value = value;
+        }
+    }
+    return best;
+}
+
+#if HAVE_X86
+/* Eight cells' values with NaN and occupied cells made -inf, and which of them are free. */
+__attribute__((target("avx2,fma"), always_inline)) static inline __m256 usable8(
+    const float *row, const uint8_t *free_row, __m256 *free8) {
+    int64_t bytes;
+    memcpy(&bytes, free_row, sizeof(bytes));
+    const __m256i flags = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(bytes));
+    *free8 = _mm256_castsi256_ps(_mm256_cmpgt_epi32(flags, _mm256_setzero_si256()));
+    const __m256 v = _mm256_loadu_ps(row);
+    const __m256 usable = _mm256_and_ps(*free8, _mm256_cmp_ps(v, v, _CMP_ORD_Q));
+    return _mm256_blendv_ps(_mm256_set1_ps(-INFINITY), v, usable);
+}
+
+/* The same in two passes, eight cells at a time: the highest free value, then its first cell. */
+__attribute__((target("avx2,fma"))) static idx row_argmax_avx2(const float *row,
+                                                             const uint8_t *free_row,
+                                                             idx cells) {
+    const idx whole = cells - cells % 8;
+    __m256 best8 = _mm256_set1_ps(-INFINITY), free8, any8 = _mm256_setzero_ps();
+    for (idx c = 0; c < whole; c += 8) {
+        best8 = _mm256_max_ps(best8, usable8(row + c, free_row + c, &free8));
+        any8 = _mm256_or_ps(any8, free8);
+    }
+    float lanes[8];
+    _mm256_storeu_ps(lanes, best8);
+    float best_value = -INFINITY;
+    int any_free = _mm256_movemask_ps(any8) != 0;
+    for (int i = 0; i < 8; i++) {
+        best_value = lanes[i] > best_value ? lanes[i] : best_value;
+    }
+    for (idx c = whole; c < cells; c++) {
+        if (free_row[c]) {
+            any_free = 1;
+            best_value = row[c] > best_value ? row[c] : best_value; /* NaN compares false */
+        }
+    }
+    if (!any_free) {
+        return -1;
+    }
+    const __m256 target = _mm256_set1_ps(best_value);
+    for (idx c = 0; c < whole; c += 8) {
+        const __m256 v = usable8(row + c, free_row + c, &free8);
+        const __m256 equal = _mm256_cmp_ps(v, target, _CMP_EQ_OQ);
+        const int hits = _mm256_movemask_ps(_mm256_and_ps(free8, equal));
+        if (hits != 0) {
+            return c + __builtin_ctz((unsigned)hits);
+        }
+    }
+    for (idx c = whole; c < cells; c++) {
+        const float value = isnan(row[c]) ? -INFINITY : row[c];
+        if (free_row[c] && value == best_value) {
+            return c;
+        }
+    }
+    return -1; /* not reached: some free cell holds the highest value */
+}
+#endif
+
+static row_argmax_fn row_argmax = row_argmax_plain;
+
+/*
+ * A TD pass's targets left to the pass (double DQN): y = offset + Q(s', b; theta^-) with b the
+ * first best free cell of Q(s', .; theta) (row_argmax). Member k's row j of the values is at
+ * k * member_stride + j * n0 floats.
+ */
+typedef struct {
+    const float *offset;          /* (K, N) */
+    const float *online, *target; /* Q(s', .; theta), Q(s', .; theta^-) */
+    idx online_stride, target_stride;
+    const uint8_t *free;          /* (K, N, n0) free cells of s' */
+} Bootstrap;
+
 typedef struct {
     const Net *net;
     const float **params;  /* K members' P parameters each */
@@ -660,7 +754,8 @@ typedef struct {
     float *partial;        /* (tasks, P): gradients of every task but each member's first */
     /* A TD pass (td): its batch's actions and targets and its TD errors. */
     const int64_t *actions; /* (K, N) */
-    const float *targets;   /* (K, N) */
+    const float *targets;   /* (K, N), or NULL: */
+    Bootstrap bootstrap;    /* the targets to compute */
     float *td;              /* (K, N) */
     Adam *adam;             /* a TD pass's parameter step, or NULL */
     idx members, groups, samples, chunk, chunks;
@@ -1195,10 +1290,20 @@ static int threads_used(int threads, idx tasks) {
 static void td_rows(Pass *pass, idx member, idx s0, idx ns) {
     const idx cells = pass->net->n0;
     const float scale = (float)(-2.0 / (double)pass->samples);
+    const Bootstrap *b = &pass->bootstrap;
     for (idx j = s0; j < s0 + ns; j++) {
         const idx row = member * pass->samples + j;
         const idx action = (idx)pass->actions[row];
-        const float delta = pass->targets[row] - pass->q[row * cells + action];
+        float target;
+        if (pass->targets != NULL) {
+            target = pass->targets[row];
+        } else {
+            /* Every row has a free cell (checked when the pass started). */
+            const idx best = row_argmax(b->online + member * b->online_stride + j * cells,
+                                        b->free + row * cells, cells);
+            target = b->offset[row] + b->target[member * b->target_stride + j * cells + best];
+        }
+        const float delta = target - pass->q[row * cells + action];
         float *g = pass->grad_q + row * cells;
         pass->td[row] = delta;
         zero_floats(g, cells);
@@ -1625,10 +1730,10 @@ static PyObject *backward(PyObject *self, PyObject *args) {
 }
 
 static PyObject *td(PyObject *self, PyObject *args) {
-    PyObject *capsule, *addresses, *adam;
-    Py_ssize_t workspace, obs, actions, targets, q, errors, grad_q, saved, grad, groups, samples;
+    PyObject *capsule, *addresses, *adam, *targets;
+    Py_ssize_t workspace, obs, actions, q, errors, grad_q, saved, grad, groups, samples;
     int threads;
-    if (!PyArg_ParseTuple(args, "OnO!nnnnnnnnnniO", &capsule, &workspace, &PyTuple_Type,
+    if (!PyArg_ParseTuple(args, "OnO!nnOnnnnnnniO", &capsule, &workspace, &PyTuple_Type,
                           &addresses, &obs, &actions, &targets, &q, &errors, &grad_q, &saved,
                           &grad, &groups, &samples, &threads, &adam)) {
         return NULL;
@@ -1636,6 +1741,36 @@ static PyObject *td(PyObject *self, PyObject *args) {
     const Net *n = get_net(capsule);
     if (n == NULL) {
         return NULL;
+    }
+    const idx rows = PyTuple_GET_SIZE(addresses) * samples;
+    /* targets: an address, or (offset, online, online_stride, target, target_stride, free) */
+    Py_ssize_t given = 0;
+    Bootstrap bootstrap = {0};
+    if (PyTuple_Check(targets)) {
+        Py_ssize_t offset, online, online_stride, target, target_stride, free;
+        if (!PyArg_ParseTuple(targets, "nnnnnn", &offset, &online, &online_stride, &target,
+                              &target_stride, &free)) {
+            return NULL;
+        }
+        bootstrap = (Bootstrap){(const float *)offset, (const float *)online,
+                                (const float *)target, online_stride, target_stride,
+                                (const uint8_t *)free};
+        for (idx r = 0; r < rows; r++) {
+            const uint8_t *free_row = bootstrap.free + r * n->n0;
+            idx c = 0;
+            while (c < n->n0 && free_row[c] == 0) {
+                c++;
+            }
+            if (c == n->n0) {
+                PyErr_SetString(PyExc_ValueError, "a free-cell mask has no free cell");
+                return NULL;
+            }
+        }
+    } else {
+        given = PyLong_AsSsize_t(targets);
+        if (PyErr_Occurred()) {
+            return NULL;
+        }
     }
     /* adam: None, or (exp_avg, exp_avg_sq, lr, beta1, beta2, eps, t) */
     Adam step = {0};
@@ -1658,7 +1793,7 @@ static PyObject *td(PyObject *self, PyObject *args) {
         step.vector_end = total - total % 8;
     }
     const int64_t *taken = (const int64_t *)actions;
-    for (idx i = 0; i < PyTuple_GET_SIZE(addresses) * samples; i++) {
+    for (idx i = 0; i < rows; i++) {
         if (taken[i] < 0 || taken[i] >= n->n0) {
             PyErr_Format(PyExc_ValueError, "td: action %lld is not a cell of the grid",
                          (long long)taken[i]);
@@ -1673,7 +1808,8 @@ static PyObject *td(PyObject *self, PyObject *args) {
     set_forward_buffers(pass, obs, q, saved, groups);
     set_backward_buffers(pass, saved, grad_q, grad);
     pass->actions = taken;
-    pass->targets = (const float *)targets;
+    pass->targets = (const float *)given;
+    pass->bootstrap = bootstrap;
     pass->td = (float *)errors;
     pass->td_pass = 1;
     if (adam != Py_None) {
@@ -1697,88 +1833,6 @@ static PyObject *finish(PyObject *self, PyObject *args) {
     Py_END_ALLOW_THREADS
     Py_RETURN_NONE;
 }
-
-/*
- * The first cell with the highest value among a row's free cells (NaN counts as -inf; with
- * every free value -inf, the first free cell), or -1 when no cell is free.
- */
-typedef idx (*row_argmax_fn)(const float *row, const uint8_t *free_row, idx cells);
-
-static idx row_argmax_plain(const float *row, const uint8_t *free_row, idx cells) {
-    idx best = -1;
-    float best_value = -INFINITY;
-    for (idx c = 0; c < cells; c++) {
-        if (!free_row[c]) {
-            continue;
-        }
-        const float value = isnan(row[c]) ? -INFINITY : row[c];
-        if (best < 0 || value > best_value) {
-            best = c;
-            best_value = value;
-        }
-    }
-    return best;
-}
-
-#if HAVE_X86
-/* Eight cells' values with NaN and occupied cells made -inf, and which of them are free. */
-__attribute__((target("avx2,fma"), always_inline)) static inline __m256 usable8(
-    const float *row, const uint8_t *free_row, __m256 *free8) {
-    int64_t bytes;
-    memcpy(&bytes, free_row, sizeof(bytes));
-    const __m256i flags = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(bytes));
-    *free8 = _mm256_castsi256_ps(_mm256_cmpgt_epi32(flags, _mm256_setzero_si256()));
-    const __m256 v = _mm256_loadu_ps(row);
-    const __m256 usable = _mm256_and_ps(*free8, _mm256_cmp_ps(v, v, _CMP_ORD_Q));
-    return _mm256_blendv_ps(_mm256_set1_ps(-INFINITY), v, usable);
-}
-
-/* The same in two passes, eight cells at a time: the highest free value, then its first cell. */
-__attribute__((target("avx2,fma"))) static idx row_argmax_avx2(const float *row,
-                                                             const uint8_t *free_row,
-                                                             idx cells) {
-    const idx whole = cells - cells % 8;
-    __m256 best8 = _mm256_set1_ps(-INFINITY), free8, any8 = _mm256_setzero_ps();
-    for (idx c = 0; c < whole; c += 8) {
-        best8 = _mm256_max_ps(best8, usable8(row + c, free_row + c, &free8));
-        any8 = _mm256_or_ps(any8, free8);
-    }
-    float lanes[8];
-    _mm256_storeu_ps(lanes, best8);
-    float best_value = -INFINITY;
-    int any_free = _mm256_movemask_ps(any8) != 0;
-    for (int i = 0; i < 8; i++) {
-        best_value = lanes[i] > best_value ? lanes[i] : best_value;
-    }
-    for (idx c = whole; c < cells; c++) {
-        if (free_row[c]) {
-            any_free = 1;
-            best_value = row[c] > best_value ? row[c] : best_value; /* NaN compares false */
-        }
-    }
-    if (!any_free) {
-        return -1;
-    }
-    const __m256 target = _mm256_set1_ps(best_value);
-    for (idx c = 0; c < whole; c += 8) {
-        const __m256 v = usable8(row + c, free_row + c, &free8);
-        const __m256 equal = _mm256_cmp_ps(v, target, _CMP_EQ_OQ);
-        const int hits = _mm256_movemask_ps(_mm256_and_ps(free8, equal));
-        if (hits != 0) {
-            return c + __builtin_ctz((unsigned)hits);
-        }
-    }
-    for (idx c = whole; c < cells; c++) {
-        const float value = isnan(row[c]) ? -INFINITY : row[c];
-        if (free_row[c] && value == best_value) {
-            return c;
-        }
-    }
-    return -1; /* not reached: some free cell holds the highest value */
-}
-#endif
-
-static row_argmax_fn row_argmax = row_argmax_plain;
 
 /*
  * masked_argmax(q, mask, out, rows, cells): out[r] = the first cell with the highest value
@@ -1818,7 +1872,9 @@ static PyMethodDef methods[] = {
     {"td", td, METH_VARARGS,
      "td(net, workspace, member_params, obs, actions, targets, q, td, grad_q, saved, grad, "
      "groups, samples, threads, adam) -> job: forward, TD errors, loss gradient, backward and "
-     "(adam: None or (exp_avg, exp_avg_sq, lr, beta1, beta2, eps, t)) an Adam step."},
+     "(adam: None or (exp_avg, exp_avg_sq, lr, beta1, beta2, eps, t)) an Adam step; targets "
+     "an address or (offset, online, online_stride, target, target_stride, free): double-DQN "
+     "targets computed in the pass."},
     {"finish", finish, METH_VARARGS,
      "finish(job): this thread takes the job's tasks left; returns once all are done."},
     {"masked_argmax", masked_argmax, METH_VARARGS,

@@ -112,6 +112,32 @@ class AdamStep:
 
 
 @dataclass(frozen=True)
+class DoubleQTargets:
+    """TD targets whose bootstrap term a TD pass takes itself (``QNet.td_gradient``).
+
+    ``y = offset + Q(s', b; theta^-)`` with ``b = masked_argmax(Q(s', .; theta), free')``: the
+    double-DQN target. The compiled backend finds ``b`` and ``y`` inside its pass, on its
+    threads; elsewhere ``evaluate`` does (the same values).
+
+    Attributes:
+        offset: ``(K, N)`` the target's other terms (R-learning: ``r - rho``).
+        q_next_online: ``(K, N, H*W)`` ``Q(s', .; theta)``, which picks ``b``.
+        q_next_target: ``(K, N, H*W)`` ``Q(s', .; theta^-)``, which values it.
+        next_free: ``(K, N, H*W)`` bool free cells of ``s'``.
+    """
+
+    offset: Tensor
+    q_next_online: Tensor
+    q_next_target: Tensor
+    next_free: Tensor
+
+    def evaluate(self) -> Tensor:
+        """The ``(K, N)`` targets."""
+        best = masked_argmax(self.q_next_online, self.next_free)
+        return self.offset + self.q_next_target.gather(-1, best.unsqueeze(-1)).squeeze(-1)
+
+
+@dataclass(frozen=True)
 class ConvSpec:
     """One encoder convolution (the decoder mirrors it with a transposed convolution).
 
@@ -473,7 +499,7 @@ class QNet(nn.Module):
         self,
         obs: Tensor,
         actions: Tensor,
-        targets: Tensor,
+        targets: Tensor | DoubleQTargets,
         meanwhile: Callable[[], None] | None = None,
         adam: AdamStep | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
@@ -488,7 +514,8 @@ class QNet(nn.Module):
         Args:
             obs: ``(G, N, C, H, W)`` states, as for ``forward``.
             actions: ``(K, N)`` int64 cells ``a_kj``.
-            targets: ``(K, N)`` targets ``y_kj`` (no gradient flows into them).
+            targets: ``(K, N)`` targets ``y_kj`` (no gradient flows into them), or the
+                double-DQN targets for the pass to finish.
             meanwhile: a function to run while the pass runs (it must not use this network).
             adam: an Adam step to take on ``self.params`` from the gradient, in the pass
                 (each member's once its gradient is complete; im2col backend only).
@@ -498,21 +525,36 @@ class QNet(nn.Module):
             the ``(K, P)`` gradient, all without gradient.
 
         Raises:
-            QNetError: inputs of the wrong shape, an action outside the grid, or an Adam step
-                with moments of another shape or on the conv backend.
+            QNetError: inputs of the wrong shape, an action outside the grid, a next state
+                without a free cell, or an Adam step with moments of another shape or on the
+                conv backend.
         """
         self._check_params(self.params)
         self._check_groups(obs, self.members)
         shape = (self.members, obs.shape[1])
-        if tuple(actions.shape) != shape or tuple(targets.shape) != shape:
+        given = targets.offset if isinstance(targets, DoubleQTargets) else targets
+        if tuple(actions.shape) != shape or tuple(given.shape) != shape:
             raise QNetError(
-                f"actions {tuple(actions.shape)} and targets {tuple(targets.shape)} for a batch "
+                f"actions {tuple(actions.shape)} and targets {tuple(given.shape)} for a batch "
                 f"of {shape}"
             )
-        actions, targets = actions.to(torch.int64).contiguous(), targets.detach().contiguous()
-        if bool(((actions < 0) | (actions >= self.n_cells)).any()):
-            raise QNetError(f"an action is not a cell of the {self.n_cells}-cell grid")
+        if isinstance(targets, DoubleQTargets):
+            values = (targets.q_next_online, targets.q_next_target, targets.next_free)
+            if any(tuple(v.shape) != (*shape, self.n_cells) for v in values):
+                raise QNetError(
+                    f"next-state values and mask of shapes {[tuple(v.shape) for v in values]} "
+                    f"for a batch of {shape} on {self.n_cells} cells"
+                )
+        actions = actions.to(torch.int64).contiguous()
         compiled = self.backend_for(obs.device) == "im2col"
+        if not compiled:
+            # (The compiled pass checks its actions and masks itself, as it starts.)
+            if bool(((actions < 0) | (actions >= self.n_cells)).any()):
+                raise QNetError(f"an action is not a cell of the {self.n_cells}-cell grid")
+            if isinstance(targets, DoubleQTargets):
+                targets = targets.evaluate()
+        if not isinstance(targets, DoubleQTargets):
+            targets = targets.detach().contiguous()
         if adam is not None:
             if not compiled:
                 raise QNetError("an Adam step inside the TD pass needs the im2col backend")
@@ -838,7 +880,10 @@ class _Im2colPlan:
             floats = _qnet_kernels.workspace_floats(self._net, *sizes)
             if self._workspace.numel() < floats:
                 self._workspace = torch.empty(floats)
-            job = kernel(self._net, self._workspace.data_ptr(), *args)
+            try:
+                job = kernel(self._net, self._workspace.data_ptr(), *args)
+            except ValueError as error:  # inputs the pass refused as it started
+                raise QNetError(str(error)) from None
             self._job_thread = threading.get_ident()
             try:
                 if meanwhile is not None:
@@ -916,7 +961,7 @@ class _Im2colPlan:
         params: Tensor,
         obs: Tensor,
         actions: Tensor,
-        targets: Tensor,
+        targets: Tensor | DoubleQTargets,
         threads: int,
         meanwhile: Callable[[], None] | None,
         adam: AdamStep | None,
@@ -927,7 +972,9 @@ class _Im2colPlan:
             params: ``(K, P)`` parameters.
             obs: ``(G, N, C, H, W)`` contiguous observations.
             actions: ``(K, N)`` int64 contiguous actions.
-            targets: ``(K, N)`` float32 contiguous targets.
+            targets: ``(K, N)`` float32 contiguous targets, or the double-DQN targets for the
+                pass to finish (its values' rows may be ``(K, N, H*W)`` views, such as a row
+                range of a larger batch, each row contiguous).
             threads: threads of the compiled pass.
             meanwhile: work for this thread while the others start the pass, or None.
             adam: the Adam step to take on ``params`` (in place), or None.
@@ -940,12 +987,13 @@ class _Im2colPlan:
         grad_q = self._grad_q
         grad = torch.empty(members, self.n_params)
         saved = self._activations(members * _qnet_kernels.saved_floats(self._net, n))
+        targets_argument, _read = self._targets_argument(targets)  # alive until it finishes
         self._run(
             _qnet_kernels.td,
             self._member_addresses([params]),
             _check(obs),
             _check(actions, torch.int64),
-            _check(targets),
+            targets_argument,
             q.data_ptr(),
             td.data_ptr(),
             grad_q.data_ptr(),
@@ -970,6 +1018,33 @@ class _Im2colPlan:
         )
         self._spare_activations = saved
         return q, td, grad
+
+    def _targets_argument(
+        self, targets: Tensor | DoubleQTargets
+    ) -> tuple[int | tuple[int, ...], list[Tensor]]:
+        """The compiled TD pass's targets (their address, or what it needs to compute them),
+        and the tensors it reads (to keep alive until the pass finishes)."""
+        if not isinstance(targets, DoubleQTargets):
+            return _check(targets), [targets]
+        online, target = targets.q_next_online, targets.q_next_target
+        # Member k's row j at k * stride(0) + j * n_cells floats: rows of a larger batch do.
+        online, target = (
+            v if v.stride(2) == 1 and v.stride(1) == self.n_cells else v.contiguous()
+            for v in (online, target)
+        )
+        offset, free = targets.offset.detach().contiguous(), targets.next_free.contiguous()
+        for values in (online, target):
+            if values.device.type != "cpu" or values.dtype != torch.float32:
+                _check(values)  # refuses them
+        argument = (
+            _check(offset),
+            online.data_ptr(),
+            online.stride(0),
+            target.data_ptr(),
+            target.stride(0),
+            _check(free, torch.bool),
+        )
+        return argument, [offset, online, target, free]
 
 
 _ENGINE_SLOTS = (

@@ -85,7 +85,14 @@ from csweep_mj.agents.checkpoint import (
     save_policy,
     world_identity,
 )
-from csweep_mj.agents.qnet import BACKENDS, AdamStep, QNet, masked_argmax, masked_max
+from csweep_mj.agents.qnet import (
+    BACKENDS,
+    AdamStep,
+    DoubleQTargets,
+    QNet,
+    masked_argmax,
+    masked_max,
+)
 from csweep_mj.core.events import N_LOCATIONS, EventSpec
 from csweep_mj.core.grid_map import load_grid_map
 from csweep_mj.core.gridworld import DEFAULT_MAP, GridWorld, GridWorldConfig
@@ -633,6 +640,39 @@ class TensorBatch:
         )
 
 
+def double_q_targets(
+    reward_mode: str,
+    rewards: Tensor,
+    detections: Tensor,
+    durations_s: Tensor,
+    rho: Tensor,
+    q_next_online: Tensor,
+    q_next_target: Tensor,
+    next_free: Tensor,
+) -> DoubleQTargets:
+    """Lines 8-9: the double-DQN R-learning targets ``y_j``, for the TD pass to finish.
+
+    ``q_max = Q(s', argmax_a Q(s', a; theta); theta^-)`` with the argmax over the free cells of
+    ``s'``; then ``y = r - rho + q_max`` (telescoping) or ``y = d - rho * tau + q_max``
+    (smdp-rate). ``td_targets`` gives their values.
+
+    Args:
+        reward_mode: "telescoping" or "smdp-rate".
+        rewards, detections, durations_s: (K, B) step outcomes.
+        rho: (K,) average-reward estimates.
+        q_next_online: (K, B, H*W) ``Q(s', .; theta)``.
+        q_next_target: (K, B, H*W) ``Q(s', .; theta^-)``.
+        next_free: (K, B, H*W) bool free cells of ``s'``.
+    """
+    if reward_mode == "telescoping":
+        offset = rewards - rho[:, None]
+    elif reward_mode == "smdp-rate":
+        offset = detections - rho[:, None] * durations_s
+    else:
+        raise RLearningError(f"unknown reward mode {reward_mode!r}")
+    return DoubleQTargets(offset, q_next_online, q_next_target, next_free)
+
+
 def td_targets(
     reward_mode: str,
     rewards: Tensor,
@@ -643,30 +683,17 @@ def td_targets(
     q_next_target: Tensor,
     next_free: Tensor,
 ) -> Tensor:
-    """Lines 8-9: the double-DQN R-learning targets ``y_j``.
-
-    ``q_max = Q(s', argmax_a Q(s', a; theta); theta^-)`` with the argmax over the free cells of
-    ``s'``; then ``y = r - rho + q_max`` (telescoping) or ``y = d - rho * tau + q_max``
-    (smdp-rate).
-
-    Args:
-        reward_mode: "telescoping" or "smdp-rate".
-        rewards, detections, durations_s: (K, B) step outcomes.
-        rho: (K,) average-reward estimates.
-        q_next_online: (K, B, H*W) ``Q(s', .; theta)``.
-        q_next_target: (K, B, H*W) ``Q(s', .; theta^-)``.
-        next_free: (K, B, H*W) bool free cells of ``s'``.
-
-    Returns:
-        (K, B) targets.
-    """
-    best = masked_argmax(q_next_online, next_free)
-    q_max = q_next_target.gather(-1, best.unsqueeze(-1)).squeeze(-1)
-    if reward_mode == "telescoping":
-        return rewards - rho[:, None] + q_max
-    if reward_mode == "smdp-rate":
-        return detections - rho[:, None] * durations_s + q_max
-    raise RLearningError(f"unknown reward mode {reward_mode!r}")
+    """The (K, B) values of ``double_q_targets`` (the same arguments)."""
+    return double_q_targets(
+        reward_mode,
+        rewards,
+        detections,
+        durations_s,
+        rho,
+        q_next_online,
+        q_next_target,
+        next_free,
+    ).evaluate()
 
 
 def rho_update(
@@ -835,16 +862,16 @@ def r_learning_gradient(
         optimizer: the optimiser of ``net.params``, to step in the network's pass where it
             can (``compiled_adam_step``; ``r_learning_step`` then leaves it), or None.
     """
-    targets = td_targets(
+    targets = double_q_targets(
         config.reward,
         batch.rewards,
         batch.detections,
         batch.durations_s,
         rho.detach(),
-        q_next_online,
-        q_next_target,
+        q_next_online.detach(),
+        q_next_target.detach(),
         batch.next_free,
-    ).detach()
+    )
     adam = None if optimizer is None else compiled_adam_step(net, optimizer)
     q, td, grad = net.td_gradient(batch.obs, batch.actions, targets, meanwhile, adam)
     return TdGradient(q=q, td_errors=td, grad=grad, stepped=adam is not None)
