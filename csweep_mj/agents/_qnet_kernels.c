@@ -16,16 +16,21 @@
  * All other data movement is one loop, gather_rows: every output row is a bias plus the sum
  * of a fixed list of input rows (a precomputed table padded with -1). It covers the later
  * convolutions' patches, a transposed convolution's overlap sums, the upsampling folded into
- * the last one, and all their gradients (the same tables built the other way round). The
- * matrix products are one register-blocked kernel (gemm) with AVX2/FMA when the CPU has it
- * (checked at import; CSWEEP_QNET_PORTABLE=1 in the environment keeps the plain C), plain C
- * otherwise; so are conv1's sparse channels and the masked argmax. Both give the same bits.
+ * the last one (over a task's samples at once, on transposed products), and all their
+ * gradients (the same tables built the other way round). The matrix products are one
+ * register-blocked kernel (gemm) with AVX2/FMA when the CPU has it (checked at import;
+ * CSWEEP_QNET_PORTABLE=1 in the environment keeps the plain C), plain C otherwise; so are
+ * conv1's sparse channels, max-pool, transposes, the sparse products below and the masked
+ * argmax. Both give the same bits.
  *
  * Work is split into tasks of one member and a chunk of its samples (chunk_size); threads take
  * tasks from a shared counter. Every task writes its own outputs (and, backward, its own
  * gradient buffer, reduced in task order afterwards), so results are bit-identical from run to
- * run and for any number of threads. A TD pass (td) runs forward, the TD errors and their
- * loss gradient, and backward in each task, on that task's samples only.
+ * run and for any number of threads. A TD pass (td) runs, in each task and on that task's
+ * samples only: the double-DQN targets where asked, forward, the TD errors and their loss
+ * gradient, and backward. Its loss gradient is one cell's per sample, so the last two layers'
+ * backward add only the products that are not by zero (the same sums in the same order:
+ * q_layer_backward_one_cell, sparse_backward).
  *
  * Each entry point starts a job: the pass's other threads start taking tasks at once and the
  * call returns, so that the caller can do other work (Python stepping the worlds); finish then

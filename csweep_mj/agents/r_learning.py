@@ -50,11 +50,13 @@ call per step for all of them, independent parameters, optimiser moments, rho an
 
 Overlap (compiled backend). A network pass starts on its threads but the calling one, which
 does other work first and then joins them (``meanwhile`` of ``QNet.forward`` and
-``QNet.td_gradient``). Each step runs the network's TD pass (line 10's forward and backward,
-and the Adam step itself, ``compiled_adam_step``) while the worlds step (lines 5-6) and the
-next step's batch is drawn (line 7), and the next step's target-network pass while rho and
-tau are updated. The order of every random draw and the arithmetic are those of one thing at
-a time, so the results are the same bit for bit.
+``QNet.td_gradient``). Each step runs two passes: the TD pass (the targets of lines 8-9,
+``DoubleQTargets``; line 10's forward and backward; the Adam step itself,
+``compiled_adam_step``) while the greedy actions are picked, the worlds step (lines 5-6) and
+the next step's batch is drawn (line 7); then one pass of the online and the target network
+on the next step's inputs (its line 5 and line 8 values, with the parameters just stepped)
+while rho and tau are updated. The order of every random draw and the arithmetic are those of
+one thing at a time, so the results are the same bit for bit.
 """
 
 from __future__ import annotations
@@ -1375,11 +1377,12 @@ class GroupTrainer:
     def _step(self, draw: _Draw, draw_next: bool) -> _Draw | None:
         """One training step from its draw; returns the next step's draw if ``draw_next``.
 
-        Python work runs while a network pass runs on the other threads: the worlds' steps
-        and the next step's draw during the update's TD pass, and rho and tau (and, off the
-        compiled backend, the optimiser's step) during the next step's target-network pass,
-        except on a step that syncs the target network. Every result is the same as one
-        thing at a time.
+        Python work runs while a network pass runs on the other threads: the greedy
+        actions, the worlds' steps and the next step's draw during the update's TD pass, and
+        rho and tau during the next step's pass of the online and target networks (where the
+        TD pass took the optimiser's step and the step does not sync the target network;
+        elsewhere that pass runs at the start of the next step). Every result is the same as
+        one thing at a time.
         """
         cfg = self.config
         members = self.members
