@@ -23,13 +23,13 @@ from csweep_mj.agents.r_learning import (
     RLearningError,
     TensorBatch,
     WorldSpec,
+    double_q_targets,
     format_stats,
     next_state_values,
     r_learning_gradient,
     r_learning_step,
     r_learning_update,
     rho_update,
-    td_targets,
     train,
 )
 from csweep_mj.core.gridworld import make_gridworld
@@ -60,7 +60,7 @@ REWARDS, DETECTIONS, DURATIONS = t64([[0.1, -0.2, 0.3]]), t64([[1, 0, 2]]), t64(
 
 
 def test_telescoping_target_is_reward_minus_rho_plus_double_dqn_value():
-    y = td_targets(
+    y = double_q_targets(
         "telescoping",
         REWARDS,
         DETECTIONS,
@@ -69,12 +69,12 @@ def test_telescoping_target_is_reward_minus_rho_plus_double_dqn_value():
         Q_NEXT_ONLINE,
         Q_NEXT_TARGET,
         NEXT_FREE,
-    )
+    ).evaluate()
     torch.testing.assert_close(y, t64([[0.1 - 0.05 + 0.25, -0.2 - 0.05 + 0.75, 0.3 - 0.05 - 1]]))
 
 
 def test_smdp_rate_target_charges_rho_per_second():
-    y = td_targets(
+    y = double_q_targets(
         "smdp-rate",
         REWARDS,
         DETECTIONS,
@@ -83,7 +83,7 @@ def test_smdp_rate_target_charges_rho_per_second():
         Q_NEXT_ONLINE,
         Q_NEXT_TARGET,
         NEXT_FREE,
-    )
+    ).evaluate()
     torch.testing.assert_close(y, t64([[1 - 0.2 + 0.25, 0 - 0.1 + 0.75, 2 - 0.25 - 1]]))
 
 

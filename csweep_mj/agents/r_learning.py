@@ -9,8 +9,8 @@ Algorithm 1, and where each line lives here:
 5. choose ``a_t`` epsilon-greedily;
 6. execute it, store ``(s_t, a_t, r_t, s_t+1)`` in ``D``;
 7. sample a batch from ``D``;
-8. ``q_max = Q(s_j+1, argmax_a Q(s_j+1, a; theta); theta^-)`` -- ``td_targets``;
-9. ``y_j = r_j - rho + q_max`` -- ``td_targets``;
+8. ``q_max = Q(s_j+1, argmax_a Q(s_j+1, a; theta); theta^-)`` -- ``double_q_targets``;
+9. ``y_j = r_j - rho + q_max`` -- ``double_q_targets``;
 10. a gradient step on ``(y_j - Q(s_j, a_j; theta))^2`` -- ``r_learning_gradient`` (the
     gradient) and ``r_learning_step`` (the step), together ``r_learning_update``;
 11. ``Delta_j = y_j - Q(s_j, a_j; theta)`` -- the TD errors of the step's loss;
@@ -656,7 +656,7 @@ def double_q_targets(
 
     ``q_max = Q(s', argmax_a Q(s', a; theta); theta^-)`` with the argmax over the free cells of
     ``s'``; then ``y = r - rho + q_max`` (telescoping) or ``y = d - rho * tau + q_max``
-    (smdp-rate). ``td_targets`` gives their values.
+    (smdp-rate); ``evaluate()`` gives their values.
 
     Args:
         reward_mode: "telescoping" or "smdp-rate".
@@ -673,29 +673,6 @@ def double_q_targets(
     else:
         raise RLearningError(f"unknown reward mode {reward_mode!r}")
     return DoubleQTargets(offset, q_next_online, q_next_target, next_free)
-
-
-def td_targets(
-    reward_mode: str,
-    rewards: Tensor,
-    detections: Tensor,
-    durations_s: Tensor,
-    rho: Tensor,
-    q_next_online: Tensor,
-    q_next_target: Tensor,
-    next_free: Tensor,
-) -> Tensor:
-    """The (K, B) values of ``double_q_targets`` (the same arguments)."""
-    return double_q_targets(
-        reward_mode,
-        rewards,
-        detections,
-        durations_s,
-        rho,
-        q_next_online,
-        q_next_target,
-        next_free,
-    ).evaluate()
 
 
 def rho_update(
