@@ -477,6 +477,53 @@ def test_double_q_targets_of_the_wrong_shape_are_refused():
         net.td_gradient(obs, actions, short)
 
 
+def _pass_in_a_child(net, obs, want, out):
+    out.put(torch.equal(net(obs), want))
+
+
+def test_a_forked_child_runs_passes_on_threads_of_its_own():
+    # The compiled passes keep their threads from pass to pass; a child forked after a pass has
+    # none of them and must start its own, not wait for the parent's.
+    import multiprocessing
+
+    net = QNet((20, 20), 3, seeds=(1, 2, 3), threads=2)
+    obs = torch.rand(3, 20, 3, 20, 20, generator=torch.Generator().manual_seed(4))
+    with torch.no_grad():
+        want = net(obs)
+        context = multiprocessing.get_context("fork")
+        out = context.Queue()
+        child = context.Process(target=_pass_in_a_child, args=(net, obs, want, out))
+        child.start()
+        child.join(timeout=60)
+    alive = child.is_alive()
+    if alive:
+        child.kill()
+    assert not alive and child.exitcode == 0
+    assert out.get(timeout=5)
+
+
+def test_passes_of_two_networks_on_two_python_threads_give_their_own_values():
+    # One pass at a time has the kept threads; the other starts threads of its own.
+    import threading
+
+    nets = [QNet((20, 20), 3, seeds=(s, s + 1), threads=2) for s in (1, 5)]
+    obs = torch.rand(2, 24, 3, 20, 20, generator=torch.Generator().manual_seed(6))
+    with torch.no_grad():
+        wants = [net(obs) for net in nets]
+        results: list[list[bool]] = [[], []]
+
+        def run(i: int) -> None:
+            for _ in range(20):
+                results[i].append(torch.equal(nets[i](obs), wants[i]))
+
+        threads = [threading.Thread(target=run, args=(i,)) for i in (0, 1)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(timeout=120)
+    assert results == [[True] * 20, [True] * 20]
+
+
 def test_a_pass_of_the_network_is_refused_while_its_own_pass_runs():
     net = QNet((20, 20), 3, backend="im2col")
     batch = _td_batch(net, 4, 2)

@@ -34,7 +34,8 @@
  *
  * Each entry point starts a job: the pass's other threads start taking tasks at once and the
  * call returns, so that the caller can do other work (Python stepping the worlds); finish then
- * has the calling thread take the tasks left and waits for all. Pointers arrive as integers
+ * has the calling thread take the tasks left and waits for all. The other threads are kept
+ * from pass to pass (pool_take). Pointers arrive as integers
  * (torch's data_ptr()); the Python side checks dtypes, shapes and contiguity before calling
  * and keeps every buffer alive until finish.
  */
@@ -1365,20 +1366,101 @@ static void *worker(void *arg) {
     return NULL;
 }
 
+/*
+ * Threads kept from pass to pass: starting a pass's threads anew cost tens of microseconds a
+ * pass, twice a training step. One pass at a time has them; a pass that finds them taken
+ * (another network's, on another Python thread) starts threads of its own. A forked child
+ * starts without any (pool_forget).
+ */
+static struct {
+    pthread_mutex_t lock;
+    pthread_cond_t wake, done;
+    Worker *next[MAX_THREADS]; /* what pool thread i runs next, or NULL */
+    int started;               /* pool threads running */
+    int pending;               /* of the pass's workers given to the pool, those not done */
+    int taken;                 /* a pass has the pool */
+} pool = {PTHREAD_MUTEX_INITIALIZER, PTHREAD_COND_INITIALIZER, PTHREAD_COND_INITIALIZER};
+
+static void *pool_thread(void *arg) {
+    const int i = (int)(intptr_t)arg;
+    pthread_mutex_lock(&pool.lock);
+    for (;;) {
+        while (pool.next[i] == NULL) {
+            pthread_cond_wait(&pool.wake, &pool.lock);
+        }
+        Worker *w = pool.next[i];
+        pthread_mutex_unlock(&pool.lock);
+        worker(w);
+        pthread_mutex_lock(&pool.lock);
+        pool.next[i] = NULL;
+        if (--pool.pending == 0) {
+            pthread_cond_signal(&pool.done);
+        }
+    }
+    return NULL;
+}
+
+/* In a forked child: the parent's pool threads are not there. */
+static void pool_forget(void) {
+    pthread_mutex_init(&pool.lock, NULL);
+    pthread_cond_init(&pool.wake, NULL);
+    pthread_cond_init(&pool.done, NULL);
+    memset(pool.next, 0, sizeof(pool.next));
+    pool.started = pool.pending = pool.taken = 0;
+}
+
+/* Takes the pool for up to `wanted` workers and returns how many threads it has for them
+ * (starting the missing ones), or 0 where another pass has it. */
+static int pool_take(int wanted) {
+    pthread_mutex_lock(&pool.lock);
+    if (pool.taken) {
+        pthread_mutex_unlock(&pool.lock);
+        return 0;
+    }
+    while (pool.started < wanted) {
+        pthread_t thread;
+        if (pthread_create(&thread, NULL, pool_thread, (void *)(intptr_t)pool.started) != 0) {
+            break;
+        }
+        pthread_detach(thread);
+        pool.started++;
+    }
+    const int got = pool.started < wanted ? pool.started : wanted;
+    pool.taken = got > 0;
+    pthread_mutex_unlock(&pool.lock);
+    return got;
+}
+
 /* A pass's threads: all but the calling one run from start_threads to join_threads. */
 typedef struct {
     pthread_t threads[MAX_THREADS];
     Worker workers[MAX_THREADS];
     int n_workers, started;
+    int pooled; /* the started threads are the pool's */
 } Crew;
 
 /* Starts the pass's other threads (they take tasks at once); the pass must stay in place. */
 static void start_threads(Pass *pass, Crew *crew) {
     crew->n_workers = threads_used(pass->n_threads, pass->members * pass->chunks);
     crew->started = 0;
+    crew->pooled = 0;
     for (int t = 0; t < crew->n_workers; t++) {
         crew->workers[t].pass = pass;
         crew->workers[t].scratch = pass->workspace + t * thread_floats(pass->net, pass->chunk);
+    }
+    const int helpers = crew->n_workers - 1;
+    const int pooled = helpers > 0 ? pool_take(helpers) : 0;
+    if (pooled > 0) {
+        pthread_mutex_lock(&pool.lock);
+        for (int t = 0; t < pooled; t++) {
+            pool.next[t] = &crew->workers[t + 1];
+        }
+        pool.pending = pooled;
+        pthread_cond_broadcast(&pool.wake);
+        pthread_mutex_unlock(&pool.lock);
+        crew->started = pooled;
+        crew->pooled = 1;
+        return; /* fewer threads than helpers: the others take the tasks */
     }
     for (int t = 1; t < crew->n_workers; t++) {
         if (pthread_create(&crew->threads[crew->started], NULL, worker, &crew->workers[t]) != 0) {
@@ -1394,6 +1476,15 @@ static void join_threads(Crew *crew) {
         return; /* no samples */
     }
     worker(&crew->workers[0]);
+    if (crew->pooled) {
+        pthread_mutex_lock(&pool.lock);
+        while (pool.pending > 0) {
+            pthread_cond_wait(&pool.done, &pool.lock);
+        }
+        pool.taken = 0;
+        pthread_mutex_unlock(&pool.lock);
+        return;
+    }
     for (int t = 0; t < crew->started; t++) {
         pthread_join(crew->threads[t], NULL);
     }
@@ -1893,6 +1984,7 @@ static struct PyModuleDef module = {
 };
 
 PyMODINIT_FUNC PyInit__qnet_kernels(void) {
+    pthread_atfork(NULL, NULL, pool_forget);
 #if HAVE_X86
     __builtin_cpu_init();
     const char *portable = getenv("CSWEEP_QNET_PORTABLE");
