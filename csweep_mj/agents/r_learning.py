@@ -331,6 +331,39 @@ class ReplayBatch:
     free: np.ndarray
     next_free: np.ndarray
 
+    @classmethod
+    def empty(
+        cls,
+        lead: tuple[int, ...],
+        channels: int,
+        grid_shape: tuple[int, int],
+        next_obs: np.ndarray | None = None,
+    ) -> ReplayBatch:
+        """Arrays to draw into: one batch (``lead = (B,)``) or K members' (``(K, B)``).
+
+        Args:
+            lead: the leading shape of every field.
+            channels, grid_shape: of the observations.
+            next_obs: the ``next_obs`` array where it must live elsewhere (a view of the
+                network's input array), or None for a new one.
+        """
+        obs_shape = (*lead, channels, *grid_shape)
+        cells = grid_shape[0] * grid_shape[1]
+        return cls(
+            obs=np.empty(obs_shape, dtype=np.float32),
+            actions=np.empty(lead, dtype=np.int64),
+            rewards=np.empty(lead, dtype=np.float32),
+            detections=np.empty(lead, dtype=np.float32),
+            durations_s=np.empty(lead, dtype=np.float32),
+            next_obs=np.empty(obs_shape, dtype=np.float32) if next_obs is None else next_obs,
+            free=np.empty((*lead, cells), dtype=bool),
+            next_free=np.empty((*lead, cells), dtype=bool),
+        )
+
+    def member(self, k: int) -> ReplayBatch:
+        """Member ``k``'s batch of a K-member one: views of row ``k`` of every field."""
+        return ReplayBatch(*(getattr(self, f.name)[k] for f in fields(ReplayBatch)))
+
 
 class ReplayBuffer:
     """Preallocated ring of transitions with compactly stored observations.
@@ -461,10 +494,9 @@ class ReplayBuffer:
             self._tail += 1
         return obs_id
 
-    def _decode(
-        self, obs_ids: np.ndarray, out: np.ndarray | None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """(B, C, H, W) float32 observations (in ``out`` if given) and (B, H*W) bool free masks.
+    def _decode(self, obs_ids: np.ndarray, out: np.ndarray, free_out: np.ndarray) -> None:
+        """(B, C, H, W) float32 observations into ``out``, their (B, H*W) free masks into
+        ``free_out``.
 
         Compiled: the obstacle row, the one-hot robot row and the remaining channels of each
         state straight into ``out`` (channels 0 and 1 are the obstacle and robot channels).
@@ -473,9 +505,7 @@ class ReplayBuffer:
         n = slots.size
         static = self._static_id[slots]
         shape = (n, self.channels, *self.grid_shape)
-        if out is None:
-            out = np.empty(shape, dtype=np.float32)
-        elif out.shape != shape or out.dtype != np.float32:
+        if out.shape != shape or out.dtype != np.float32:
             raise RLearningError(f"cannot decode {shape} float32 observations into {out.shape}")
         if not out.flags.c_contiguous:
             raise RLearningError("observations decode into a C-contiguous array only")
@@ -491,41 +521,44 @@ class ReplayBuffer:
             int(self._dynamic.dtype == np.float16),
             slots,
         )
-        return out, self._static_free[static]
+        self._take(self._static_free, static, free_out)
+
+    @staticmethod
+    def _take(values: np.ndarray, rows: np.ndarray, out: np.ndarray) -> None:
+        if out.shape != (rows.size, *values.shape[1:]) or out.dtype != values.dtype:
+            raise RLearningError(
+                f"cannot draw {rows.size} {values.dtype} rows of {values.shape[1:]} into an "
+                f"array of {out.shape} {out.dtype}"
+            )
+        # (rows are in range: slots modulo the capacity, and static ids the decode checked)
+        values.take(rows, axis=0, out=out, mode="clip")
 
     def sample(
-        self,
-        rng: np.random.Generator,
-        batch_size: int,
-        obs_out: np.ndarray | None = None,
-        next_obs_out: np.ndarray | None = None,
+        self, rng: np.random.Generator, batch_size: int, out: ReplayBatch | None = None
     ) -> ReplayBatch:
         """``batch_size`` transitions drawn uniformly with replacement.
 
         Args:
             rng: the random stream of the draw.
             batch_size: transitions drawn.
-            obs_out, next_obs_out: ``(B, C, H, W)`` float32 arrays to decode the states and
-                next states into (they become the batch's ``obs`` and ``next_obs``), or None.
+            out: the arrays to draw into (``ReplayBatch.empty``; the observations' C-contiguous),
+                which the result is; or None for new ones.
 
         Raises:
             RLearningError: the buffer is empty, or an output array of the wrong shape.
         """
         if len(self) == 0:
             raise RLearningError("cannot sample from an empty replay buffer")
+        if out is None:
+            out = ReplayBatch.empty((batch_size,), self.channels, self.grid_shape)
         rows = (self._tail + rng.integers(0, len(self), size=batch_size)) % self.capacity
-        obs, free = self._decode(self._obs_id[rows], obs_out)
-        next_obs, next_free = self._decode(self._next_id[rows], next_obs_out)
-        return ReplayBatch(
-            obs=obs,
-            actions=self._action[rows],
-            rewards=self._reward[rows],
-            detections=self._detections[rows],
-            durations_s=self._duration[rows],
-            next_obs=next_obs,
-            free=free,
-            next_free=next_free,
-        )
+        self._decode(self._obs_id[rows], out.obs, out.free)
+        self._decode(self._next_id[rows], out.next_obs, out.next_free)
+        self._take(self._action, rows, out.actions)
+        self._take(self._reward, rows, out.rewards)
+        self._take(self._detections, rows, out.detections)
+        self._take(self._duration, rows, out.durations_s)
+        return out
 
     def state_dict(self) -> dict[str, Any]:
         """The buffer's contents as tensors and numbers (for the resume file)."""
@@ -617,26 +650,27 @@ class TensorBatch:
     next_free: Tensor
 
     @classmethod
-    def stack(
+    def from_arrays(
         cls,
-        batches: Sequence[ReplayBatch],
+        arrays: ReplayBatch,
         device: torch.device,
-        stacked: Mapping[str, Tensor] | None = None,
+        given: Mapping[str, Tensor] | None = None,
     ) -> TensorBatch:
-        """One ``ReplayBatch`` per member, stacked and moved to ``device``.
+        """The members' batches drawn into (K, B, ...) arrays, as tensors on ``device``.
 
         Args:
-            batches: the members' batches.
+            arrays: the batches (``ReplayBatch.empty((K, B), ...)``, member k's drawn into
+                ``arrays.member(k)``).
             device: where the tensors go.
-            stacked: fields already stacked on ``device`` (e.g. observations decoded into the
-                network's input array), by name.
+            given: fields already on ``device`` (e.g. the next states, a view of the
+                network's input tensor), by name.
         """
-        stacked = {} if stacked is None else stacked
+        given = {} if given is None else given
         return cls(
             **{
-                f.name: stacked[f.name]
-                if f.name in stacked
-                else torch.from_numpy(np.stack([getattr(b, f.name) for b in batches])).to(device)
+                f.name: given[f.name]
+                if f.name in given
+                else torch.from_numpy(getattr(arrays, f.name)).to(device)
                 for f in fields(ReplayBatch)
             }
         )
@@ -1336,18 +1370,15 @@ class GroupTrainer:
             return _Draw(free_now, obs_now[:, None], None)
         # Decoded straight into the network's inputs: row k holds member k's current state
         # (for line 5), then the next states of its batch (for line 8).
-        shape = (len(members), cfg.batch_size, self.channels, *self.grid_shape)
-        obs = np.empty(shape, dtype=np.float32)
-        inputs = np.empty((shape[0], shape[1] + 1, *shape[2:]), dtype=np.float32)
-        drawn = []
+        lead = (len(members), cfg.batch_size)
+        inputs = np.empty((lead[0], lead[1] + 1, self.channels, *self.grid_shape), np.float32)
+        arrays = ReplayBatch.empty(lead, self.channels, self.grid_shape, inputs[:, 1:])
         for k, inst in enumerate(members):
             inputs[k, 0] = inst.obs
-            drawn.append(inst.buffer.sample(inst.rng, cfg.batch_size, obs[k], inputs[k, 1:]))
+            inst.buffer.sample(inst.rng, cfg.batch_size, arrays.member(k))
         network_inputs = torch.from_numpy(inputs).to(self.device)
-        batch = TensorBatch.stack(
-            drawn,
-            self.device,
-            {"obs": torch.from_numpy(obs).to(self.device), "next_obs": network_inputs[:, 1:]},
+        batch = TensorBatch.from_arrays(
+            arrays, self.device, {"next_obs": network_inputs[:, 1:]}
         )
         return _Draw(free_now, network_inputs, batch)
 
