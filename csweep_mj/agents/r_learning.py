@@ -954,19 +954,8 @@ def r_learning_update(
     """Lines 8-15 of Algorithm 1 on a drawn batch, for every member at once.
 
     ``r_learning_gradient`` then ``r_learning_step`` (the trainer runs other work between and
-    during them; see ``GroupTrainer``).
-
-    Args:
-        net: the online network (its parameters take one optimiser step).
-        target_params: (K, P) target parameters (overwritten by theta when ``step`` is a
-            multiple of ``config.target_sync_steps``).
-        optimizer: the optimiser of ``net.params``.
-        batch: the drawn transitions (line 7).
-        q_next_online: (K, B, H*W) ``Q(s', .; theta)``, see ``next_state_values``.
-        q_next_target: (K, B, H*W) ``Q(s', .; theta^-)``.
-        rho: (K,) current average-reward estimates (not modified).
-        step: the training step t (1-based) this update belongs to.
-        config: reward mode, delta, rho step size and tau.
+    during them; see ``GroupTrainer``). The arguments are theirs: ``q_next_online`` and
+    ``q_next_target`` go to ``r_learning_gradient``, the rest as ``r_learning_step`` takes them.
 
     Returns:
         Loss, new rho, TD errors and the near-greedy entries.
