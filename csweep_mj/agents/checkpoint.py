@@ -7,14 +7,15 @@ numbers and strings, nothing executable)::
      "metadata": "<JSON of PolicyMetadata>", "params": (P,) float32 tensor}
 
 The metadata names the world the policy was trained in (kind, map hash, grid shape, observation
-channels, uncertainty rate alpha), how (reward mode, network layers, training steps, the
+channels, uncertainty rate alpha; for the house also the costmap's cell size and the floor's
+extent), how (reward mode, network layers, training steps, the
 evaluation DPS of the kept weights, rho) and by what (package version, the exact command).
 ``check_fits`` refuses a world the policy does not fit: another grid shape, other channels,
 another map or another alpha would silently mis-evaluate.
 
 A world is identified by ``world_identity``: the gridworld directly; any other world through
-the attributes ``world_kind``, ``map_sha256`` and ``alpha_per_s`` besides the ``SweepWorld``
-interface.
+the attributes ``world_kind``, ``map_sha256`` and ``alpha_per_s`` (and, for a metric world,
+``resolution_m`` and ``floor_extent_m``) besides the ``SweepWorld`` interface.
 """
 
 from __future__ import annotations
@@ -54,6 +55,8 @@ class WorldIdentity:
         grid_shape: (H, W) of the action grid.
         channels: observation channels.
         alpha_per_s: rate of the uncertainty channel ``exp(-alpha * t_d)``.
+        resolution_m: cell size of a metric world (the house's costmap), None for the gridworld.
+        floor_extent_m: ``(x_min, x_max, y_min, y_max)`` of a metric world's floor, or None.
     """
 
     world_kind: str
@@ -61,6 +64,8 @@ class WorldIdentity:
     grid_shape: tuple[int, int]
     channels: int
     alpha_per_s: float
+    resolution_m: float | None = None
+    floor_extent_m: tuple[float, float, float, float] | None = None
 
 
 def world_identity(world: Any) -> WorldIdentity:
@@ -79,12 +84,16 @@ def world_identity(world: Any) -> WorldIdentity:
                 f"cannot tell whether a policy fits a {type(world).__name__}: it has no {exc.name}"
             ) from None
     height, width = world.grid_shape
+    resolution = getattr(world, "resolution_m", None)
+    extent = getattr(world, "floor_extent_m", None)
     return WorldIdentity(
         world_kind=str(kind),
         map_sha256=str(sha),
         grid_shape=(int(height), int(width)),
         channels=int(world.observation_space.shape[0]),
         alpha_per_s=float(alpha),
+        resolution_m=None if resolution is None else float(resolution),
+        floor_extent_m=None if extent is None else tuple(float(v) for v in extent),
     )
 
 
@@ -129,6 +138,8 @@ class PolicyMetadata:
             raw = json.loads(text)
             world = dict(raw.pop("world"))
             world["grid_shape"] = tuple(world["grid_shape"])
+            if world.get("floor_extent_m") is not None:
+                world["floor_extent_m"] = tuple(world["floor_extent_m"])
             return cls(world=WorldIdentity(**world), **raw)
         except (TypeError, KeyError, ValueError, AttributeError) as exc:
             raise CheckpointError(f"malformed policy metadata ({exc})") from None
@@ -258,7 +269,8 @@ def check_fits(metadata: PolicyMetadata, world: Any) -> None:
     """Refuses a world the policy was not trained for.
 
     Raises:
-        CheckpointMismatchError: another world kind, grid shape, channel count, map or alpha.
+        CheckpointMismatchError: another world kind, grid shape, channel count, map, cell size,
+            floor extent or alpha.
     """
     have = world_identity(world)
     want = metadata.world
@@ -277,6 +289,12 @@ def check_fits(metadata: PolicyMetadata, world: Any) -> None:
             f"map {have.map_sha256[:12]}, trained on map {want.map_sha256[:12]}"
             f" ({metadata.world_details.get('map', 'unknown')})"
         )
+    if have.resolution_m != want.resolution_m:
+        problems.append(
+            f"cells of {have.resolution_m} m, trained on cells of {want.resolution_m} m"
+        )
+    if have.floor_extent_m != want.floor_extent_m:
+        problems.append(f"floor {have.floor_extent_m} m, trained on floor {want.floor_extent_m} m")
     if have.alpha_per_s != want.alpha_per_s:
         problems.append(f"alpha {have.alpha_per_s:g}/s, trained with {want.alpha_per_s:g}/s")
     if problems:

@@ -190,6 +190,17 @@ class HouseWorld(gym.Env):
         return self.config.alpha_per_s
 
     @property
+    def resolution_m(self) -> float:
+        """Edge length of a costmap cell."""
+        return self.costmap.resolution_m
+
+    @property
+    def floor_extent_m(self) -> tuple[float, float, float, float]:
+        """``(x_min, x_max, y_min, y_max)`` of the floor."""
+        e = self.scene.floor_extent_m
+        return (e.x_min_m, e.x_max_m, e.y_min_m, e.y_max_m)
+
+    @property
     def map_sha256(self) -> str:
         """Hash of the house without its cubicle (static geoms and the grid frame).
 

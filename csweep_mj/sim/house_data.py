@@ -1,0 +1,602 @@
+"""Off-policy data from a human-like route in the house, and the SMDP transitions it holds.
+
+``collect`` drives a route (``csweep_mj.sim.routes``) under physics for ``duration_s`` simulated
+seconds, moving the cubicle through the given poses on a schedule: the run is split into
+*segments* of ``move_every_s``; segment ``i`` has the cubicle at pose ``i mod len(poses)`` and
+starts a fresh world run (``reset``: no pending events, nothing seen) with the robot on a
+waypoint. So the robot sees the cubicle from many places, as in the paper's section V-C.
+
+What is stored is the run's log, not its observations: every observation of a house run is a
+function of the costmap, the robot's cell, the time and the times each cell was last seen, and
+those are rebuilt exactly from the sightings (``info["sight_cells"]``, ``info["sight_times_s"]``:
+where the robot's 2 m disc was centred each second). A file of hours of driving is a few
+megabytes, and any second of a drive can be turned into a state.
+
+Data file (``numpy.savez_compressed``, written atomically), arrays:
+
+* ``format`` = ``"csweep_mj.house-transitions"``, ``version`` = 1.
+* ``meta``: one JSON object: scene file and its SHA-256, the world identity (map hash, grid
+  shape, channels, alpha), costmap resolution and origin, detection radius, route file, cubicle
+  poses, seed, durations, the house options and the command line.
+* ``obstacles`` (G, H, W) uint8: the distinct costmap grids (one per cubicle pose).
+* ``masks`` (M, ceil(H*W/8)) uint8: the distinct action masks, ``numpy.packbits``.
+* Segments (R,): ``segment_obstacles`` int32 (index into ``obstacles``), ``segment_cubicle``
+  (R, 3) float64 (x_m, y_m, yaw_rad).
+* Decisions (D,), the states at the end of each decision, a segment's reset state first:
+  ``decision_segment`` int32, ``decision_n`` int32 (decisions taken in the segment: 0 at reset),
+  ``decision_t_s`` float64 (seconds since the segment's reset), ``decision_robot_cell`` int64,
+  ``decision_action`` int64 (the goal that led here; -1 at reset), ``decision_mask`` int32
+  (index into ``masks``: the valid goals from here), ``decision_detections_total`` int64
+  (``phi_n``).
+* Sightings (S,): ``sight_segment`` int32, ``sight_cell`` int64, ``sight_t_s`` float64.
+* Detections (E,): ``detection_segment`` int32, ``detection_t_s`` float64 (when each event was
+  seen).
+
+``load_transitions`` turns a file into SMDP transitions ``(s, a, r, d, tau, s')``:
+
+* the real ones: decision ``n`` to ``n + 1`` of each segment, ``a`` the goal driven to;
+* with ``relabel_every_s > 0`` (beyond the paper, which trains on the route's own decisions), also
+  each ``relabel_every_s``-th sighting along a drive, relabelled as if its cell had been the goal:
+  ``s`` the drive's start, ``a`` the sighted cell, ``s'`` the state at that second, ``d`` the
+  detections up to it. A drive passes many free cells whose outcome is observed; the path to such
+  a cell is the start of the drive's path, so the relabelled transition is one the robot could
+  have taken. Its reward uses decision count ``n + 1``, as if the drive had ended there.
+
+Rewards: ``telescoping`` (the paper's ``(n+1) phi_{n+1} / t_{n+1} - n phi_n / t_n``, 0 for the
+first decision of a segment) is stored as ``r``; ``d`` and ``tau`` serve the ``smdp-rate`` mode.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import uuid
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from csweep_mj.core.world import (
+    OBSTACLE_CHANNEL,
+    ROBOT_CHANNEL,
+    UNCERTAINTY_CHANNEL,
+    telescoping_reward,
+)
+from csweep_mj.sim.house_env import HouseConfig, HouseWorld
+from csweep_mj.sim.routes import Route, RouteAgent, check_route_inside
+from csweep_mj.sim.scene import Pose2D, Scene
+
+DATA_FORMAT = "csweep_mj.house-transitions"
+DATA_VERSION = 1
+_SEGMENT_SEED_STREAM = 0xC011
+
+
+class HouseDataError(ValueError):
+    """A data file that cannot be read, or a collection that cannot run."""
+
+
+@dataclass(frozen=True)
+class CollectSummary:
+    """What a collection did.
+
+    Attributes:
+        segments: world runs (one per cubicle placement).
+        decisions: route decisions taken.
+        sightings: once-a-second sightings logged.
+        detections: events detected.
+        sim_time_s: simulated seconds driven.
+        distance_m: metres driven.
+        failures: drives that stalled or timed out.
+    """
+
+    segments: int
+    decisions: int
+    sightings: int
+    detections: int
+    sim_time_s: float
+    distance_m: float
+    failures: int
+
+
+class _DetectionLog:
+    """A run observer that notes when events are detected (the house tells observers)."""
+
+    def __init__(self) -> None:
+        self.times_s: list[float] = []
+
+    def on_reset(self, world: HouseWorld) -> None:
+        """Nothing to note."""
+
+    def on_tick(self, t_s: float, pose: tuple[float, float, float]) -> None:
+        """Nothing to note."""
+
+    def on_decision(self, t_s: float, goal_cell: int, goal_xy_m: Any, plan_xy_m: Any) -> None:
+        """Nothing to note."""
+
+    def on_detection(self, t_s: float, source: int, occurred_s: float) -> None:
+        """Notes the detection's time."""
+        self.times_s.append(float(t_s))
+
+    def on_step(self, world: HouseWorld, info: dict[str, Any]) -> None:
+        """Nothing to note."""
+
+
+class _Log:
+    """The arrays of a data file, as they grow."""
+
+    def __init__(self) -> None:
+        self.obstacles: list[np.ndarray] = []
+        self.masks: list[np.ndarray] = []
+        self._mask_ids: dict[bytes, int] = {}
+        self.segment_obstacles: list[int] = []
+        self.segment_cubicle: list[tuple[float, float, float]] = []
+        self.decisions: dict[str, list[Any]] = {
+            k: [] for k in ("segment", "n", "t_s", "robot_cell", "action", "mask", "total")
+        }
+        self.sights: dict[str, list[Any]] = {"segment": [], "cell": [], "t_s": []}
+        self.detections: dict[str, list[Any]] = {"segment": [], "t_s": []}
+
+    def begin_segment(self, grid: np.ndarray, cubicle: tuple[float, float, float]) -> int:
+        key = grid.astype(np.uint8)
+        same = [i for i, known in enumerate(self.obstacles) if np.array_equal(known, key)]
+        if not same:
+            same = [len(self.obstacles)]
+            self.obstacles.append(key)
+        self.segment_obstacles.append(same[0])
+        self.segment_cubicle.append(cubicle)
+        return len(self.segment_obstacles) - 1
+
+    def _mask_id(self, mask: np.ndarray) -> int:
+        packed = np.packbits(np.asarray(mask, dtype=bool))
+        key = packed.tobytes()
+        if key not in self._mask_ids:
+            self._mask_ids[key] = len(self.masks)
+            self.masks.append(packed)
+        return self._mask_ids[key]
+
+    def add(self, segment: int, n: int, action: int, info: dict[str, Any]) -> None:
+        d = self.decisions
+        d["segment"].append(segment)
+        d["n"].append(n)
+        d["t_s"].append(float(info["time_s"]))
+        d["robot_cell"].append(int(info["robot_cell"]))
+        d["action"].append(action)
+        d["mask"].append(self._mask_id(info["action_mask"]))
+        d["total"].append(int(info["detections_total"]))
+        self.sights["segment"].extend([segment] * len(info["sight_cells"]))
+        self.sights["cell"].extend(np.asarray(info["sight_cells"]).tolist())
+        self.sights["t_s"].extend(np.asarray(info["sight_times_s"]).tolist())
+
+    def add_detections(self, segment: int, times_s: Sequence[float]) -> None:
+        self.detections["segment"].extend([segment] * len(times_s))
+        self.detections["t_s"].extend(times_s)
+
+    def arrays(self, meta: dict[str, Any]) -> dict[str, np.ndarray]:
+        d, s, e = self.decisions, self.sights, self.detections
+        return {
+            "format": np.array(DATA_FORMAT),
+            "version": np.array(DATA_VERSION),
+            "meta": np.array(json.dumps(meta, sort_keys=True)),
+            "obstacles": np.stack(self.obstacles),
+            "masks": np.stack(self.masks),
+            "segment_obstacles": np.array(self.segment_obstacles, np.int32),
+            "segment_cubicle": np.array(self.segment_cubicle, np.float64).reshape(-1, 3),
+            "decision_segment": np.array(d["segment"], np.int32),
+            "decision_n": np.array(d["n"], np.int32),
+            "decision_t_s": np.array(d["t_s"], np.float64),
+            "decision_robot_cell": np.array(d["robot_cell"], np.int64),
+            "decision_action": np.array(d["action"], np.int64),
+            "decision_mask": np.array(d["mask"], np.int32),
+            "decision_detections_total": np.array(d["total"], np.int64),
+            "sight_segment": np.array(s["segment"], np.int32),
+            "sight_cell": np.array(s["cell"], np.int64),
+            "sight_t_s": np.array(s["t_s"], np.float64),
+            "detection_segment": np.array(e["segment"], np.int32),
+            "detection_t_s": np.array(e["t_s"], np.float64),
+        }
+
+
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 of a file's bytes."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def collect(
+    scene: Scene,
+    route: Route,
+    cubicle_poses: Sequence[Pose2D | tuple[float, float, float]],
+    *,
+    duration_s: float,
+    seed: int,
+    out: str | Path,
+    move_every_s: float = 600.0,
+    config: HouseConfig | None = None,
+    command: str = "",
+    progress: Callable[[float], None] | None = None,
+) -> CollectSummary:
+    """Drives ``route`` in ``scene`` and writes the log as a data file (module docstring).
+
+    Args:
+        scene: the loaded scene (the world takes it over; its cubicle is moved).
+        route: the route to drive.
+        cubicle_poses: the cubicle's poses, visited in order, one per segment, cyclically
+            (none: the cubicle, if any, stays where the scene has it).
+        duration_s: simulated seconds in all.
+        seed: seed of the segments' runs (start yaw, drawn sources).
+        out: the data file to write (``.npz``).
+        move_every_s: simulated seconds of a segment.
+        config: house settings (fresh defaults when None).
+        command: the command line, recorded in the file.
+        progress: called with the simulated seconds done after each segment.
+
+    Raises:
+        HouseDataError: nothing to drive (no pose, a non-positive duration), or the scene has no
+            cubicle to move.
+        RouteError: a waypoint off the floor, or none reachable.
+    """
+    if not (math.isfinite(duration_s) and duration_s > 0):
+        raise HouseDataError(f"duration must be positive, got {duration_s}")
+    if not (math.isfinite(move_every_s) and move_every_s > 0):
+        raise HouseDataError(f"segment length must be positive, got {move_every_s}")
+    if cubicle_poses and scene.cubicle_body_id is None:
+        raise HouseDataError(f"{scene.path.name} has no cubicle to move")
+    extent = scene.floor_extent_m
+    check_route_inside(route, extent.contains, extent.describe())
+    out = Path(out)
+    world = HouseWorld(scene, config, event_instance=seed)
+    detections = _DetectionLog()
+    world.observer = detections
+    log = _Log()
+    done_s, decisions, distance_m, failures = 0.0, 0, 0.0, 0
+    segment = 0
+    while done_s < duration_s - 1e-9:
+        pose = None
+        if cubicle_poses:
+            pose = Pose2D(*(float(v) for v in cubicle_poses[segment % len(cubicle_poses)]))
+            world.move_cubicle(pose)
+        length_s = min(move_every_s, duration_s - done_s)
+        agent, obs, info = _start_segment(world, route, seed, segment, length_s)
+        index = log.begin_segment(world.costmap.grid, (math.nan,) * 3 if pose is None else pose)
+        detections.times_s.clear()
+        log.add(index, 0, -1, info)
+        truncated, n = False, 0
+        while not truncated:
+            action = agent.act(obs, info)
+            obs, _, _, truncated, info = world.step(action)
+            n += 1
+            log.add(index, n, action, info)
+        log.add_detections(index, [t for t in detections.times_s if t > 0])
+        decisions += n
+        distance_m += world.distance_m
+        failures += world.failures
+        done_s += world.time_s
+        segment += 1
+        if progress is not None:
+            progress(done_s)
+    identity = world_identity_dict(world)
+    meta = {
+        "scene": str(scene.path),
+        "scene_sha256": file_sha256(scene.path),
+        "world": identity,
+        "resolution_m": world.costmap.resolution_m,
+        "origin_xy_m": list(world.costmap.origin_xy_m),
+        "detection_radius_m": world.config.detection_radius_m,
+        "route": str(route.path),
+        "cubicle_poses": [list(map(float, p)) for p in cubicle_poses],
+        "seed": seed,
+        "duration_s": duration_s,
+        "move_every_s": move_every_s,
+        "house_config": _config_dict(world.config),
+        "command": command,
+    }
+    write_data(out, log.arrays(meta))
+    return CollectSummary(
+        segments=segment,
+        decisions=decisions,
+        sightings=len(log.sights["cell"]),
+        detections=len(log.detections["t_s"]),
+        sim_time_s=done_s,
+        distance_m=distance_m,
+        failures=failures,
+    )
+
+
+def _start_segment(
+    world: HouseWorld, route: Route, seed: int, segment: int, length_s: float
+) -> tuple[RouteAgent, np.ndarray, dict[str, Any]]:
+    """Resets the world on a waypoint that is free at this cubicle pose; the route's agent."""
+    n = len(route.waypoints_m)
+    first = (segment * 3) % n
+    stream = np.random.SeedSequence([seed, _SEGMENT_SEED_STREAM, segment])
+    start_seed = int(stream.generate_state(1)[0])
+    goal_mask = world.goal_mask()
+    for k in range(n):
+        i = (first + k) % n
+        x_m, y_m = (float(v) for v in route.waypoints_m[i])
+        if goal_mask[world.cell_of(x_m, y_m)]:
+            obs, info = world.reset(
+                seed=start_seed, options={"start_xy_m": (x_m, y_m), "time_limit_s": length_s}
+            )
+            return RouteAgent(world, route, start_index=i + 1), obs, info
+    raise HouseDataError(f"no waypoint of {route.path} is free with the cubicle where it is")
+
+
+def world_identity_dict(world: HouseWorld) -> dict[str, Any]:
+    """The world's identity (what a policy must fit) as JSON-ready values."""
+    from csweep_mj.agents.checkpoint import world_identity
+
+    return asdict(world_identity(world))
+
+
+def _config_dict(config: HouseConfig) -> dict[str, Any]:
+    return json.loads(json.dumps(asdict(config), default=str))
+
+
+def write_data(out: str | Path, arrays: dict[str, np.ndarray]) -> None:
+    """Writes a data file atomically (a temporary file beside ``out``, then a rename)."""
+    out = Path(out)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        with open(tmp, "xb") as handle:
+            np.savez_compressed(handle, **arrays)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, out)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+# -- reading --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class HouseData:
+    """A data file's log (the arrays of the module docstring) and its metadata.
+
+    Attributes:
+        path: the file.
+        meta: the metadata object.
+        arrays: every array by name.
+    """
+
+    path: Path
+    meta: dict[str, Any]
+    arrays: dict[str, np.ndarray]
+
+    @property
+    def grid_shape(self) -> tuple[int, int]:
+        """(H, W) of the costmap."""
+        return tuple(int(v) for v in self.arrays["obstacles"].shape[1:])  # type: ignore[return-value]
+
+    @property
+    def alpha_per_s(self) -> float:
+        """The uncertainty rate the states are built with."""
+        return float(self.meta["world"]["alpha_per_s"])
+
+
+_REQUIRED = (
+    "obstacles", "masks", "segment_obstacles", "segment_cubicle", "decision_segment", "decision_n",
+    "decision_t_s", "decision_robot_cell", "decision_action", "decision_mask",
+    "decision_detections_total", "sight_segment", "sight_cell", "sight_t_s",
+    "detection_segment", "detection_t_s",
+)
+
+
+def read_data(path: str | Path) -> HouseData:
+    """Reads a data file.
+
+    Raises:
+        HouseDataError: the file is missing, unreadable, of another format, or inconsistent.
+    """
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            arrays = {k: npz[k] for k in npz.files}
+    except FileNotFoundError:
+        raise HouseDataError(f"data file {path} does not exist") from None
+    except Exception as exc:  # numpy raises many types for a damaged archive
+        raise HouseDataError(f"data file {path} cannot be read ({type(exc).__name__})") from None
+    if str(arrays.get("format", "")) != DATA_FORMAT:
+        raise HouseDataError(f"{path} is not a house data file")
+    if int(arrays.get("version", -1)) != DATA_VERSION:
+        raise HouseDataError(
+            f"{path} has data version {arrays.get('version')}, this csweep_mj reads {DATA_VERSION}"
+        )
+    missing = [k for k in _REQUIRED if k not in arrays]
+    if missing:
+        raise HouseDataError(f"{path} lacks {', '.join(missing)}")
+    try:
+        meta = json.loads(str(arrays["meta"]))
+    except (KeyError, json.JSONDecodeError):
+        raise HouseDataError(f"{path} has no readable metadata") from None
+    data = HouseData(path=path, meta=meta, arrays=arrays)
+    _check_consistent(data)
+    return data
+
+
+def _check_consistent(data: HouseData) -> None:
+    a = data.arrays
+    n_cells = data.grid_shape[0] * data.grid_shape[1]
+    problems = []
+    if not np.all((a["decision_robot_cell"] >= 0) & (a["decision_robot_cell"] < n_cells)):
+        problems.append("a robot cell off the grid")
+    if not np.all((a["sight_cell"] >= 0) & (a["sight_cell"] < n_cells)):
+        problems.append("a sighting off the grid")
+    if not np.all((a["decision_mask"] >= 0) & (a["decision_mask"] < len(a["masks"]))):
+        problems.append("an unknown action mask")
+    if not np.all((a["segment_obstacles"] >= 0) & (a["segment_obstacles"] < len(a["obstacles"]))):
+        problems.append("an unknown obstacle grid")
+    segments = len(a["segment_obstacles"])
+    for name in ("decision_segment", "sight_segment", "detection_segment"):
+        if not np.all((a[name] >= 0) & (a[name] < segments)):
+            problems.append(f"{name} names an unknown segment")
+    if problems:
+        raise HouseDataError(f"{data.path} is inconsistent: {'; '.join(problems)}")
+
+
+@dataclass(frozen=True)
+class Transitions:
+    """SMDP transitions over a set of states (the states as compact parts).
+
+    Attributes:
+        obstacles: (G, H*W) float32 distinct obstacle grids.
+        masks: (M, H*W) bool distinct action masks.
+        state_obstacles: (N,) int32 each state's obstacle grid.
+        state_mask: (N,) int32 each state's action mask.
+        state_robot: (N,) int64 each state's robot cell.
+        state_uncertainty: (N, H*W) the uncertainty channel of each state (float16 or float32).
+        obs_id, next_id: (T,) int64 each transition's state and next state.
+        action: (T,) int64.
+        reward: (T,) float32 telescoping reward.
+        detections: (T,) float32.
+        duration_s: (T,) float32.
+        relabelled: (T,) bool the transition is a relabelled one.
+    """
+
+    obstacles: np.ndarray
+    masks: np.ndarray
+    state_obstacles: np.ndarray
+    state_mask: np.ndarray
+    state_robot: np.ndarray
+    state_uncertainty: np.ndarray
+    obs_id: np.ndarray
+    next_id: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    detections: np.ndarray
+    duration_s: np.ndarray
+    relabelled: np.ndarray
+
+    def observation(self, state: int) -> np.ndarray:
+        """The (3, H, W) float32 observation of state ``state``."""
+        n_cells = self.obstacles.shape[1]
+        obs = np.zeros((3, n_cells), np.float32)
+        obs[OBSTACLE_CHANNEL] = self.obstacles[self.state_obstacles[state]]
+        obs[ROBOT_CHANNEL, self.state_robot[state]] = 1.0
+        obs[UNCERTAINTY_CHANNEL] = self.state_uncertainty[state]
+        return obs
+
+
+def uncertainty_channel(last_seen_s: np.ndarray, t_s: float, alpha_per_s: float) -> np.ndarray:
+    """``exp(-alpha * (t - last_seen))`` as the house computes it (0 for never seen), float32."""
+    out = np.empty(last_seen_s.shape, np.float32)
+    np.subtract(last_seen_s, t_s, out=out, casting="same_kind")
+    out *= alpha_per_s
+    np.exp(out, out=out)
+    return out
+
+
+def load_transitions(
+    data: HouseData,
+    relabel_every_s: float = 0.0,
+    dtype: type = np.float16,
+) -> Transitions:
+    """The data's SMDP transitions (module docstring), their states rebuilt from the sightings.
+
+    Args:
+        data: a read data file.
+        relabel_every_s: also relabel a drive's sighting every this many seconds as an action
+            (0: the route's own decisions only).
+        dtype: storage type of the uncertainty channel.
+    """
+    if not (math.isfinite(relabel_every_s) and relabel_every_s >= 0):
+        raise HouseDataError(f"relabel interval must be >= 0 s, got {relabel_every_s}")
+    a = data.arrays
+    height, width = data.grid_shape
+    n_cells = height * width
+    alpha = data.alpha_per_s
+    disk, radius = seen_disk(data.meta["detection_radius_m"], data.meta["resolution_m"])
+    masks = np.unpackbits(a["masks"], axis=1, count=n_cells).astype(bool)
+    states: dict[str, list[Any]] = {"obstacles": [], "mask": [], "robot": [], "unc": []}
+    edges: dict[str, list[Any]] = {k: [] for k in ("s", "n", "a", "r", "d", "tau", "relabel")}
+
+    def add_state(obstacle_id: int, mask_id: int, robot: int, last_seen: np.ndarray, t: float):
+        states["obstacles"].append(obstacle_id)
+        states["mask"].append(mask_id)
+        states["robot"].append(robot)
+        states["unc"].append(uncertainty_channel(last_seen, t, alpha).ravel().astype(dtype))
+        return len(states["robot"]) - 1
+
+    def add_edge(s: int, n: int, action: int, reward: float, det: int, tau: float, rel: bool):
+        for key, value in zip(edges, (s, n, action, reward, det, tau, rel), strict=True):
+            edges[key].append(value)
+
+    for segment in range(len(a["segment_obstacles"])):
+        obstacle_id = int(a["segment_obstacles"][segment])
+        rows = np.flatnonzero(a["decision_segment"] == segment)
+        sights = np.flatnonzero(a["sight_segment"] == segment)
+        sight_t = a["sight_t_s"][sights]
+        sight_cell = a["sight_cell"][sights]
+        det_t = np.sort(a["detection_t_s"][a["detection_segment"] == segment])
+        last_seen = np.full((height, width), -np.inf)
+        next_sight = 0
+        prev_state = -1
+        for row in rows.tolist():
+            t_end = float(a["decision_t_s"][row])
+            n = int(a["decision_n"][row])
+            mask_id = int(a["decision_mask"][row])
+            total = int(a["decision_detections_total"][row])
+            start_t = float(a["decision_t_s"][row - 1]) if n > 0 else 0.0
+            start_total = int(a["decision_detections_total"][row - 1]) if n > 0 else 0
+            last_relabel = start_t
+            while next_sight < len(sights) and sight_t[next_sight] <= t_end + 1e-9:
+                t_k, cell_k = float(sight_t[next_sight]), int(sight_cell[next_sight])
+                mark_disk(last_seen, cell_k, t_k, disk, radius)
+                next_sight += 1
+                due = relabel_every_s > 0 and t_k - last_relabel >= relabel_every_s - 1e-9
+                if n > 0 and due and t_k < t_end - 1e-9 and masks[mask_id, cell_k]:
+                    det = int(np.searchsorted(det_t, t_k, "right") - np.searchsorted(
+                        det_t, start_t, "right"))
+                    phi = start_total + det
+                    reward = telescoping_reward(n, phi, t_k, start_total, start_t)
+                    state = add_state(obstacle_id, mask_id, cell_k, last_seen, t_k)
+                    add_edge(prev_state, state, cell_k, reward, det, t_k - start_t, True)
+                    last_relabel = t_k
+            state = add_state(
+                obstacle_id, mask_id, int(a["decision_robot_cell"][row]), last_seen, t_end
+            )
+            if n > 0:
+                reward = telescoping_reward(n, total, t_end, start_total, start_t)
+                add_edge(
+                    prev_state, state, int(a["decision_action"][row]), reward,
+                    total - start_total, t_end - start_t, False,
+                )
+            prev_state = state
+    return Transitions(
+        obstacles=a["obstacles"].reshape(len(a["obstacles"]), n_cells).astype(np.float32),
+        masks=masks,
+        state_obstacles=np.array(states["obstacles"], np.int32),
+        state_mask=np.array(states["mask"], np.int32),
+        state_robot=np.array(states["robot"], np.int64),
+        state_uncertainty=np.stack(states["unc"]) if states["unc"] else np.zeros((0, n_cells)),
+        obs_id=np.array(edges["s"], np.int64),
+        next_id=np.array(edges["n"], np.int64),
+        action=np.array(edges["a"], np.int64),
+        reward=np.array(edges["r"], np.float32),
+        detections=np.array(edges["d"], np.float32),
+        duration_s=np.array(edges["tau"], np.float32),
+        relabelled=np.array(edges["relabel"], bool),
+    )
+
+
+def seen_disk(radius_m: float, resolution_m: float) -> tuple[np.ndarray, int]:
+    """The (2r+1, 2r+1) bool disc of cells within ``radius_m`` of a centre cell, and r."""
+    radius_cells = radius_m / resolution_m
+    r = math.floor(radius_cells)
+    dy, dx = np.mgrid[-r : r + 1, -r : r + 1]
+    return (dx * dx + dy * dy) <= radius_cells * radius_cells, r
+
+
+def mark_disk(last_seen: np.ndarray, cell: int, t_s: float, disk: np.ndarray, radius: int) -> None:
+    """Marks the cells of ``disk`` centred on ``cell`` as seen at ``t_s`` (clipped to the grid)."""
+    height, width = last_seen.shape
+    row, col = divmod(int(cell), width)
+    r0, r1 = max(row - radius, 0), min(row + radius + 1, height)
+    c0, c1 = max(col - radius, 0), min(col + radius + 1, width)
+    window = disk[r0 - row + radius : r1 - row + radius, c0 - col + radius : c1 - col + radius]
+    last_seen[r0:r1, c0:c1][window] = t_s
