@@ -6,7 +6,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
@@ -18,13 +17,7 @@ from csweep_mj.core.events import (
     draw_locations,
 )
 from csweep_mj.core.grid_map import MOVES_4, GridMap, GridPathTable, ShortestPaths, load_grid_map
-from csweep_mj.core.metrics import MetricsLedger
-from csweep_mj.core.world import (
-    OBSTACLE_CHANNEL,
-    ROBOT_CHANNEL,
-    UNCERTAINTY_CHANNEL,
-    telescoping_reward,
-)
+from csweep_mj.core.sweep_env import SweepEnv
 from csweep_mj.paths import GRIDS_DIR
 
 DEFAULT_MAP = GRIDS_DIR / "house20.txt"
@@ -45,7 +38,7 @@ class GridWorldConfig:
     person_channel: bool = False
 
 
-class GridWorld(gym.Env):
+class GridWorld(SweepEnv):
     """A robot sweeps a 2D grid for events whose places and rates it does not know.
 
     ## Action
@@ -103,11 +96,8 @@ class GridWorld(gym.Env):
         n_channels = 4 if self.config.person_channel else 3
         self.observation_space = spaces.Box(0.0, 1.0, (n_channels, height, width), np.float32)
         self.action_space = spaces.Discrete(height * width)
-        self._obs_template = np.zeros(self.observation_space.shape, dtype=np.float32)
-        self._obs_template[OBSTACLE_CHANNEL] = grid_map.blocked
-        self.time_limit_s = np.inf
-        self.metrics = MetricsLedger()
-        self._reset_state(start_cell=int(self._free[0]))
+        self._set_obstacles(grid_map.blocked)
+        self._reset_state(start_cell=int(self._free[0]), time_limit_s=np.inf)
 
     # -- world interface ----------------------------------------------------------------------
 
@@ -132,6 +122,11 @@ class GridWorld(gym.Env):
         return self._robot
 
     @property
+    def alpha_per_s(self) -> float:
+        """Rate of the uncertainty channel."""
+        return self.config.alpha_per_s
+
+    @property
     def shortest_paths(self) -> ShortestPaths:
         """The map's precomputed shortest paths."""
         return self._paths
@@ -139,10 +134,6 @@ class GridWorld(gym.Env):
     def path_table(self, src_cell: int) -> GridPathTable:
         """Shortest paths from ``src_cell`` to every free cell."""
         return self._paths.table(src_cell)
-
-    def set_time_limit(self, time_limit_s: float) -> None:
-        """Truncates the run at ``time_limit_s`` seconds since reset (``inf`` for none)."""
-        self.time_limit_s = float(time_limit_s)
 
     # -- Gymnasium API ------------------------------------------------------------------------
 
@@ -162,20 +153,14 @@ class GridWorld(gym.Env):
             start = int(self.np_random.choice(self._free))
         elif not (0 <= int(start) < self._mask.size and self._mask[int(start)]):
             raise ValueError(f"start cell {start} is not a free cell")
-        self.time_limit_s = float(options.get("time_limit_s", np.inf))
-        self._reset_state(int(start))
+        self._reset_state(int(start), float(options.get("time_limit_s", np.inf)))
         return self._observation(), self._info(np.array([self._robot]), np.zeros(1), [], 0, False)
 
-    def _reset_state(self, start_cell: int) -> None:
+    def _reset_state(self, start_cell: int, time_limit_s: float) -> None:
+        self._reset_sweep(time_limit_s)
         self._t = 0
         self._robot = start_cell
-        self._n = 0
-        self._phi = 0
-        self._prev_phi = 0
-        self._prev_t = 1.0
-        self._last_seen = np.full(self.grid_map.shape, -np.inf)
         self._last_seen.flat[start_cell] = 0.0
-        self.metrics = MetricsLedger()
         self.events = EventField(
             self.event_spec,
             self.locations,
@@ -187,9 +172,7 @@ class GridWorld(gym.Env):
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Drives to the goal cell ``action`` (see the class docstring)."""
-        goal = int(action)
-        if not 0 <= goal < self._mask.size:
-            raise ValueError(f"action {action} is outside the grid of {self._mask.size} cells")
+        goal = self._goal_of(action)
         invalid = not self._mask[goal]
         path = self._paths.path(self._robot, self._robot if invalid else goal)
         room_s = self.time_limit_s - self._t
@@ -202,24 +185,13 @@ class GridWorld(gym.Env):
         if path.size:
             self._robot = int(path[-1])
         self._t = t0 + int(path.size)
-        self._n += 1
-        self._phi += len(detected)
-        reward = telescoping_reward(self._n, self._phi, self._t, self._prev_phi, self._prev_t)
-        self._prev_phi, self._prev_t = self._phi, float(self._t)
-        truncated = self._t >= self.time_limit_s
+        reward = self._end_decision(len(detected))
         info = self._info(path, times, detected, path.size, invalid)
-        return self._observation(), reward, False, truncated, info
+        return self._observation(), reward, False, self._truncated(), info
 
-    def _observation(self) -> np.ndarray:
-        obs = self._obs_template.copy()
-        uncertainty = obs[UNCERTAINTY_CHANNEL]
-        np.subtract(self._last_seen, self._t, out=uncertainty, casting="same_kind")
-        uncertainty *= self.config.alpha_per_s
-        np.exp(uncertainty, out=uncertainty)
-        obs[ROBOT_CHANNEL].flat[self._robot] = 1.0
+    def _draw_extra_channels(self, obs: np.ndarray) -> None:
         if self.config.person_channel:
             obs[PERSON_CHANNEL].flat[self.events.person_cell] = 1.0
-        return obs
 
     def _info(
         self,
@@ -229,18 +201,17 @@ class GridWorld(gym.Env):
         duration_s: float,
         invalid: bool,
     ) -> dict[str, Any]:
-        return {
-            "action_mask": self._mask.copy(),
-            "robot_cell": self._robot,
-            "time_s": float(self._t),
-            "duration_s": float(duration_s),
-            "detections": len(detected),
-            "detections_total": self._phi,
-            "seen_cells": np.asarray(seen, dtype=np.int64),
-            "seen_times_s": seen_times,
-            "detected_cells": np.asarray(detected, dtype=np.int64),
-            "invalid_action": invalid,
-        }
+        """The step's info: the robot senses exactly the cells it enters, so each cell entered
+        is both a seen cell and a sighting."""
+        return self._sweep_info(
+            duration_s=duration_s,
+            seen_cells=seen,
+            seen_times_s=seen_times,
+            sight_cells=seen,
+            sight_times_s=seen_times,
+            detected=detected,
+            invalid=invalid,
+        )
 
     def render(self) -> str | None:
         """ASCII picture: ``#`` wall, ``R`` robot, ``P`` person, digits = pending events."""

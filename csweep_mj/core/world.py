@@ -2,7 +2,8 @@
 
 A *world* is a Gymnasium environment whose action is a goal cell (a flat index into an ``(H, W)``
 grid) and whose step runs until the robot reaches that cell (or stops trying). Agents never look
-inside a world beyond what is listed here, so every agent runs in both worlds.
+inside a world beyond what is listed here, so every agent runs in both worlds. The contract is
+implemented once, in ``csweep_mj.core.sweep_env.SweepEnv``, which every world subclasses.
 
 Observation:
     ``(C, H, W)`` float32: channel 0 obstacles (1 = blocked), channel 1 the robot's cell (one-hot),
@@ -16,15 +17,25 @@ Info keys (``reset`` and ``step``):
     duration_s float: seconds this step took (0 at reset).
     detections int: events detected during this step.
     detections_total int: events detected since reset (``phi_n``).
-    seen_cells (k,) int64: cells observed during the step, in order, each at most once (its
-        last sighting).
+    seen_cells (k,) int64: cells observed during the step, each at most once (its last
+        sighting).
     seen_times_s (k,) float64: when each of ``seen_cells`` was observed (seconds since reset).
+    sight_cells (s,) int64: where the robot's sensing was centred at each sighting during the
+        step, in order (gridworld: each cell entered; house: the robot's cell at each
+        once-a-second sighting, the centre of the disc it sees).
+    sight_times_s (s,) float64: the time of each sighting. From the reset's and every step's
+        sightings, marked with the world's footprint, anyone rebuilds the last-seen grid (and so
+        the uncertainty channel) at any sighting time.
     detected_cells (d,) int64: the cell of each event detected during the step.
     invalid_action bool: the action was not a valid goal (the robot waited one second instead).
 
-Reset options: ``time_limit_s`` truncates the run at that time (the last step is cut short);
-``set_time_limit`` changes it during a run; ``metrics`` (a ``MetricsLedger``) measures ADT and DPS
-and ``dps_upper_bound`` is the instance's long-run bound on DPS.
+Reward: ``telescoping_reward`` with ``n`` the decisions, ``phi_n`` the detections and ``t_n`` the
+seconds since reset, so the rewards of steps 1..n sum to ``n * phi_n / t_n - phi_1 / t_1``.
+
+Reset options: ``time_limit_s`` truncates the run at that time (the last step is cut short, and
+the step that reaches it returns ``truncated``); ``set_time_limit`` changes it during a run. The
+attribute ``metrics`` (a ``MetricsLedger``) measures ADT and DPS, and ``dps_upper_bound`` is the
+instance's long-run bound on DPS.
 """
 
 from __future__ import annotations

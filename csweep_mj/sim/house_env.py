@@ -12,19 +12,12 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import cv2
-import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium import spaces
 
 from csweep_mj.core.events import EventField, EventKind, EventLocation, EventSpec, draw_locations
-from csweep_mj.core.metrics import MetricsLedger
-from csweep_mj.core.world import (
-    OBSTACLE_CHANNEL,
-    ROBOT_CHANNEL,
-    UNCERTAINTY_CHANNEL,
-    telescoping_reward,
-)
+from csweep_mj.core.sweep_env import TIME_EPS_S, SweepEnv
 from csweep_mj.sim.costmap import Costmap, CostmapConfig, CostmapRasterizer
 from csweep_mj.sim.planner import NoPathError, astar, distance_field_m, smooth_path
 from csweep_mj.sim.pure_pursuit import PursuitConfig, PursuitStatus, pursuit_step
@@ -60,6 +53,34 @@ class HouseError(ValueError):
     """A request the house cannot carry out (a start off the free space, an unknown source)."""
 
 
+def sight_disk(radius_cells: float) -> np.ndarray:
+    """(2r + 1, 2r + 1) bool, ``r = floor(radius_cells)``: the cells within the radius of the
+    centre cell (centre to centre), the footprint of one sighting."""
+    r = math.floor(radius_cells)
+    dy, dx = np.mgrid[-r : r + 1, -r : r + 1]
+    return (dx * dx + dy * dy) <= radius_cells * radius_cells
+
+
+def mark_seen(last_seen_s: np.ndarray, cell: int, t_s: float, disk: np.ndarray) -> None:
+    """Marks a sighting: ``t_s`` on the disc ``disk`` (``sight_disk``) centred on ``cell``.
+
+    The house marks every sighting with this, so a grid of last-seen times rebuilt from the
+    infos' ``sight_cells`` and ``sight_times_s`` is the house's own.
+
+    Args:
+        last_seen_s: (H, W) last-seen times, changed in place (clipped at its edges).
+        cell: flat index of the disc's centre.
+        t_s: the sighting's time.
+        disk: (2r + 1, 2r + 1) bool footprint.
+    """
+    height, width = last_seen_s.shape
+    row, col = divmod(int(cell), width)
+    r = disk.shape[0] // 2
+    r0, r1 = max(row - r, 0), min(row + r + 1, height)
+    c0, c1 = max(col - r, 0), min(col + r + 1, width)
+    last_seen_s[r0:r1, c0:c1][disk[r0 - row + r : r1 - row + r, c0 - col + r : c1 - col + r]] = t_s
+
+
 @dataclass(frozen=True)
 class HouseConfig:
     """Settings of the house world.
@@ -92,7 +113,7 @@ class HouseConfig:
     pursuit: PursuitConfig = field(default_factory=PursuitConfig)
 
 
-class HouseWorld(gym.Env):
+class HouseWorld(SweepEnv):
     """A wheeled robot sweeps a MuJoCo house for events, driving under physics.
 
     ## Action
@@ -147,14 +168,12 @@ class HouseWorld(gym.Env):
         height, width = self._rasterizer.shape
         self.observation_space = spaces.Box(0.0, 1.0, (3, height, width), np.float32)
         self.action_space = spaces.Discrete(height * width)
-        radius_cells = self.config.detection_radius_m / self.config.costmap.resolution_m
-        r = math.floor(radius_cells)
-        dy, dx = np.mgrid[-r : r + 1, -r : r + 1]
-        self._disk = (dx * dx + dy * dy) <= radius_cells * radius_cells
-        self._disk_r = r
-        self.metrics = MetricsLedger()
-        self.time_limit_s = math.inf
+        self._disk = sight_disk(self.config.detection_radius_m / self.config.costmap.resolution_m)
         self._ticks = 0
+        self._sight_cells: list[int] = []
+        """The robot's cell at each sighting of the step so far (``sight_cells``)."""
+        self._sight_times_s: list[float] = []
+        """The time of each of them (``sight_times_s``)."""
         self.observer: RunObserver | None = None
         self.costmap_version = -1
         """Counts re-rasterisations (agents rebuild what they derived from the costmap)."""
@@ -173,8 +192,7 @@ class HouseWorld(gym.Env):
         )
         free = (~self._inflated).astype(np.uint8)
         _, self._components = cv2.connectedComponents(free, connectivity=4)
-        self._obs_template = np.zeros(self.observation_space.shape, dtype=np.float32)
-        self._obs_template[OBSTACLE_CHANNEL] = self.costmap.grid
+        self._set_obstacles(self.costmap.grid)
 
     world_kind = "house"
     """What a policy file names as the kind of world it was trained in."""
@@ -229,9 +247,11 @@ class HouseWorld(gym.Env):
         """Simulated seconds since reset (counted in control ticks, so it carries no drift)."""
         return self._ticks / self._ticks_per_s
 
-    def set_time_limit(self, time_limit_s: float) -> None:
-        """Truncates the run at ``time_limit_s`` simulated seconds since reset."""
-        self.time_limit_s = float(time_limit_s)
+    @property
+    def robot_cell(self) -> int:
+        """The costmap cell under the robot's base."""
+        x_m, y_m, _ = self.robot_xy_yaw()
+        return self.cell_of(x_m, y_m)
 
     @property
     def source_positions_m(self) -> np.ndarray:
@@ -339,8 +359,7 @@ class HouseWorld(gym.Env):
         self.scene.robot.place(data, x_m, y_m, yaw)
         mujoco.mj_forward(model, data)
         self._last_xy = (x_m, y_m)
-        self.time_limit_s = float(options.get("time_limit_s", math.inf))
-        self.metrics = MetricsLedger()
+        self._reset_sweep(float(options.get("time_limit_s", math.inf)))
         spec, self.locations, self._location_xy = self._event_locations()
         self.event_spec = spec
         self.dps_upper_bound = float(sum(loc.rate_per_s for loc in self.locations))
@@ -353,12 +372,8 @@ class HouseWorld(gym.Env):
                 observer.on_detection(float(seen_s), source_of_cell[cell], float(occurred_s))
 
             self.events.detection_listener = on_detection
-        self._last_seen = np.full(self.grid_shape, -np.inf)
         self._ticks = 0
         self._event_second = 0
-        self._n = 0
-        self._phi = 0
-        self._prev = (0.0, 1.0)
         self.distance_m = 0.0
         self.failures = 0
         self.collisions = 0
@@ -366,19 +381,19 @@ class HouseWorld(gym.Env):
         self._mask = self._reachable_mask().ravel()
         if self.observer is not None:
             self.observer.on_reset(self)
+        self._sight_cells, self._sight_times_s = [], []
         visits = self._sight(0)
         detected = self.events.advance_visits(visits, 0)
         return self._observation(), self._info(0.0, detected, -1.0, invalid=False, status="reset")
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Plans to the goal cell ``action`` and drives there under physics."""
-        goal = int(action)
-        if not 0 <= goal < self.action_space.n:
-            raise ValueError(f"action {action} is outside the grid of {self.action_space.n} cells")
+        goal = self._goal_of(action)
         t0 = self.time_s
         start = self._planning_cell()
         invalid = not self._mask[goal]
         detected: list[int] = []
+        self._sight_cells, self._sight_times_s = [], []
         if invalid or goal == start:
             if self.observer is not None:
                 xy = self.costmap.cell_to_world(*divmod(goal, self.grid_shape[1]))
@@ -387,14 +402,9 @@ class HouseWorld(gym.Env):
         else:
             status = self._drive(start, goal, detected)
         duration = self.time_s - t0
-        self._n += 1
-        self._phi += len(detected)
-        t_n = self.time_s
-        phi_prev, t_prev = self._prev
-        reward = telescoping_reward(self._n, self._phi, t_n, phi_prev, t_prev)
-        self._prev = (self._phi, t_n)
+        reward = self._end_decision(len(detected))
         self._mask = self._reachable_mask().ravel()
-        truncated = self.time_s >= self.time_limit_s - 1e-9
+        truncated = self._truncated()
         info = self._info(duration, detected, t0, invalid=invalid, status=status)
         if self.observer is not None:
             self.observer.on_step(self, info)
@@ -436,7 +446,7 @@ class HouseWorld(gym.Env):
         robot, data = self.scene.robot, self.scene.data
         status = "timeout"
         pose = robot.pose(data)
-        while self.time_s < min(deadline, self.time_limit_s) - 1e-9:
+        while self.time_s < min(deadline, self.time_limit_s) - TIME_EPS_S:
             left, right = robot.wheel_speeds(data)
             speed = 0.5 * (left + right) * robot.wheel_radius_m
             row, col = self.costmap.world_to_cell(pose[0], pose[1])
@@ -459,7 +469,7 @@ class HouseWorld(gym.Env):
                 status = "stalled"
                 break
         else:
-            if self.time_s >= self.time_limit_s - 1e-9:
+            if self.time_s >= self.time_limit_s - TIME_EPS_S:
                 status = "time-limit"
         robot.set_wheel_speeds(data, 0.0, 0.0)
         if status in ("timeout", "stalled"):
@@ -471,7 +481,7 @@ class HouseWorld(gym.Env):
     def _wait(self, seconds: float, detected: list[int]) -> str:
         self.scene.robot.set_wheel_speeds(self.scene.data, 0.0, 0.0)
         end = min(self.time_s + seconds, self.time_limit_s)
-        while self.time_s < end - 1e-9:
+        while self.time_s < end - TIME_EPS_S:
             self._tick(detected)
         return "waited"
 
@@ -501,47 +511,35 @@ class HouseWorld(gym.Env):
         return pose
 
     def _sight(self, second: int) -> dict[int, list[int]]:
-        """Marks what the robot sees now; returns the sources it sees, as visits at ``second``."""
+        """Marks what the robot sees now (and logs the sighting for the step's info); returns
+        the sources it sees, as visits at ``second``."""
         x_m, y_m, _ = self.robot_xy_yaw()
-        row, col = self.costmap.world_to_cell(x_m, y_m)
-        r = self._disk_r
-        height, width = self.grid_shape
-        r0, r1 = max(row - r, 0), min(row + r + 1, height)
-        c0, c1 = max(col - r, 0), min(col + r + 1, width)
-        disk = self._disk[r0 - row + r : r1 - row + r, c0 - col + r : c1 - col + r]
-        self._last_seen[r0:r1, c0:c1][disk] = self.time_s
+        cell, t_s = self.cell_of(x_m, y_m), self.time_s
+        mark_seen(self._last_seen, cell, t_s, self._disk)
+        self._sight_cells.append(cell)
+        self._sight_times_s.append(t_s)
         d2 = np.sum((self._location_xy - (x_m, y_m)) ** 2, axis=1)
         seen = np.flatnonzero(d2 <= self.config.detection_radius_m**2)
         return {int(i): [second] for i in seen}
 
-    # -- observation and info -----------------------------------------------------------------
-
-    def _observation(self) -> np.ndarray:
-        obs = self._obs_template.copy()
-        uncertainty = obs[UNCERTAINTY_CHANNEL]
-        np.subtract(self._last_seen, self.time_s, out=uncertainty, casting="same_kind")
-        uncertainty *= self.config.alpha_per_s
-        np.exp(uncertainty, out=uncertainty)
-        x_m, y_m, _ = self.robot_xy_yaw()
-        obs[ROBOT_CHANNEL].flat[self.cell_of(x_m, y_m)] = 1.0
-        return obs
+    # -- info ---------------------------------------------------------------------------------
 
     def _info(
         self, duration_s: float, detected: list[int], t0_s: float, *, invalid: bool, status: str
     ) -> dict[str, Any]:
+        """The step's info: the common keys (every cell of the step's discs seen, and the
+        discs' centres as sightings), then the house's own."""
         seen = np.flatnonzero(self._last_seen.ravel() > t0_s)
-        x_m, y_m, _ = self.robot_xy_yaw()
         return {
-            "action_mask": self._mask.copy(),
-            "robot_cell": self.cell_of(x_m, y_m),
-            "time_s": self.time_s,
-            "duration_s": float(duration_s),
-            "detections": len(detected),
-            "detections_total": self._phi,
-            "seen_cells": seen,
-            "seen_times_s": self._last_seen.ravel()[seen],
-            "detected_cells": np.asarray(detected, dtype=np.int64),
-            "invalid_action": invalid,
+            **self._sweep_info(
+                duration_s=duration_s,
+                seen_cells=seen,
+                seen_times_s=self._last_seen.ravel()[seen],
+                sight_cells=self._sight_cells,
+                sight_times_s=self._sight_times_s,
+                detected=detected,
+                invalid=invalid,
+            ),
             "status": status,
             "distance_m": self.distance_m,
             "failures": self.failures,
