@@ -358,7 +358,7 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
 
         choose_gl_backend()  # before mujoco is imported
     from csweep_mj.evaluation import evaluate
-    from csweep_mj.sim.decision_grid import make_house_agent
+    from csweep_mj.sim.house_agents import make_house_agent
     from csweep_mj.sim.house_env import HouseWorld
 
     _set_inference_threads(args)

@@ -12,7 +12,7 @@ import pytest
 
 from csweep_mj.core.world import UNCERTAINTY_CHANNEL
 from csweep_mj.evaluation import evaluate
-from csweep_mj.sim.decision_grid import make_house_agent
+from csweep_mj.sim.house_agents import make_house_agent
 from csweep_mj.sim.house_env import HouseError, HouseWorld
 from csweep_mj.sim.scene import SCENES_DIR, load_scene
 

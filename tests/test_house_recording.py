@@ -16,7 +16,7 @@ from csweep_mj.evaluation import evaluate
 from csweep_mj.record.house_recording import HouseRecorder
 from csweep_mj.record.reader import RecordingError, read_recording
 from csweep_mj.record.writer import RecorderConfig, RunMetadata, RunRecorder
-from csweep_mj.sim.decision_grid import make_house_agent
+from csweep_mj.sim.house_agents import make_house_agent
 from csweep_mj.sim.house_env import HouseWorld
 from csweep_mj.sim.scene import SCENES_DIR, load_scene
 

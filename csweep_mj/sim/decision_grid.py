@@ -21,7 +21,6 @@ needs none of this: it acts on the full costmap.
 from __future__ import annotations
 
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -176,17 +175,3 @@ class CoarseAgent:
         coarse_action = self.coarse.block_of(action)
         self.inner.observe(coarse_action, reward, obs, self.coarse.translate_info(info))
 
-
-def make_house_agent(name: str, world: HouseWorld, seed: int, policy: Path | None = None) -> Agent:
-    """Builds an agent by name for the house: baselines on the coarse grid, DPS-max on the full.
-
-    Raises:
-        ValueError: unknown name, or a policy for an agent that takes none.
-    """
-    from csweep_mj.agents import BASELINES, make_agent
-
-    if name in BASELINES:
-        if policy is not None:
-            raise ValueError(f"agent {name} takes no --policy")
-        return CoarseAgent(world, lambda coarse: BASELINES[name](coarse, seed), name)
-    return make_agent(name, world, seed, policy)
