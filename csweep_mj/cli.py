@@ -452,6 +452,125 @@ def _cmd_costmap(args: argparse.Namespace) -> int:
     return 0
 
 
+def _poses(text: str) -> list[tuple[float, float, float]]:
+    """``X,Y,YAW;X,Y,YAW;...`` (metres, metres, degrees) as radians."""
+    poses = [_pose(part) for part in text.split(";") if part.strip()]
+    if not poses:
+        raise argparse.ArgumentTypeError(f"expected X,Y,YAW;X,Y,YAW;..., got {text!r}")
+    return poses
+
+
+def _non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = _non_negative_float(text)
+    if value == 0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {text!r}")
+    return value
+
+
+def _check_new_output(path: Path, suffix: str) -> None:
+    """Refuses an output path before any work: a wrong suffix or a missing folder."""
+    if path.suffix != suffix:
+        raise UsageError(f"{path}: the output must end in {suffix}")
+    if not path.parent.is_dir():
+        raise UsageError(f"{path}: folder {path.parent} does not exist")
+
+
+def _cmd_house_collect(args: argparse.Namespace) -> int:
+    from csweep_mj.sim.house_data import collect
+    from csweep_mj.sim.routes import load_route
+
+    _check_new_output(args.out, ".npz")
+    route = load_route(args.route)
+    scene = _load_scene(args)
+    with _sim_progress(args.duration_s, "collect") as advance:
+        summary = collect(
+            scene,
+            route,
+            args.cubicle_poses,
+            duration_s=args.duration_s,
+            seed=args.seed,
+            out=args.out,
+            move_every_s=args.move_every_s,
+            command=" ".join(["csweep", *sys.argv[1:]]),
+            progress=advance,
+        )
+    print(f"wrote {args.out}", file=sys.stderr)
+    _print_result({"data": str(args.out), **dataclasses.asdict(summary)}, args.json)
+    return 0
+
+
+@contextlib.contextmanager
+def _sim_progress(total_s: float, what: str) -> Any:
+    """A progress bar over simulated seconds on a terminal (none otherwise)."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=total_s, unit="sim s", desc=what, disable=not sys.stderr.isatty())
+    try:
+        yield lambda done_s: bar.update(done_s - bar.n)
+    finally:
+        bar.close()
+
+
+def _cmd_house_train(args: argparse.Namespace) -> int:
+    from csweep_mj.agents.r_learning import ConsoleProgress, RLearningConfig
+    from csweep_mj.sim.house_data import read_data
+    from csweep_mj.sim.house_training import HouseWorldSpec, train_house
+
+    _check_new_output(args.out, ".pt")
+    data = read_data(args.data)
+    scene = args.scene if args.scene is not None else Path(data.meta["scene"])
+    spec = HouseWorldSpec(scene=str(scene))
+    overrides = {
+        key: value
+        for key, value in (
+            ("max_steps", args.max_steps),
+            ("eval_interval_steps", args.eval_interval),
+            ("eval_duration_s", args.eval_duration_s),
+            ("patience", args.patience),
+            ("threads", args.threads),
+            ("learning_rate", args.learning_rate),
+        )
+        if value is not None
+    }
+    config = RLearningConfig(
+        world=spec,
+        reward=args.reward,
+        seed=args.seed,
+        device=args.device,
+        replay_dtype="float16",
+        **overrides,
+    )
+    progress = ConsoleProgress()
+    try:
+        result = train_house(
+            data,
+            config,
+            args.out,
+            relabel_every_s=args.relabel_every_s,
+            command=" ".join(["csweep", *sys.argv[1:]]),
+            progress=progress,
+        )
+    finally:
+        progress.close()
+    print(
+        f"{result.policy_path}: best DPS {result.best_dps:.4f} at step {result.best_step}, "
+        f"{result.steps} updates, {len(result.evaluations)} evaluations"
+        + (", stopped early" if result.stopped_early else ""),
+        file=sys.stderr,
+    )
+    return 0
+
+
 # -- recordings -------------------------------------------------------------------------------
 
 
@@ -650,6 +769,38 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tr.add_argument("--device", default="cpu", help="cpu or cuda")
     tr.set_defaults(func=_cmd_grid_train)
+
+    col = house_commands.add_parser("collect", help="drive a route, log off-policy data")
+    _add_scene_args(col)
+    col.add_argument("--route", type=Path, required=True, help="route file (assets/routes)")
+    col.add_argument(
+        "--cubicle-poses", type=_poses, default=[], help="X,Y,YAW;X,Y,YAW;... visited in turn"
+    )
+    col.add_argument("--duration-s", type=_positive_float, required=True, help="simulated s")
+    col.add_argument("--move-every-s", type=_positive_float, default=600.0, help="s per pose")
+    col.add_argument("--seed", type=_non_negative_int, default=0, help="run seed")
+    col.add_argument("--out", type=Path, required=True, help="data file (.npz)")
+    col.add_argument("--json", action="store_true", help="print one JSON object")
+    col.set_defaults(func=_cmd_house_collect)
+
+    htr = house_commands.add_parser("train", help="train DPS-max off-policy from route data")
+    htr.add_argument("--data", type=Path, required=True, help="data file from house collect")
+    htr.add_argument("--scene", type=Path, default=None, help="scene (default: the data's)")
+    htr.add_argument("--out", type=Path, required=True, help="policy file (.pt)")
+    htr.add_argument("--reward", choices=["telescoping", "smdp-rate"], default="telescoping")
+    htr.add_argument(
+        "--relabel-every-s", type=_non_negative_float, default=0.0,
+        help="also relabel a drive's sighting every this many s as an action (0: off)",
+    )
+    htr.add_argument("--max-steps", type=_positive_int, default=None, help="update cap")
+    htr.add_argument("--eval-interval", type=_positive_int, default=None, help="updates per eval")
+    htr.add_argument("--eval-duration-s", type=_positive_float, default=None, help="s per eval")
+    htr.add_argument("--patience", type=_positive_int, default=None, help="evals w/o progress")
+    htr.add_argument("--learning-rate", type=_positive_float, default=None, help="Adam step")
+    htr.add_argument("--seed", type=_non_negative_int, default=0, help="training seed")
+    htr.add_argument("--threads", type=_positive_int, default=None, help="CPU threads")
+    htr.add_argument("--device", default="cpu", help="cpu or cuda")
+    htr.set_defaults(func=_cmd_house_train)
 
     bench = commands.add_parser("bench", help="benchmarks (ratios against in-run references)")
     bench.add_argument("--json", action="store_true")

@@ -423,6 +423,80 @@ class ReplayBuffer:
         self._tail = 0
         self._current = -1
 
+    @classmethod
+    def from_arrays(
+        cls,
+        grid_shape: tuple[int, int],
+        *,
+        static_obstacles: np.ndarray,
+        static_free: np.ndarray,
+        static_id: np.ndarray,
+        robot: np.ndarray,
+        dynamic: np.ndarray,
+        obs_id: np.ndarray,
+        next_id: np.ndarray,
+        action: np.ndarray,
+        reward: np.ndarray,
+        detections: np.ndarray,
+        duration_s: np.ndarray,
+    ) -> ReplayBuffer:
+        """A buffer holding exactly the given states and transitions (data collected before).
+
+        Transitions need not form one chain: several may leave one state (relabelled data).
+
+        Args:
+            grid_shape: (H, W).
+            static_obstacles: (G, H*W) float32 the distinct obstacle grids.
+            static_free: (G, H*W) bool the action mask that goes with each.
+            static_id: (N,) each state's static part.
+            robot: (N,) each state's robot cell.
+            dynamic: (N, C - 2, H*W) the states' other channels (float32 or float16).
+            obs_id, next_id: (T,) each transition's state and next state.
+            action, reward, detections, duration_s: (T,) the transitions' outcomes.
+
+        Raises:
+            RLearningError: arrays of inconsistent shapes, or an index out of range.
+        """
+        n_states, n = len(robot), len(action)
+        n_cells = grid_shape[0] * grid_shape[1]
+        if dynamic.ndim != 3 or dynamic.shape[0] != n_states or dynamic.shape[2] != n_cells:
+            raise RLearningError(f"states of shape {dynamic.shape} do not fit {n_states} states")
+        if static_obstacles.shape != static_free.shape or static_obstacles.shape[1:] != (n_cells,):
+            raise RLearningError("the static grids do not fit the grid")
+        ids_ok = (
+            n >= 1
+            and all(len(v) == n for v in (obs_id, next_id, reward, detections, duration_s))
+            and np.all((obs_id >= 0) & (obs_id < n_states) & (next_id >= 0) & (next_id < n_states))
+            and np.all((static_id >= 0) & (static_id < len(static_obstacles)))
+            and np.all((robot >= 0) & (robot < n_cells))
+            and np.all((action >= 0) & (action < n_cells))
+        )
+        if not ids_ok:
+            raise RLearningError("transitions name states, cells or static grids out of range")
+        buffer = cls(n, grid_shape, dynamic.shape[1] + 2, max(n_states, 2), dynamic.dtype.type)
+        buffer._dynamic = np.ascontiguousarray(dynamic)
+        buffer._static_id = np.ascontiguousarray(static_id, dtype=np.int32)
+        buffer._robot = np.ascontiguousarray(robot, dtype=np.int32)
+        buffer._static_obstacles = np.ascontiguousarray(static_obstacles, dtype=np.float32)
+        buffer._static_free = np.ascontiguousarray(static_free, dtype=bool)
+        buffer._static_keys = {
+            o.tobytes() + f.tobytes(): i
+            for i, (o, f) in enumerate(
+                zip(buffer._static_obstacles, buffer._static_free, strict=True)
+            )
+        }
+        for name, values, dtype in (
+            ("obs_id", obs_id, np.int64),
+            ("next_id", next_id, np.int64),
+            ("action", action, np.int64),
+            ("reward", reward, np.float32),
+            ("detections", detections, np.float32),
+            ("duration", duration_s, np.float32),
+        ):
+            setattr(buffer, f"_{name}", np.ascontiguousarray(values, dtype=dtype))
+        buffer._n_obs, buffer._n_transitions = n_states, n
+        return buffer
+
     def __len__(self) -> int:
         """Transitions that can be drawn."""
         return self._n_transitions - self._tail

@@ -60,13 +60,14 @@ from typing import Any
 
 import numpy as np
 
+from csweep_mj.core.sweep_env import uncertainty_channel
 from csweep_mj.core.world import (
     OBSTACLE_CHANNEL,
     ROBOT_CHANNEL,
     UNCERTAINTY_CHANNEL,
     telescoping_reward,
 )
-from csweep_mj.sim.house_env import HouseConfig, HouseWorld
+from csweep_mj.sim.house_env import HouseConfig, HouseWorld, mark_seen, sight_disk
 from csweep_mj.sim.routes import Route, RouteAgent, check_route_inside
 from csweep_mj.sim.scene import Pose2D, Scene
 
@@ -482,15 +483,6 @@ class Transitions:
         return obs
 
 
-def uncertainty_channel(last_seen_s: np.ndarray, t_s: float, alpha_per_s: float) -> np.ndarray:
-    """``exp(-alpha * (t - last_seen))`` as the house computes it (0 for never seen), float32."""
-    out = np.empty(last_seen_s.shape, np.float32)
-    np.subtract(last_seen_s, t_s, out=out, casting="same_kind")
-    out *= alpha_per_s
-    np.exp(out, out=out)
-    return out
-
-
 def load_transitions(
     data: HouseData,
     relabel_every_s: float = 0.0,
@@ -510,7 +502,7 @@ def load_transitions(
     height, width = data.grid_shape
     n_cells = height * width
     alpha = data.alpha_per_s
-    disk, radius = seen_disk(data.meta["detection_radius_m"], data.meta["resolution_m"])
+    disk = sight_disk(data.meta["detection_radius_m"] / data.meta["resolution_m"])
     masks = np.unpackbits(a["masks"], axis=1, count=n_cells).astype(bool)
     states: dict[str, list[Any]] = {"obstacles": [], "mask": [], "robot": [], "unc": []}
     edges: dict[str, list[Any]] = {k: [] for k in ("s", "n", "a", "r", "d", "tau", "relabel")}
@@ -546,7 +538,7 @@ def load_transitions(
             last_relabel = start_t
             while next_sight < len(sights) and sight_t[next_sight] <= t_end + 1e-9:
                 t_k, cell_k = float(sight_t[next_sight]), int(sight_cell[next_sight])
-                mark_disk(last_seen, cell_k, t_k, disk, radius)
+                mark_seen(last_seen, cell_k, t_k, disk)
                 next_sight += 1
                 due = relabel_every_s > 0 and t_k - last_relabel >= relabel_every_s - 1e-9
                 if n > 0 and due and t_k < t_end - 1e-9 and masks[mask_id, cell_k]:
@@ -582,21 +574,3 @@ def load_transitions(
         duration_s=np.array(edges["tau"], np.float32),
         relabelled=np.array(edges["relabel"], bool),
     )
-
-
-def seen_disk(radius_m: float, resolution_m: float) -> tuple[np.ndarray, int]:
-    """The (2r+1, 2r+1) bool disc of cells within ``radius_m`` of a centre cell, and r."""
-    radius_cells = radius_m / resolution_m
-    r = math.floor(radius_cells)
-    dy, dx = np.mgrid[-r : r + 1, -r : r + 1]
-    return (dx * dx + dy * dy) <= radius_cells * radius_cells, r
-
-
-def mark_disk(last_seen: np.ndarray, cell: int, t_s: float, disk: np.ndarray, radius: int) -> None:
-    """Marks the cells of ``disk`` centred on ``cell`` as seen at ``t_s`` (clipped to the grid)."""
-    height, width = last_seen.shape
-    row, col = divmod(int(cell), width)
-    r0, r1 = max(row - radius, 0), min(row + radius + 1, height)
-    c0, c1 = max(col - radius, 0), min(col + radius + 1, width)
-    window = disk[r0 - row + radius : r1 - row + radius, c0 - col + radius : c1 - col + radius]
-    last_seen[r0:r1, c0:c1][window] = t_s

@@ -1,0 +1,340 @@
+"""Deep R-learning off-policy from a fixed set of transitions (the paper's section V-C).
+
+The paper trains its Gazebo policy "off-policy where data is gathered by having the robot
+navigate through a human generated path": Algorithm 1 with lines 5-6 (acting and storing) left
+out, every update drawing its batch (line 7) from the collected data ``D``. Lines 8-15 are
+``r_learning_update``, unchanged. Every ``eval_interval_steps`` updates the greedy policy is
+evaluated in the evaluation worlds (under physics in the house) for ``eval_duration_s`` each,
+from seeded random starts; the best mean DPS's weights are written to the policy file, and
+training stops after ``patience`` evaluations without a better one, or at ``max_steps``.
+
+Resume: the whole training state (weights, target weights, Adam's moments, rho, the random
+stream, the evaluation history) is written atomically to ``<policy>.resume`` after every
+evaluation, with the data's SHA-256; the same command started again continues from there and
+ends bit for bit where an unbroken run ends. The data itself is not copied: it is read again.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from csweep_mj import __version__
+from csweep_mj.agents.checkpoint import (
+    PolicyMetadata,
+    atomic_torch_save,
+    network_to_dict,
+    save_policy,
+    world_identity,
+)
+from csweep_mj.agents.qnet import QNet
+from csweep_mj.agents.r_learning import (
+    DpsMaxAgent,
+    Evaluation,
+    Progress,
+    ProgressStats,
+    ReplayBatch,
+    ReplayBuffer,
+    RLearningConfig,
+    RLearningError,
+    TensorBatch,
+    TrainResult,
+    next_state_values,
+    r_learning_update,
+)
+from csweep_mj.evaluation import evaluate
+
+OFFLINE_RESUME_FORMAT = "csweep_mj.offline-r-learning-resume"
+OFFLINE_RESUME_VERSION = 1
+_DRAW_STREAM, _EVAL_STREAM = 0x0FF1, 0xE7A
+
+
+def _eval_seed(seed: int, evaluation: int, world: int) -> int:
+    return int(np.random.SeedSequence([seed, _EVAL_STREAM, evaluation, world]).generate_state(1)[0])
+
+
+class OfflineTrainer:
+    """Trains one DPS-max policy from a replay buffer that stays fixed (module docstring).
+
+    Args:
+        config: the settings (the world is the evaluation worlds' first; the online protocol's
+            exploration fields are not used).
+        buffer: the transitions, drawn uniformly with replacement.
+        eval_worlds: the worlds the greedy policy is evaluated in (e.g. one per cubicle pose).
+        policy_path: the policy file to write.
+        data_sha256: the data's hash, recorded in the resume file and the policy.
+        data_details: how the data was made (recorded in the policy metadata).
+        command: the exact command line.
+        progress: where progress goes, or None.
+    """
+
+    def __init__(
+        self,
+        config: RLearningConfig,
+        buffer: ReplayBuffer,
+        eval_worlds: Sequence[Any],
+        policy_path: str | Path,
+        *,
+        data_sha256: str,
+        data_details: dict[str, Any] | None = None,
+        command: str = "",
+        progress: Progress | None = None,
+    ) -> None:
+        if len(buffer) == 0:
+            raise RLearningError("the data holds no transition to learn from")
+        if not eval_worlds:
+            raise RLearningError("offline training needs at least one evaluation world")
+        self.config = config
+        self.buffer = buffer
+        self.eval_worlds = list(eval_worlds)
+        self.identity = world_identity(self.eval_worlds[0])
+        fits = (self.identity.grid_shape, self.identity.channels)
+        if fits != (buffer.grid_shape, buffer.channels):
+            raise RLearningError(
+                f"the data's states ({buffer.channels} x {buffer.grid_shape}) do not fit the "
+                f"evaluation world ({self.identity.channels} x {self.identity.grid_shape})"
+            )
+        self.policy_path = Path(policy_path)
+        self.resume_path = self.policy_path.with_name(self.policy_path.name + ".resume")
+        self.data_sha256 = data_sha256
+        self.data_details = data_details or {}
+        self.command = command
+        self.progress = progress
+        self.device = torch.device(config.device)
+        self.net = QNet(
+            self.identity.grid_shape,
+            self.identity.channels,
+            None if config.network == "auto" else config.network,
+            seeds=[config.seed],
+            backend=None if config.backend == "auto" else config.backend,
+            channels_last=config.channels_last,
+            threads=config.threads,
+        ).to(self.device)
+        self.target = self.net.params.detach().clone()
+        self.optimizer = torch.optim.Adam([self.net.params], lr=config.learning_rate, fused=True)
+        self.rho = torch.zeros(1, device=self.device)
+        self.rng = np.random.default_rng([config.seed, _DRAW_STREAM])
+        self.step = 0
+        self.evaluations: list[Evaluation] = []
+        self.best_dps = -math.inf
+        self.best_step = 0
+        self.evals_since_best = 0
+        self.resumed_from_step: int | None = None
+        self._arrays = ReplayBatch.empty(
+            (1, config.batch_size), buffer.channels, buffer.grid_shape
+        )
+
+    # -- Algorithm 1 without acting ----------------------------------------------------------------
+
+    def update(self) -> None:
+        """One update: line 7 from the data, lines 8-15 (``r_learning_update``)."""
+        self.buffer.sample(self.rng, self.config.batch_size, self._arrays.member(0))
+        batch = TensorBatch.from_arrays(self._arrays, self.device)
+        self.step += 1
+        q_online, q_target = next_state_values(self.net, self.target, batch.next_obs)
+        result = r_learning_update(
+            self.net, self.target, self.optimizer, batch, q_online, q_target, self.rho,
+            self.step, self.config,
+        )
+        self.rho = result.rho
+
+    def run(self) -> TrainResult:
+        """Trains to the stopping rule (resuming a killed run first); returns how it ended."""
+        cfg = self.config
+        previous_threads = torch.get_num_threads()
+        torch.set_num_threads(1 if self.net.backend_for(self.device) == "im2col" else cfg.threads)
+        try:
+            if self.resume_path.exists():
+                self._load_resume()
+            finished = self._finished()
+            last = (time.perf_counter(), self.step)
+            while not finished:
+                next_eval = (self.step // cfg.eval_interval_steps + 1) * cfg.eval_interval_steps
+                while self.step < next_eval:
+                    self.update()
+                    if self.step % cfg.report_every_steps == 0 and self.step < next_eval:
+                        last = self._report(last, evaluated=False)
+                self._evaluate()
+                finished = self._finished()
+                self._save_resume(finished)
+                last = self._report(last, evaluated=True)
+        finally:
+            torch.set_num_threads(previous_threads)
+        return TrainResult(
+            policy_path=self.policy_path,
+            best_dps=self.best_dps,
+            best_step=self.best_step,
+            steps=self.step,
+            evaluations=tuple(self.evaluations),
+            stopped_early=self.evals_since_best >= cfg.patience,
+            resumed_from_step=self.resumed_from_step,
+        )
+
+    def _finished(self) -> bool:
+        return self.evals_since_best >= self.config.patience or self.step >= self.config.max_steps
+
+    def greedy_dps(self, evaluation: int) -> float:
+        """Mean DPS of the greedy policy over the evaluation worlds (seeded per evaluation)."""
+        params = self.net.params.detach()
+        agent = DpsMaxAgent(self.net, params)
+        scores = []
+        for w, world in enumerate(self.eval_worlds):
+            seed = _eval_seed(self.config.seed, evaluation, w)
+            measure = evaluate(world, agent, seed=seed, steps_s=self.config.eval_duration_s)
+            scores.append(measure.dps)
+        return float(np.mean(scores))
+
+    def _evaluate(self) -> None:
+        dps = self.greedy_dps(len(self.evaluations))
+        rho = float(self.rho[0])
+        self.evaluations.append(Evaluation(step=self.step, dps=dps, rho=rho))
+        if dps > self.best_dps:
+            self.best_dps, self.best_step, self.evals_since_best = dps, self.step, 0
+            save_policy(self.policy_path, self.net.params.detach()[0], self._metadata(dps, rho))
+        else:
+            self.evals_since_best += 1
+
+    def _metadata(self, dps: float, rho: float) -> PolicyMetadata:
+        details = {
+            **self.config.world.details(self.eval_worlds[0]),
+            "training": "offline",
+            "data_sha256": self.data_sha256,
+            "data": self.data_details,
+            "transitions": len(self.buffer),
+        }
+        return PolicyMetadata(
+            world=self.identity,
+            network=network_to_dict(self.net.config),
+            reward_mode=self.config.reward,
+            training_steps=self.step,
+            eval_dps=dps,
+            rho=rho,
+            package_version=__version__,
+            command=self.command,
+            world_details=details,
+        )
+
+    def _report(self, last: tuple[float, int], evaluated: bool) -> tuple[float, int]:
+        now = time.perf_counter()
+        if self.progress is not None:
+            rate = (self.step - last[1]) / max(now - last[0], 1e-9)
+            self.progress.report(
+                ProgressStats(
+                    steps=self.step,
+                    steps_per_s=rate,
+                    training=1,
+                    last_dps=(self.evaluations[-1].dps if self.evaluations else math.nan,),
+                    rho=(float(self.rho[0]),),
+                    evaluated=evaluated,
+                )
+            )
+        return now, self.step
+
+    # -- resume after a kill ----------------------------------------------------------------------
+
+    def _config_json(self) -> str:
+        return json.dumps(asdict(self.config), sort_keys=True, default=str)
+
+    def _save_resume(self, finished: bool) -> None:
+        adam = self.optimizer.state.get(self.net.params)
+        atomic_torch_save(
+            {
+                "format": OFFLINE_RESUME_FORMAT,
+                "format_version": OFFLINE_RESUME_VERSION,
+                "config": self._config_json(),
+                "data_sha256": self.data_sha256,
+                "policy_path": str(self.policy_path),
+                "step": self.step,
+                "params": self.net.params.detach().cpu().clone(),
+                "target": self.target.cpu().clone(),
+                "rho": self.rho.cpu().clone(),
+                "rng": json.dumps(self.rng.bit_generator.state),
+                "adam_step": None if not adam else float(adam["step"]),
+                "exp_avg": None if not adam else adam["exp_avg"].cpu().clone(),
+                "exp_avg_sq": None if not adam else adam["exp_avg_sq"].cpu().clone(),
+                "evaluations": torch.tensor(
+                    [[e.step, e.dps, e.rho] for e in self.evaluations], dtype=torch.float64
+                ).reshape(-1, 3),
+                "best_dps": self.best_dps,
+                "best_step": self.best_step,
+                "evals_since_best": self.evals_since_best,
+                "finished": finished,
+            },
+            self.resume_path,
+        )
+
+    def _load_resume(self) -> None:
+        path = self.resume_path
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # a corrupt file: torch raises many types
+            raise RLearningError(
+                f"resume state {path} cannot be read ({type(exc).__name__}); delete it to start "
+                "over"
+            ) from None
+        if not isinstance(state, dict) or state.get("format") != OFFLINE_RESUME_FORMAT:
+            raise RLearningError(f"{path} is not an offline-training resume state; delete it")
+        if state.get("format_version") != OFFLINE_RESUME_VERSION:
+            raise RLearningError(f"{path} is a resume state of another version; delete it")
+        try:
+            same_data = state["data_sha256"] == self.data_sha256
+            if state["config"] != self._config_json() or not same_data:
+                raise RLearningError(
+                    f"resume state {path} was written by another training command or from other "
+                    "data; rerun that command or delete the file to start over"
+                )
+            self.step = int(state["step"])
+            with torch.no_grad():
+                self.net.params.copy_(state["params"].to(self.device))
+            self.target = state["target"].to(self.device)
+            self.rho = state["rho"].to(self.device)
+            self.rng.bit_generator.state = json.loads(state["rng"])
+            if state["adam_step"] is not None:
+                self.optimizer.state[self.net.params] = {
+                    "step": torch.tensor(state["adam_step"], dtype=torch.float32),
+                    "exp_avg": state["exp_avg"].to(self.device),
+                    "exp_avg_sq": state["exp_avg_sq"].to(self.device),
+                }
+            self.evaluations = [
+                Evaluation(step=int(s), dps=float(d), rho=float(r))
+                for s, d, r in state["evaluations"].tolist()
+            ]
+            self.best_dps = float(state["best_dps"])
+            self.best_step = int(state["best_step"])
+            self.evals_since_best = int(state["evals_since_best"])
+        except KeyError as exc:
+            raise RLearningError(f"resume state {path} lacks {exc}; delete it") from None
+        self.resumed_from_step = self.step
+
+
+def train_offline(
+    config: RLearningConfig,
+    buffer: ReplayBuffer,
+    eval_worlds: Sequence[Any],
+    policy_path: str | Path,
+    *,
+    data_sha256: str,
+    data_details: dict[str, Any] | None = None,
+    command: str = "",
+    progress: Progress | None = None,
+) -> TrainResult:
+    """Trains by the module docstring's protocol (see ``OfflineTrainer``)."""
+    return OfflineTrainer(
+        config,
+        buffer,
+        eval_worlds,
+        policy_path,
+        data_sha256=data_sha256,
+        data_details=data_details,
+        command=command,
+        progress=progress,
+    ).run()
+

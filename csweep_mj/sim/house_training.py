@@ -1,0 +1,135 @@
+"""DPS-max trained in the MuJoCo house from route data (the paper's section V-C).
+
+``HouseWorldSpec`` is the house as a world factory (``csweep_mj.core.world.WorldFactory``): the
+trainers build and rebuild it from plain values. ``replay_from_data`` turns a data file
+(``csweep_mj.sim.house_data``) into a replay buffer, and ``train_house`` runs Deep R-learning
+off-policy on it (``csweep_mj.agents.offline``), evaluating the greedy policy under physics with
+the cubicle at each pose the data saw.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from csweep_mj.agents.offline import train_offline
+from csweep_mj.agents.r_learning import (
+    REPLAY_DTYPES,
+    Progress,
+    ReplayBuffer,
+    RLearningConfig,
+    TrainResult,
+)
+from csweep_mj.sim.house_data import HouseData, file_sha256, load_transitions
+from csweep_mj.sim.house_env import HouseConfig, HouseWorld
+from csweep_mj.sim.scene import load_scene
+
+
+@dataclass(frozen=True)
+class HouseWorldSpec:
+    """A house world from plain values (a ``WorldFactory``).
+
+    Attributes:
+        scene: the scene file.
+        cubicle: the cubicle's pose ``(x_m, y_m, yaw_rad)``, or None for the file's.
+        house: the house settings.
+        event_instance: seed of drawn sources (scenes that declare none).
+    """
+
+    scene: str = ""
+    cubicle: tuple[float, float, float] | None = None
+    house: HouseConfig = field(default_factory=HouseConfig)
+    event_instance: int = 0
+
+    def make(self) -> HouseWorld:
+        """A fresh world."""
+        scene = load_scene(self.scene, cubicle_pose=self.cubicle)
+        return HouseWorld(scene, self.house, event_instance=self.event_instance)
+
+    def details(self, world: HouseWorld) -> dict[str, Any]:
+        """How the world was built, for the policy metadata."""
+        extent = world.scene.floor_extent_m
+        return {
+            "scene": Path(self.scene).name,
+            "scene_sha256": file_sha256(self.scene),
+            "cubicle": None if self.cubicle is None else list(self.cubicle),
+            "resolution_m": world.costmap.resolution_m,
+            "floor_extent_m": [extent.x_min_m, extent.x_max_m, extent.y_min_m, extent.y_max_m],
+            "alpha_per_s": world.config.alpha_per_s,
+        }
+
+
+def replay_from_data(
+    data: HouseData, relabel_every_s: float = 0.0, replay_dtype: str = "float16"
+) -> ReplayBuffer:
+    """The data's transitions (``load_transitions``) in a replay buffer holding all of them."""
+    t = load_transitions(data, relabel_every_s, REPLAY_DTYPES[replay_dtype])
+    # The buffer's static part of a state is its (obstacle grid, action mask) pair.
+    pairs, static_id = np.unique(
+        np.column_stack([t.state_obstacles, t.state_mask]), axis=0, return_inverse=True
+    )
+    return ReplayBuffer.from_arrays(
+        data.grid_shape,
+        static_obstacles=t.obstacles[pairs[:, 0]],
+        static_free=t.masks[pairs[:, 1]],
+        static_id=static_id.reshape(-1),
+        robot=t.state_robot,
+        dynamic=t.state_uncertainty[:, None, :],
+        obs_id=t.obs_id,
+        next_id=t.next_id,
+        action=t.action,
+        reward=t.reward,
+        detections=t.detections,
+        duration_s=t.duration_s,
+    )
+
+
+def train_house(
+    data: HouseData,
+    config: RLearningConfig,
+    policy_path: str | Path,
+    *,
+    relabel_every_s: float = 0.0,
+    command: str = "",
+    progress: Progress | None = None,
+) -> TrainResult:
+    """Trains a house policy off-policy from ``data`` (``csweep_mj.agents.offline``).
+
+    The greedy evaluations run in ``config.world``'s scene with the cubicle at each pose of the
+    data (one evaluation world per pose), and their mean DPS picks the kept weights.
+
+    Args:
+        data: the route data.
+        config: the settings; ``config.world`` must be a ``HouseWorldSpec``.
+        policy_path: the policy file to write.
+        relabel_every_s: relabel a sighting of a drive every this many seconds (0: none).
+        command: the exact command line.
+        progress: where progress goes, or None.
+    """
+    spec = config.world
+    poses = [tuple(float(v) for v in p) for p in data.meta["cubicle_poses"]] or [spec.cubicle]
+    eval_worlds = [
+        HouseWorldSpec(spec.scene, pose, spec.house, spec.event_instance).make() for pose in poses
+    ]
+    buffer = replay_from_data(data, relabel_every_s, config.replay_dtype)
+    details = {
+        "file": data.path.name,
+        "route": Path(data.meta["route"]).name,
+        "cubicle_poses": data.meta["cubicle_poses"],
+        "duration_s": data.meta["duration_s"],
+        "relabel_every_s": relabel_every_s,
+        "decisions": int(np.count_nonzero(data.arrays["decision_action"] >= 0)),
+    }
+    return train_offline(
+        config,
+        buffer,
+        eval_worlds,
+        policy_path,
+        data_sha256=file_sha256(data.path),
+        data_details=details,
+        command=command,
+        progress=progress,
+    )

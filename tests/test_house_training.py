@@ -1,0 +1,210 @@
+"""Route data in the house, its SMDP transitions, and DPS-max trained off-policy from them."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from csweep_mj.agents.checkpoint import CheckpointMismatchError, check_fits, load_policy
+from csweep_mj.agents.r_learning import RLearningConfig
+from csweep_mj.core.world import UNCERTAINTY_CHANNEL, telescoping_reward
+from csweep_mj.paths import SCENES_DIR
+from csweep_mj.sim.house_data import (
+    HouseDataError,
+    collect,
+    load_transitions,
+    read_data,
+)
+from csweep_mj.sim.house_env import HouseWorld
+from csweep_mj.sim.house_training import HouseWorldSpec, train_house
+from csweep_mj.sim.routes import RouteError, load_route
+from csweep_mj.sim.scene import load_scene
+
+DATA_DIR = Path(__file__).parent / "data"
+TINY_ROOM = DATA_DIR / "tiny_room.xml"
+TINY_ROUTE = DATA_DIR / "tiny_room_route.json"
+ROUTES_DIR = SCENES_DIR.parent / "routes"
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("data") / "tiny.npz"
+    summary = collect(
+        load_scene(TINY_ROOM),
+        load_route(TINY_ROUTE),
+        [],
+        duration_s=900,
+        seed=0,
+        out=out,
+        move_every_s=300,
+    )
+    assert summary.segments == 3 and summary.detections > 0
+    return out
+
+
+def test_shipped_routes_load_and_lie_on_their_floors() -> None:
+    for path, scene in (
+        ("empty_room_lawnmower.json", "empty_room_cubicle.xml"),
+        ("house_open_room_lawnmower.json", "house_default.xml"),
+    ):
+        route = load_route(ROUTES_DIR / path)
+        extent = load_scene(SCENES_DIR / scene).floor_extent_m
+        assert all(extent.contains(x, y) for x, y in route.waypoints_m.tolist())
+
+
+def test_a_route_file_of_another_format_is_refused(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"format": "something", "version": 1, "waypoints_m": [[0, 0], [1, 1]]}')
+    with pytest.raises(RouteError, match="not a route file"):
+        load_route(bad)
+    bad.write_text('{"format": "csweep_mj.route", "version": 1, "waypoints_m": [[0, 0]]}')
+    with pytest.raises(RouteError, match="at least two"):
+        load_route(bad)
+
+
+def test_collection_is_deterministic_for_a_seed(tiny_data: Path, tmp_path: Path) -> None:
+    again = tmp_path / "again.npz"
+    collect(load_scene(TINY_ROOM), load_route(TINY_ROUTE), [], duration_s=900, seed=0, out=again,
+            move_every_s=300)
+    first, second = read_data(tiny_data).arrays, read_data(again).arrays
+    for name in first:
+        if name != "meta":
+            floats = first[name].dtype.kind == "f"
+            assert np.array_equal(first[name], second[name], equal_nan=floats), name
+
+
+def test_states_rebuilt_from_sightings_equal_the_worlds_observations(tmp_path: Path) -> None:
+    """Drive the route by hand, keep every observation, and compare with the data's states."""
+    scene = load_scene(TINY_ROOM)
+    out = tmp_path / "one.npz"
+    collect(scene, load_route(TINY_ROUTE), [], duration_s=200, seed=3, out=out)
+    data = read_data(out)
+    transitions = load_transitions(data)
+    # Rebuild the same run independently: the same route in a fresh world, same seed.
+    world = HouseWorld(load_scene(TINY_ROOM), event_instance=3)
+    from csweep_mj.sim.house_data import _start_segment
+
+    agent, obs, info = _start_segment(world, load_route(TINY_ROUTE), 3, 0, 200)
+    observations = [obs]
+    truncated = False
+    while not truncated:
+        obs, _, _, truncated, info = world.step(agent.act(obs, info))
+        observations.append(obs)
+    assert len(observations) == len(transitions.state_robot)
+    for k, expected in enumerate(observations):
+        rebuilt = transitions.observation(k).reshape(expected.shape)
+        np.testing.assert_array_equal(rebuilt[:2], expected[:2])
+        # float16 storage rounds the uncertainty channel to 2^-11 relative
+        np.testing.assert_allclose(
+            rebuilt[UNCERTAINTY_CHANNEL], expected[UNCERTAINTY_CHANNEL], rtol=2**-10, atol=1e-6
+        )
+
+
+def test_transitions_carry_the_telescoping_reward_and_the_steps_outcomes(tiny_data: Path) -> None:
+    data = read_data(tiny_data)
+    t = load_transitions(data)
+    a = data.arrays
+    real = np.flatnonzero(~t.relabelled)
+    assert real.size == np.count_nonzero(a["decision_action"] >= 0)
+    rows = np.flatnonzero(a["decision_action"] >= 0)
+    for k, row in zip(real.tolist(), rows.tolist(), strict=True):
+        n = int(a["decision_n"][row])
+        phi, prev_phi = a["decision_detections_total"][row], a["decision_detections_total"][row - 1]
+        t_n, t_prev = a["decision_t_s"][row], a["decision_t_s"][row - 1]
+        expected = telescoping_reward(n, phi, t_n, prev_phi, t_prev if n > 1 else 1.0)
+        assert t.reward[k] == pytest.approx(expected, abs=1e-6)
+        assert t.detections[k] == phi - prev_phi
+        assert t.duration_s[k] == pytest.approx(t_n - t_prev, abs=1e-4)
+        assert t.action[k] == a["decision_action"][row]
+
+
+def test_relabelling_adds_transitions_to_cells_the_drives_passed(tiny_data: Path) -> None:
+    data = read_data(tiny_data)
+    plain = load_transitions(data)
+    relabelled = load_transitions(data, relabel_every_s=2.0)
+    extra = np.flatnonzero(relabelled.relabelled)
+    assert extra.size > 2 * plain.action.size
+    # a relabelled action is where the robot was when its next state was taken
+    landed = relabelled.state_robot[relabelled.next_id[extra]]
+    assert np.array_equal(relabelled.action[extra], landed)
+    assert np.all(relabelled.duration_s[extra] > 0)
+    # a relabelled transition is shorter than the real one from the same state
+    real_duration = {int(s): float(d) for s, d, r in zip(
+        relabelled.obs_id, relabelled.duration_s, relabelled.relabelled, strict=True) if not r}
+    assert all(relabelled.duration_s[k] < real_duration[int(relabelled.obs_id[k])] for k in extra)
+
+
+def test_a_damaged_data_file_is_refused(tiny_data: Path, tmp_path: Path) -> None:
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(tiny_data.read_bytes()[:1000])
+    with pytest.raises(HouseDataError, match="cannot be read"):
+        read_data(cut)
+    with pytest.raises(HouseDataError, match="does not exist"):
+        read_data(tmp_path / "missing.npz")
+
+
+def test_off_policy_training_from_a_route_ranks_the_sources_cells_above_far_ones(
+    tiny_data: Path, tmp_path: Path
+) -> None:
+    data = read_data(tiny_data)
+    spec = HouseWorldSpec(scene=str(TINY_ROOM))
+    config = RLearningConfig(
+        world=spec,
+        learning_rate=1e-3,
+        max_steps=1500,
+        eval_interval_steps=750,
+        eval_duration_s=100,
+        decisions_per_reset=50,
+        learning_starts=32,
+        target_sync_steps=100,
+        seed=0,
+        threads=1,
+    )
+    out = tmp_path / "tiny.pt"
+    result = train_house(data, config, out, relabel_every_s=2.0)
+    assert result.steps == 1500 and out.exists()
+    policy = load_policy(out)
+    world = spec.make()
+    check_fits(policy.metadata, world)
+    net = policy.network()
+    obs, info = world.reset(seed=0, options={"start_xy_m": (-2.0, -2.0)})
+    with torch.no_grad():
+        q = net(torch.from_numpy(obs)[None, None])[0, 0].numpy()
+    free = info["action_mask"]
+    near = np.array([world.cell_of(2.0, 2.0), world.cell_of(1.8, 2.2), world.cell_of(2.2, 1.8)])
+    far = np.array([world.cell_of(-2.0, 2.0), world.cell_of(2.0, -2.0), world.cell_of(0.0, -2.2)])
+    assert free[near].all() and free[far].all()
+    assert q[near].min() > q[far].max()
+
+
+def test_a_policy_from_another_scene_is_refused_and_a_moved_cubicle_is_not(
+    tiny_data: Path, tmp_path: Path
+) -> None:
+    data = read_data(tiny_data)
+    config = RLearningConfig(
+        world=HouseWorldSpec(scene=str(TINY_ROOM)), max_steps=50, eval_interval_steps=50,
+        eval_duration_s=20, learning_starts=32, threads=1,
+    )
+    out = tmp_path / "p.pt"
+    train_house(data, config, out)
+    metadata = load_policy(out).metadata
+    other = HouseWorldSpec(scene=str(SCENES_DIR / "empty_room_cubicle.xml")).make()
+    with pytest.raises(CheckpointMismatchError, match="grid"):
+        check_fits(metadata, other)
+    coarse = replace(HouseWorldSpec(scene=str(TINY_ROOM)).house.costmap, resolution_m=0.2)
+    coarse_world = HouseWorldSpec(
+        scene=str(TINY_ROOM), house=replace(HouseWorldSpec().house, costmap=coarse)
+    ).make()
+    with pytest.raises(CheckpointMismatchError):
+        check_fits(metadata, coarse_world)
+    # the empty room's cubicle moved: a policy of that room fits it
+    room = HouseWorldSpec(scene=str(SCENES_DIR / "empty_room_cubicle.xml"))
+    moved = HouseWorldSpec(scene=room.scene, cubicle=(3.0, -3.0, math.pi / 2)).make()
+    from csweep_mj.agents.checkpoint import world_identity
+
+    assert world_identity(moved) == world_identity(room.make())
