@@ -341,6 +341,17 @@ def _xy(text: str) -> tuple[float, float]:
     return x_m, y_m
 
 
+def _unit_fraction(text: str) -> float:
+    """A finite number in [0, 1] (a probability, a relative standard deviation)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and 0 <= value <= 1):
+        raise argparse.ArgumentTypeError(f"must be a number in [0, 1], got {text!r}")
+    return value
+
+
 def _add_scene_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", type=Path, required=True, help="house or scene MJCF file")
     p.add_argument("--cubicle", type=_pose, default=None, help="X,Y,YAW (m, m, degrees)")
@@ -359,11 +370,12 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
         choose_gl_backend()  # before mujoco is imported
     from csweep_mj.evaluation import evaluate
     from csweep_mj.sim.house_agents import make_house_agent
-    from csweep_mj.sim.house_env import HouseWorld
+    from csweep_mj.sim.house_env import HouseConfig, HouseWorld
 
     _set_inference_threads(args)
     scene = _load_scene(args)
-    world = HouseWorld(scene, event_instance=args.seed)
+    config = HouseConfig(wheel_speed_noise=args.wheel_noise, stop_midway_prob=args.stop_prob)
+    world = HouseWorld(scene, config, event_instance=args.seed)
     agent = make_house_agent(args.agent, world, seed=args.seed, policy=args.policy)
     options = {"start_xy_m": args.start} if args.start is not None else None
     record = args.record
@@ -594,6 +606,20 @@ def build_parser() -> argparse.ArgumentParser:
     hev.add_argument("--seed", type=_int, default=0, help="run seed")
     hev.add_argument("--start", type=_xy, default=None, help="robot start X,Y (m)")
     hev.add_argument("--policy", type=Path, default=None, help="checkpoint (dps-max)")
+    hev.add_argument(
+        "--wheel-noise",
+        type=_unit_fraction,
+        default=0.0,
+        metavar="FRAC",
+        help="relative std of each wheel's speed about its command (0: exact)",
+    )
+    hev.add_argument(
+        "--stop-prob",
+        type=_unit_fraction,
+        default=0.0,
+        metavar="P",
+        help="chance per drive of stopping midway (0: never)",
+    )
     hev.add_argument("--json", action="store_true", help="print one JSON object")
     _add_threads_arg(hev)
     hev.add_argument("--record", type=Path, default=None, help="write an MCAP recording")

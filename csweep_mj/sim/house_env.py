@@ -18,6 +18,7 @@ from gymnasium import spaces
 
 from csweep_mj.core.events import EventField, EventKind, EventLocation, EventSpec, draw_locations
 from csweep_mj.core.sweep_env import TIME_EPS_S, SweepEnv
+from csweep_mj.sim.actuator_noise import ActuatorNoise
 from csweep_mj.sim.costmap import Costmap, CostmapConfig, CostmapRasterizer
 from csweep_mj.sim.planner import NoPathError, astar, distance_field_m, smooth_path
 from csweep_mj.sim.pure_pursuit import PursuitConfig, PursuitStatus, pursuit_step
@@ -94,6 +95,12 @@ class HouseConfig:
         stall_progress_m: see ``stall_window_s``.
         timeout_factor: a drive fails after this many times its nominal duration ...
         timeout_margin_s: ... plus this margin.
+        wheel_speed_noise: relative standard deviation of each wheel's speed about its command
+            (0: exact wheels); see ``csweep_mj.sim.actuator_noise``.
+        wheel_noise_correlation_s: correlation time of the wheel-speed error (``inf``: one
+            constant error per wheel and drive).
+        stop_midway_prob: chance per drive that the robot stops at a uniformly drawn fraction of
+            its path (status ``"stopped"``, counted in ``failures``).
         bound: most pending events per source (the paper's realistic setting: 1).
         drawn_events: event kind drawn per seed on free cells when the scene declares no source.
         costmap: costmap settings (resolution, height band, inflation).
@@ -107,10 +114,29 @@ class HouseConfig:
     stall_progress_m: float = 0.2
     timeout_factor: float = 3.0
     timeout_margin_s: float = 20.0
+    wheel_speed_noise: float = 0.0
+    wheel_noise_correlation_s: float = 2.0
+    stop_midway_prob: float = 0.0
     bound: int | None = 1
     drawn_events: str = "periodic"
     costmap: CostmapConfig = field(default_factory=CostmapConfig)
     pursuit: PursuitConfig = field(default_factory=PursuitConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("wheel_speed_noise", "stop_midway_prob"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0 <= value <= 1):
+                raise HouseError(f"HouseConfig.{name} must be in [0, 1], got {value!r}")
+        if not self.wheel_noise_correlation_s > 0:
+            raise HouseError(
+                "HouseConfig.wheel_noise_correlation_s must be positive, got "
+                f"{self.wheel_noise_correlation_s!r}"
+            )
+
+    @property
+    def actuator_noise(self) -> bool:
+        """Whether drives are noisy (wheel speeds or stops midway)."""
+        return self.wheel_speed_noise > 0 or self.stop_midway_prob > 0
 
 
 class HouseWorld(SweepEnv):
@@ -121,6 +147,9 @@ class HouseWorld(SweepEnv):
     on the inflated costmap, smooths it, and drives it with regulated pure pursuit, wheel
     velocities only, until it arrives within the goal tolerance, or fails: no progress for
     ``stall_window_s``, or a time-out (it stops where it is, as the paper's Gazebo robot does).
+    With ``wheel_speed_noise`` or ``stop_midway_prob`` the drives are noisy as the paper's
+    Gazebo actions are: the same drive takes varying time, and some stop midway (drawn from a
+    generator derived from the reset seed, so a seed still fixes the run).
     Valid goals (``info["action_mask"]``) are the free cells of the inflated costmap reachable
     from the robot; another goal, or the robot's own cell, waits one second.
 
@@ -170,6 +199,7 @@ class HouseWorld(SweepEnv):
         self.action_space = spaces.Discrete(height * width)
         self._disk = sight_disk(self.config.detection_radius_m / self.config.costmap.resolution_m)
         self._ticks = 0
+        self._noise: ActuatorNoise | None = None
         self._sight_cells: list[int] = []
         """The robot's cell at each sighting of the step so far (``sight_cells``)."""
         self._sight_times_s: list[float] = []
@@ -372,6 +402,7 @@ class HouseWorld(SweepEnv):
                 observer.on_detection(float(seen_s), source_of_cell[cell], float(occurred_s))
 
             self.events.detection_listener = on_detection
+        self._noise = self._actuator_noise()
         self._ticks = 0
         self._event_second = 0
         self.distance_m = 0.0
@@ -410,6 +441,23 @@ class HouseWorld(SweepEnv):
             self.observer.on_step(self, info)
         return self._observation(), reward, False, truncated, info
 
+    def _actuator_noise(self) -> ActuatorNoise | None:
+        """The run's drive noise (None when off), from a generator spawned off ``np_random``.
+
+        A spawned generator leaves ``np_random``'s own stream (the events') untouched, and noise
+        that is off spawns nothing.
+        """
+        cfg = self.config
+        if not cfg.actuator_noise:
+            return None
+        return ActuatorNoise(
+            self.np_random.spawn(1)[0],
+            wheel_speed_noise=cfg.wheel_speed_noise,
+            correlation_s=cfg.wheel_noise_correlation_s,
+            control_period_s=self._substeps * self.scene.model.opt.timestep,
+            stop_prob=cfg.stop_midway_prob,
+        )
+
     # -- driving ------------------------------------------------------------------------------
 
     def _plan(self, start: int, goal: int) -> np.ndarray:
@@ -437,6 +485,8 @@ class HouseWorld(SweepEnv):
         to_end_m = np.concatenate([np.cumsum(segment_m[::-1])[::-1], [0.0]]).tolist()
         end_xy = waypoints.tolist()
         nominal_s = to_end_m[0] / self._pursuit.max_linear_speed_mps
+        noise = self._noise
+        stop_remaining_m = noise.start_drive(to_end_m[0]) if noise is not None else None
         cfg = self.config
         deadline = self.time_s + cfg.timeout_factor * nominal_s + cfg.timeout_margin_s
         t_start = self.time_s
@@ -454,14 +504,23 @@ class HouseWorld(SweepEnv):
                 pose, waypoints, progress, speed, float(self._clearance_m[row, col]), self._pursuit
             )
             if cmd.status is PursuitStatus.ARRIVED:
-                status = "arrived"
+                # A drive doomed to stop whose stop point lies within the goal tolerance stops
+                # there: whether a drive fails is decided by its draw alone.
+                status = "arrived" if stop_remaining_m is None else "stopped"
                 break
             progress = cmd.progress_index
-            robot.set_wheel_speeds(data, cmd.left_wheel_radps, cmd.right_wheel_radps)
+            left, right = cmd.left_wheel_radps, cmd.right_wheel_radps
+            if noise is not None:
+                left_factor, right_factor = noise.wheel_factors()
+                left, right = left * left_factor, right * right_factor
+            robot.set_wheel_speeds(data, left, right)
             pose = self._tick(detected)
             nxt = min(progress + 1, len(end_xy) - 1)
             x_m, y_m = end_xy[nxt]
             remaining = math.hypot(pose[0] - x_m, pose[1] - y_m) + to_end_m[nxt]
+            if stop_remaining_m is not None and remaining <= stop_remaining_m:
+                status = "stopped"
+                break
             if remaining < best_remaining - self.config.stall_progress_m:
                 best_remaining = remaining
                 last_gain_s = self.time_s
@@ -472,7 +531,7 @@ class HouseWorld(SweepEnv):
             if self.time_s >= self.time_limit_s - TIME_EPS_S:
                 status = "time-limit"
         robot.set_wheel_speeds(data, 0.0, 0.0)
-        if status in ("timeout", "stalled"):
+        if status in ("timeout", "stalled", "stopped"):
             self.failures += 1
         if self.time_s == t_start:  # already at the goal: a decision takes at least one tick
             self._wait(self.config.control_period_s, detected)
