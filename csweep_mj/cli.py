@@ -149,7 +149,7 @@ def _set_inference_threads(args: argparse.Namespace) -> None:
 
 def _cmd_grid_eval(args: argparse.Namespace) -> int:
     from csweep_mj.agents import make_agent
-    from csweep_mj.evaluation import evaluate
+    from csweep_mj.core.evaluation import evaluate
 
     _set_inference_threads(args)
     world = _grid_world(args)
@@ -171,7 +171,7 @@ def _cmd_grid_eval(args: argparse.Namespace) -> int:
 def _compare_instance(args: argparse.Namespace, instance: int) -> dict[str, Any]:
     """DPS-max against ADT-greedy on one instance, over ``args.seeds``."""
     from csweep_mj.agents import make_agent
-    from csweep_mj.evaluation import evaluate
+    from csweep_mj.core.evaluation import evaluate
 
     policy = _policy_path(args.policy, args, instance)
     world_args = argparse.Namespace(**{**vars(args), "instance": instance})
@@ -357,7 +357,7 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
         from csweep_mj.record.render import choose_gl_backend
 
         choose_gl_backend()  # before mujoco is imported
-    from csweep_mj.evaluation import evaluate
+    from csweep_mj.core.evaluation import evaluate
     from csweep_mj.sim.decision_grid import make_house_agent
     from csweep_mj.sim.house_env import HouseWorld
 
@@ -518,8 +518,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     """The README's main job: a recorded house run, then the baselines on the gridworld."""
     from csweep_mj.agents import AGENT_NAMES, make_agent
+    from csweep_mj.core.evaluation import evaluate
     from csweep_mj.core.gridworld import make_gridworld
-    from csweep_mj.evaluation import evaluate
     from csweep_mj.paths import RECORDINGS_DIR, SCENES_DIR
 
     stem = RECORDINGS_DIR / "demo_house"

@@ -7,12 +7,12 @@ import pytest
 
 from csweep_mj.agents import AGENT_NAMES, make_agent
 from csweep_mj.agents.adt_greedy import AdtGreedyAgent, AdtGreedyConfig
-from csweep_mj.agents.base import Agent
 from csweep_mj.agents.coverage import CoverageAgent, boustrophedon_order
+from csweep_mj.core.evaluation import evaluate
 from csweep_mj.core.events import EventSpec
 from csweep_mj.core.grid_map import parse_grid_map
 from csweep_mj.core.gridworld import GridWorld, make_gridworld
-from csweep_mj.evaluation import evaluate
+from csweep_mj.core.world import Agent
 
 CORRIDOR = parse_grid_map("######\n#....#\n######\n", name="corridor")  # free cells 7, 8, 9, 10
 

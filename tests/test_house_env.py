@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from csweep_mj.core.evaluation import evaluate
 from csweep_mj.core.world import UNCERTAINTY_CHANNEL
-from csweep_mj.evaluation import evaluate
 from csweep_mj.sim.decision_grid import make_house_agent
 from csweep_mj.sim.house_env import HouseError, HouseWorld
 from csweep_mj.sim.scene import SCENES_DIR, load_scene

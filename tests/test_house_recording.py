@@ -12,7 +12,7 @@ from child_process import default_signals
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from csweep_mj.evaluation import evaluate
+from csweep_mj.core.evaluation import evaluate
 from csweep_mj.record.house_recording import HouseRecorder
 from csweep_mj.record.reader import RecordingError, read_recording
 from csweep_mj.record.writer import RecorderConfig, RunMetadata, RunRecorder

@@ -32,8 +32,8 @@ from csweep_mj.agents.r_learning import (
     rho_update,
     train,
 )
+from csweep_mj.core.evaluation import evaluate
 from csweep_mj.core.gridworld import make_gridworld
-from csweep_mj.evaluation import evaluate
 
 TINY_MAP = "########\n" + "#......#\n" * 6 + "########\n"
 SMALL_NET = QNetConfig(

@@ -6,8 +6,8 @@ import pytest
 
 from csweep_mj.agents import make_agent
 from csweep_mj.agents.checkpoint import CheckpointMismatchError, load_policy
+from csweep_mj.core.evaluation import evaluate
 from csweep_mj.core.gridworld import make_gridworld
-from csweep_mj.evaluation import evaluate
 from csweep_mj.paths import POLICIES_DIR
 
 SHIPPED = ["periodic", "binomial"]

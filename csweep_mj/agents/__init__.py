@@ -5,10 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from csweep_mj.agents.adt_greedy import AdtGreedyAgent
-from csweep_mj.agents.base import Agent
 from csweep_mj.agents.coverage import CoverageAgent
 from csweep_mj.agents.random_agent import RandomAgent
-from csweep_mj.core.world import SweepWorld
+from csweep_mj.core.world import Agent, SweepWorld
 
 BASELINES = {
     AdtGreedyAgent.name: AdtGreedyAgent,

@@ -95,11 +95,11 @@ from csweep_mj.agents.qnet import (
     masked_argmax,
     masked_max,
 )
+from csweep_mj.core.evaluation import evaluate
 from csweep_mj.core.events import N_LOCATIONS, EventSpec
 from csweep_mj.core.grid_map import load_grid_map
 from csweep_mj.core.gridworld import DEFAULT_MAP, GridWorld, GridWorldConfig
 from csweep_mj.core.world import OBSTACLE_CHANNEL, ROBOT_CHANNEL
-from csweep_mj.evaluation import evaluate
 
 RewardMode = Literal["telescoping", "smdp-rate"]
 REWARD_MODES: tuple[str, ...] = ("telescoping", "smdp-rate")

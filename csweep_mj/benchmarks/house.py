@@ -13,9 +13,9 @@ from pathlib import Path
 
 import mujoco
 
-from csweep_mj.agents.base import Agent
 from csweep_mj.benchmarks import BenchRow, median_seconds
-from csweep_mj.evaluation import evaluate
+from csweep_mj.core.evaluation import evaluate
+from csweep_mj.core.world import Agent
 from csweep_mj.sim.decision_grid import make_house_agent
 from csweep_mj.sim.house_env import HouseWorld
 from csweep_mj.sim.scene import SCENES_DIR, load_scene

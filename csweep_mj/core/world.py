@@ -25,11 +25,21 @@ Info keys (``reset`` and ``step``):
 Reset options: ``time_limit_s`` truncates the run at that time (the last step is cut short);
 ``set_time_limit`` changes it during a run; ``metrics`` (a ``MetricsLedger``) measures ADT and DPS
 and ``dps_upper_bound`` is the instance's long-run bound on DPS.
+
+Agents (``Agent``) are built for one world (they may read its grid shape, free cells and planned
+paths), then driven by the evaluation loop (``csweep_mj.core.evaluation``)::
+
+    obs, info = world.reset(seed=s)
+    agent.reset(obs, info)
+    while ...:
+        action = agent.act(obs, info)
+        obs, reward, terminated, truncated, info = world.step(action)
+        agent.observe(action, reward, obs, info)
 """
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -88,3 +98,23 @@ class PathTable(Protocol):
     cells: np.ndarray
     arrival_s: np.ndarray
     duration_s: np.ndarray
+
+
+@runtime_checkable
+class Agent(Protocol):
+    """Chooses goal cells, in the gridworld and in the house (see the module docstring)."""
+
+    name: str
+
+    def reset(self, obs: np.ndarray, info: dict[str, Any]) -> None:
+        """Forgets the previous run (not what was learned) and notes the start state."""
+        ...
+
+    def act(self, obs: np.ndarray, info: dict[str, Any]) -> int:
+        """The flat index of the next goal cell (a cell where ``info["action_mask"]`` is True)."""
+        ...
+
+    def observe(self, action: int, reward: float, obs: np.ndarray, info: dict[str, Any]) -> None:
+        """Learns from the outcome of ``action``."""
+        ...
+

@@ -27,8 +27,8 @@ from typing import Any
 import numpy as np
 from scipy.sparse import csr_matrix
 
-from csweep_mj.agents.base import Agent
 from csweep_mj.core.grid_map import GridPathTable, ShortestPaths
+from csweep_mj.core.world import Agent
 from csweep_mj.sim.house_env import HouseWorld
 from csweep_mj.sim.planner import line_of_sight
 

@@ -6,7 +6,7 @@ import math
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from csweep_mj.agents.base import Agent
+from csweep_mj.core.world import Agent
 
 
 @dataclass(frozen=True)
