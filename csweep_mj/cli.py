@@ -264,14 +264,14 @@ def _instances(text: str) -> list[int]:
 
 
 def _cmd_grid_train(args: argparse.Namespace) -> int:
-    from csweep_mj.agents.r_learning import ConsoleProgress, RLearningConfig, WorldSpec, train_many
-    from csweep_mj.core.gridworld import GridWorldConfig
+    from csweep_mj.agents.r_learning import ConsoleProgress, RLearningConfig, train_many
+    from csweep_mj.core.gridworld import GridWorldConfig, GridWorldSpec
 
     if len(args.instance) > 1 and "{instance}" not in args.out:
         raise UsageError("several instances need an --out containing {instance}")
     configs, outs = [], []
     for instance in args.instance:
-        world = WorldSpec(
+        world = GridWorldSpec(
             events=args.events,
             bound=args.bound,
             instance=instance,

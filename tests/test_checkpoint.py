@@ -16,8 +16,8 @@ from csweep_mj.agents.checkpoint import (
     world_identity,
 )
 from csweep_mj.agents.qnet import QNet
-from csweep_mj.agents.r_learning import DpsMaxAgent, WorldSpec
-from csweep_mj.core.gridworld import make_gridworld
+from csweep_mj.agents.r_learning import DpsMaxAgent
+from csweep_mj.core.gridworld import GridWorldSpec, make_gridworld
 
 MAP_8 = "########\n#......#\n#......#\n#..#...#\n#......#\n#......#\n#......#\n########\n"
 
@@ -111,11 +111,11 @@ def test_policy_refuses_a_world_it_does_not_fit(tmp_path, other, message):
 def test_policy_refuses_another_map_of_the_same_shape(tmp_path):
     small = tmp_path / "small.txt"
     small.write_text(MAP_8)
-    path, _, _ = _saved(tmp_path, WorldSpec(map_path=str(small)).make())
+    path, _, _ = _saved(tmp_path, GridWorldSpec(map_path=str(small)).make())
     moved = tmp_path / "moved.txt"
     moved.write_text(MAP_8.replace("#..#...#", "#...#..#"))
     with pytest.raises(CheckpointMismatchError, match=r"map \w+, trained on map"):
-        check_fits(load_policy(path).metadata, WorldSpec(map_path=str(moved)).make())
+        check_fits(load_policy(path).metadata, GridWorldSpec(map_path=str(moved)).make())
 
 
 def test_world_without_identity_is_refused():

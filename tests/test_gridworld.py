@@ -1,5 +1,7 @@
 """The gridworld SMDP: Gymnasium contract, reward identity, detection, timing, determinism."""
 
+import dataclasses
+import json
 import math
 
 import numpy as np
@@ -8,7 +10,7 @@ from gymnasium.utils.env_checker import check_env
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from csweep_mj.core.gridworld import GridWorld, make_gridworld
+from csweep_mj.core.gridworld import GridWorld, GridWorldSpec, make_gridworld
 from csweep_mj.core.world import (
     OBSTACLE_CHANNEL,
     ROBOT_CHANNEL,
@@ -162,3 +164,14 @@ def test_ansi_render_shows_robot_and_walls():
     world.reset(seed=0)
     text = world.render()
     assert text.count("R") == 1 and text.splitlines()[0] == "#" * 20
+
+
+def test_a_spec_makes_the_world_make_gridworld_makes_and_records_how():
+    spec = GridWorldSpec(events="person", bound=2, instance=3, person_channel=True)
+    world, same = spec.make(), make_gridworld("person", 2, 3, person_channel=True)
+    assert world.locations == same.locations and world.event_spec == same.event_spec
+    assert world.config == same.config and world.grid_map.sha256 == same.grid_map.sha256
+    assert spec.make() is not world
+    details = spec.details(world)
+    assert details == {**dataclasses.asdict(spec), "map": world.grid_map.name}
+    assert json.loads(json.dumps(details))["map"] == "house20.txt"

@@ -2,6 +2,7 @@
 
 import dataclasses
 import io
+import json
 import math
 
 import numpy as np
@@ -22,7 +23,6 @@ from csweep_mj.agents.r_learning import (
     RLearningConfig,
     RLearningError,
     TensorBatch,
-    WorldSpec,
     double_q_targets,
     format_stats,
     next_state_values,
@@ -33,7 +33,7 @@ from csweep_mj.agents.r_learning import (
     train,
 )
 from csweep_mj.core.evaluation import evaluate
-from csweep_mj.core.gridworld import make_gridworld
+from csweep_mj.core.gridworld import GridWorldSpec, make_gridworld
 
 TINY_MAP = "########\n" + "#......#\n" * 6 + "########\n"
 SMALL_NET = QNetConfig(
@@ -423,7 +423,7 @@ def test_progress_prints_plain_lines_when_not_a_terminal_and_a_bar_on_one():
 def _tiny_config(tmp_path, **overrides) -> RLearningConfig:
     map_path = tmp_path / "tiny.txt"
     map_path.write_text(TINY_MAP)
-    world = WorldSpec(
+    world = GridWorldSpec(
         events="periodic",
         bound=1,
         instance=1,
@@ -510,6 +510,46 @@ def test_a_killed_run_resumes_and_ends_bit_for_bit_like_an_unbroken_run(tmp_path
         train(config, tmp_path / "again.pt", progress=_KillAfter(1))
     with pytest.raises(RLearningError, match="another training command"):
         train(dataclasses.replace(config, seed=9), tmp_path / "again.pt")
+
+
+class _Wrapped:
+    """A gridworld behind the world interface only (not a ``GridWorld``), as the house is."""
+
+    world_kind = "wrapped-grid"
+
+    def __init__(self, inner) -> None:
+        self.inner = inner
+        self.map_sha256 = inner.grid_map.sha256
+        self.alpha_per_s = inner.config.alpha_per_s
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+@dataclasses.dataclass(frozen=True)
+class _WrappedSpec:
+    """A world factory of wrapped gridworlds."""
+
+    grid: GridWorldSpec
+
+    def make(self) -> _Wrapped:
+        return _Wrapped(self.grid.make())
+
+    def details(self, world: _Wrapped) -> dict:
+        return {"wrapped": self.grid.details(world.inner)}
+
+
+def test_the_trainer_trains_in_any_world_its_factory_makes(tmp_path):
+    config = _tiny_config(tmp_path, eval_interval_steps=100, learning_starts=50, max_steps=200)
+    wrapped = dataclasses.replace(config, world=_WrappedSpec(config.world))
+    grid = train(config, tmp_path / "grid.pt")
+    other = train(wrapped, tmp_path / "wrapped.pt")
+    assert grid.evaluations == other.evaluations
+    policy = load_policy(other.policy_path)
+    assert torch.equal(policy.params, load_policy(grid.policy_path).params)
+    assert policy.metadata.world.world_kind == "wrapped-grid"
+    details = {"wrapped": config.world.details(config.world.make())}
+    assert policy.metadata.world_details == json.loads(json.dumps(details))
 
 
 def test_training_gives_the_same_weights_for_any_thread_count(tmp_path):

@@ -96,10 +96,8 @@ from csweep_mj.agents.qnet import (
     masked_max,
 )
 from csweep_mj.core.evaluation import evaluate
-from csweep_mj.core.events import N_LOCATIONS, EventSpec
-from csweep_mj.core.grid_map import load_grid_map
-from csweep_mj.core.gridworld import DEFAULT_MAP, GridWorld, GridWorldConfig
-from csweep_mj.core.world import OBSTACLE_CHANNEL, ROBOT_CHANNEL
+from csweep_mj.core.gridworld import GridWorldSpec
+from csweep_mj.core.world import OBSTACLE_CHANNEL, ROBOT_CHANNEL, WorldFactory
 
 RewardMode = Literal["telescoping", "smdp-rate"]
 REWARD_MODES: tuple[str, ...] = ("telescoping", "smdp-rate")
@@ -118,55 +116,11 @@ class RLearningError(ValueError):
 
 
 @dataclass(frozen=True)
-class WorldSpec:
-    """The gridworld an instance trains in (``make_gridworld``'s arguments, and the event counts).
-
-    Attributes:
-        events: "binomial", "periodic" or "person".
-        bound: most pending events per cell (None: unbounded).
-        instance: the instance seed (event places and rates).
-        alpha_per_s: rate of the uncertainty channel ``exp(-alpha * t_d)``.
-        person_channel: add the person's cell as an input channel (person events).
-        lifetime_s: seconds after which an undetected event vanishes (None: never).
-        map_path: map file (None: the default 20x20 house).
-        n_locations: event locations of a location process (paper: 5).
-        period_range_s: range of a periodic location's period (paper: 10 to 50 s).
-        binomial_p_range: range of a binomial location's per-second probability (1/50 to 1/10).
-    """
-
-    events: str = "periodic"
-    bound: int | None = 1
-    instance: int = 0
-    alpha_per_s: float = GridWorldConfig.alpha_per_s
-    person_channel: bool = False
-    lifetime_s: float | None = None
-    map_path: str | None = None
-    n_locations: int = N_LOCATIONS
-    period_range_s: tuple[int, int] = EventSpec.period_range_s
-    binomial_p_range: tuple[float, float] = EventSpec.binomial_p_range
-
-    def make(self) -> GridWorld:
-        """A fresh world."""
-        grid_map = load_grid_map(self.map_path if self.map_path is not None else DEFAULT_MAP)
-        events = EventSpec(
-            kind=self.events,
-            bound=self.bound,
-            instance=self.instance,
-            lifetime_s=self.lifetime_s,
-            n_locations=self.n_locations,
-            period_range_s=tuple(self.period_range_s),
-            binomial_p_range=tuple(self.binomial_p_range),
-        )
-        config = GridWorldConfig(alpha_per_s=self.alpha_per_s, person_channel=self.person_channel)
-        return GridWorld(grid_map, events, config)
-
-
-@dataclass(frozen=True)
 class RLearningConfig:
     """Every setting of Deep R-learning and its training protocol.
 
     Attributes:
-        world: the world to train in.
+        world: the world to train in (a ``WorldFactory``; the gridworld's by default).
         network: Q-network preset ("auto": chosen by grid shape, see ``qnet.preset_for_grid``).
         backend: Q-network backend, "im2col", "conv" or "auto" (by grid size and device, see
             ``qnet.QNet``); speed only, the function computed is the same.
@@ -206,7 +160,7 @@ class RLearningConfig:
         report_every_steps: steps between progress reports (500: a few a second at most).
     """
 
-    world: WorldSpec = field(default_factory=WorldSpec)
+    world: WorldFactory = field(default_factory=GridWorldSpec)
     network: str = "auto"
     backend: str = "auto"
     channels_last: bool = True
@@ -295,8 +249,8 @@ class RLearningConfig:
         return self.epsilon_start + fraction * (self.epsilon_end - self.epsilon_start)
 
     def shared_part(self) -> RLearningConfig:
-        """The config with the per-instance fields (world, seed) reset: equal within a group."""
-        return replace(self, world=WorldSpec(), seed=0)
+        """The config without its per-instance fields (world None, seed 0): equal in a group."""
+        return replace(self, world=None, seed=0)
 
 
 def _derive_seed(seed: int, stream: int, index: int) -> int:
@@ -1200,9 +1154,7 @@ class _Instance:
 
     def world_details(self) -> dict[str, Any]:
         """How the world was built (for the policy metadata)."""
-        details = asdict(self.config.world)
-        details["map"] = self.world.grid_map.name
-        return details
+        return self.config.world.details(self.world)
 
     def result(self, resumed_from_step: int | None) -> TrainResult:
         """The instance's outcome so far."""

@@ -19,8 +19,9 @@ from tempfile import TemporaryDirectory
 import torch
 
 from csweep_mj.agents.qnet import QNet
-from csweep_mj.agents.r_learning import GroupTrainer, RLearningConfig, WorldSpec
+from csweep_mj.agents.r_learning import GroupTrainer, RLearningConfig
 from csweep_mj.benchmarks import BenchRow, median_seconds
+from csweep_mj.core.gridworld import GridWorldSpec
 
 TORCH_THREADS = 2
 SINGLE_STEPS_PER_S_TARGET = 250.0
@@ -34,7 +35,7 @@ PLAIN_NAME = "conv backend (torch convolutions), contiguous memory"
 def _config(instance: int, **overrides: object) -> RLearningConfig:
     """Training settings for timing: updates start after one batch, a small buffer."""
     base = RLearningConfig(
-        world=WorldSpec(events="periodic", bound=1, instance=instance),
+        world=GridWorldSpec(events="periodic", bound=1, instance=instance),
         seed=instance,
         buffer_size=5_000,
         learning_starts=32,

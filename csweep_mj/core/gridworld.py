@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -11,6 +11,7 @@ import numpy as np
 from gymnasium import spaces
 
 from csweep_mj.core.events import (
+    N_LOCATIONS,
     EventField,
     EventKind,
     EventSpec,
@@ -270,6 +271,54 @@ def _neighbour_table(blocked: np.ndarray) -> np.ndarray:
     return table
 
 
+@dataclass(frozen=True)
+class GridWorldSpec:
+    """A gridworld's recipe (a ``WorldFactory``): the map, the event instance and its settings.
+
+    Attributes:
+        events: "binomial", "periodic" or "person".
+        bound: most pending events per cell (None: unbounded).
+        instance: the instance seed (event places and rates).
+        alpha_per_s: rate of the uncertainty channel ``exp(-alpha * t_d)``.
+        person_channel: add the person's cell as an input channel (person events).
+        lifetime_s: seconds after which an undetected event vanishes (None: never).
+        map_path: map file (None: the default 20x20 house).
+        n_locations: event locations of a location process (paper: 5).
+        period_range_s: range of a periodic location's period (paper: 10 to 50 s).
+        binomial_p_range: range of a binomial location's per-second probability (1/50 to 1/10).
+    """
+
+    events: str = "periodic"
+    bound: int | None = 1
+    instance: int = 0
+    alpha_per_s: float = GridWorldConfig.alpha_per_s
+    person_channel: bool = False
+    lifetime_s: float | None = None
+    map_path: str | None = None
+    n_locations: int = N_LOCATIONS
+    period_range_s: tuple[int, int] = EventSpec.period_range_s
+    binomial_p_range: tuple[float, float] = EventSpec.binomial_p_range
+
+    def make(self) -> GridWorld:
+        """A fresh world."""
+        grid_map = load_grid_map(self.map_path if self.map_path is not None else DEFAULT_MAP)
+        events = EventSpec(
+            kind=self.events,
+            bound=self.bound,
+            instance=self.instance,
+            lifetime_s=self.lifetime_s,
+            n_locations=self.n_locations,
+            period_range_s=tuple(self.period_range_s),
+            binomial_p_range=tuple(self.binomial_p_range),
+        )
+        config = GridWorldConfig(alpha_per_s=self.alpha_per_s, person_channel=self.person_channel)
+        return GridWorld(grid_map, events, config)
+
+    def details(self, world: GridWorld) -> dict[str, Any]:
+        """The recipe's fields and the name of ``world``'s map (for the policy metadata)."""
+        return {**asdict(self), "map": world.grid_map.name}
+
+
 def make_gridworld(
     events: str | EventKind,
     bound: int | None,
@@ -280,7 +329,7 @@ def make_gridworld(
     lifetime_s: float | None = None,
     map_path: str | Path | None = None,
 ) -> GridWorld:
-    """Builds a gridworld from plain arguments (the CLI's and the trainers' entry point).
+    """Builds a gridworld from plain arguments (the CLI's entry point; ``GridWorldSpec.make``).
 
     Args:
         events: "binomial", "periodic" or "person".
@@ -291,7 +340,12 @@ def make_gridworld(
         lifetime_s: optional event lifetime.
         map_path: map file (default ``assets/grids/house20.txt``).
     """
-    grid_map = load_grid_map(map_path if map_path is not None else DEFAULT_MAP)
-    spec = EventSpec(kind=events, bound=bound, instance=instance, lifetime_s=lifetime_s)
-    config = GridWorldConfig(alpha_per_s=alpha_per_s, person_channel=person_channel)
-    return GridWorld(grid_map, spec, config)
+    return GridWorldSpec(
+        events=events,
+        bound=bound,
+        instance=instance,
+        alpha_per_s=alpha_per_s,
+        person_channel=person_channel,
+        lifetime_s=lifetime_s,
+        map_path=None if map_path is None else str(map_path),
+    ).make()

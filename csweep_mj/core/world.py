@@ -35,11 +35,14 @@ paths), then driven by the evaluation loop (``csweep_mj.core.evaluation``)::
         action = agent.act(obs, info)
         obs, reward, terminated, truncated, info = world.step(action)
         agent.observe(action, reward, obs, info)
+
+A trainer builds its worlds from a ``WorldFactory`` (the gridworld's is
+``csweep_mj.core.gridworld.GridWorldSpec``).
 """
 
 from __future__ import annotations
 
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -118,3 +121,21 @@ class Agent(Protocol):
         """Learns from the outcome of ``action``."""
         ...
 
+
+class WorldFactory(Protocol):
+    """How to build a world: a frozen dataclass whose fields are the recipe.
+
+    A trainer builds every world it trains and evaluates in with ``make`` and records
+    ``details`` in its policy files; it stores the factory as ``dataclasses.asdict`` in JSON (so
+    its fields must be JSON-ready values).
+    """
+
+    __dataclass_fields__: ClassVar[dict[str, Any]]
+
+    def make(self) -> Any:
+        """A fresh world serving the world interface of this module (Gymnasium API included)."""
+        ...
+
+    def details(self, world: Any) -> dict[str, Any]:
+        """How ``world`` (made by ``make``) was built, JSON-ready, for the policy metadata."""
+        ...
