@@ -264,7 +264,8 @@ def _instances(text: str) -> list[int]:
 
 
 def _cmd_grid_train(args: argparse.Namespace) -> int:
-    from csweep_mj.agents.r_learning import ConsoleProgress, RLearningConfig, train_many
+    from csweep_mj.agents.progress import ConsoleProgress
+    from csweep_mj.agents.trainer import RLearningConfig, train_many
     from csweep_mj.core.gridworld import GridWorldConfig, GridWorldSpec
 
     if len(args.instance) > 1 and "{instance}" not in args.out:

@@ -15,8 +15,8 @@ from csweep_mj.agents.checkpoint import (
     save_policy,
     world_identity,
 )
+from csweep_mj.agents.dps_max import DpsMaxAgent
 from csweep_mj.agents.qnet import QNet
-from csweep_mj.agents.r_learning import DpsMaxAgent
 from csweep_mj.core.gridworld import GridWorldSpec, make_gridworld
 
 MAP_8 = "########\n#......#\n#......#\n#..#...#\n#......#\n#......#\n#......#\n########\n"

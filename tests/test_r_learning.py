@@ -13,25 +13,19 @@ from hypothesis import strategies as st
 
 from csweep_mj.agents import _replay_kernels
 from csweep_mj.agents.checkpoint import load_policy
+from csweep_mj.agents.dps_max import DpsMaxAgent
+from csweep_mj.agents.errors import RLearningError
+from csweep_mj.agents.overlap import r_learning_gradient, r_learning_step
+from csweep_mj.agents.progress import ConsoleProgress, ProgressStats, format_stats
 from csweep_mj.agents.qnet import ConvSpec, QNet, QNetConfig, masked_argmax
 from csweep_mj.agents.r_learning import (
-    ConsoleProgress,
-    DpsMaxAgent,
-    GroupTrainer,
-    ProgressStats,
-    ReplayBuffer,
-    RLearningConfig,
-    RLearningError,
-    TensorBatch,
     double_q_targets,
-    format_stats,
     next_state_values,
-    r_learning_gradient,
-    r_learning_step,
     r_learning_update,
     rho_update,
-    train,
 )
+from csweep_mj.agents.replay import ReplayBuffer, TensorBatch
+from csweep_mj.agents.trainer import GroupTrainer, RLearningConfig, train
 from csweep_mj.core.evaluation import evaluate
 from csweep_mj.core.gridworld import GridWorldSpec, make_gridworld
 
@@ -140,7 +134,6 @@ def test_update_takes_one_adam_step_on_the_squared_td_error_and_syncs_every_tau(
     batch.next_free[..., 5] = True
     rho = torch.tensor([0.02, -0.01])
     before = net.params.detach().clone()
-    q_online, q_target = next_state_values(net, target, batch.next_obs)
 
     # The independent computation, from a copy of the weights before the step.
     twin = QNet((8, 8), 3, SMALL_NET, seeds=(0, 1))
@@ -155,7 +148,7 @@ def test_update_takes_one_adam_step_on_the_squared_td_error_and_syncs_every_tau(
     want_td = y - q_taken
     (grad,) = torch.autograd.grad(want_td.square().mean(dim=1).sum(), twin.params)
 
-    result = r_learning_update(net, target, optimizer, batch, q_online, q_target, rho, 2, config)
+    result = r_learning_update(net, target, optimizer, batch, rho, 2, config)
     torch.testing.assert_close(result.td_errors, want_td.detach())
     torch.testing.assert_close(result.loss, want_td.detach().square().mean(dim=1))
     # Adam's first step moves every weight by lr * g / (|g| + eps).
@@ -164,7 +157,7 @@ def test_update_takes_one_adam_step_on_the_squared_td_error_and_syncs_every_tau(
     best_now = torch.where(batch.free, q_all.detach(), -math.inf).max(dim=2).values
     assert torch.equal(result.near_greedy, (q_taken.detach() - best_now).abs() < config.delta)
     assert not torch.equal(target, net.params.detach())  # step 2: no sync
-    r_learning_update(net, target, optimizer, batch, q_online, q_target, rho, 3, config)
+    r_learning_update(net, target, optimizer, batch, rho, 3, config)
     assert torch.equal(target, net.params.detach())  # step 3 = tau: synced
 
 
@@ -177,12 +170,10 @@ def test_an_update_whose_pass_steps_adam_gives_torchs_parameters_bit_for_bit(bac
     rho = torch.tensor([0.02, -0.01])
     for step in (1, 2, 3):
         batch = _random_batch(nets[0], 6, seed=step)
-        q_next = [next_state_values(nets[i], targets[i], batch.next_obs) for i in (0, 1)]
-        by_torch = r_learning_update(
-            nets[0], targets[0], optimizers[0], batch, *q_next[0], rho, step, config
-        )
+        by_torch = r_learning_update(nets[0], targets[0], optimizers[0], batch, rho, step, config)
+        q_next = next_state_values(nets[1], targets[1], batch.next_obs)
         gradient = r_learning_gradient(
-            nets[1], batch, *q_next[1], rho, config, optimizer=optimizers[1]
+            nets[1], batch, *q_next, rho, config, optimizer=optimizers[1]
         )
         assert gradient.stepped == (backend == "im2col")
         in_pass = r_learning_step(
@@ -590,3 +581,35 @@ def test_instances_trained_together_may_differ_only_in_world_and_seed(tmp_path):
     ).run()
     assert [r.steps for r in results] == [250, 250]
     assert all(r.policy_path.exists() for r in results)
+
+
+@pytest.mark.parametrize("backend", ["im2col", "conv"])
+def test_overlap_on_and_off_train_to_the_same_bits(tmp_path, backend):
+    configs = [
+        _tiny_config(tmp_path, seed=s, learning_starts=50, target_sync_steps=40, backend=backend)
+        for s in (1, 2, 3)
+    ]
+    trainers = []
+    for overlap in (True, False):
+        trainer = GroupTrainer(
+            [dataclasses.replace(c, overlap=overlap, threads=2) for c in configs],
+            [tmp_path / f"overlap{overlap}_{s}.pt" for s in (1, 2, 3)],
+        )
+        with trainer.cpu_threads():
+            trainer.train_steps(170)  # two calls: the second starts its first step afresh
+            trainer.train_steps(130)
+        trainers.append(trainer)
+    on, off = trainers
+    assert on.step == off.step == 300
+    assert torch.equal(on.net.params, off.net.params)
+    assert torch.equal(on.target, off.target) and not torch.equal(on.target, on.net.params)
+    assert torch.equal(on.rho, off.rho) and bool((on.rho != 0).all())
+    adam = [t.optimizer.state[t.net.params] for t in trainers]
+    assert float(adam[0]["step"]) == 300 - 50  # updates from step 51, the 50 stored before it
+    for name in ("step", "exp_avg", "exp_avg_sq"):
+        assert torch.equal(adam[0][name], adam[1][name])
+    for a, b in zip(on.instances, off.instances, strict=True):
+        replay = [a.buffer.state_dict(), b.buffer.state_dict()]
+        assert replay[0].keys() == replay[1].keys()
+        assert all(torch.equal(replay[0][k], replay[1][k]) for k in replay[0])
+        assert a.rng.bit_generator.state == b.rng.bit_generator.state

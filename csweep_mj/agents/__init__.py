@@ -34,7 +34,7 @@ def make_agent(name: str, world: SweepWorld, seed: int, policy: Path | None = No
         if policy is None:
             raise ValueError("agent dps-max needs --policy (a trained checkpoint)")
         from csweep_mj.agents.checkpoint import load_policy
-        from csweep_mj.agents.r_learning import DpsMaxAgent
+        from csweep_mj.agents.dps_max import DpsMaxAgent
 
         return DpsMaxAgent.from_policy(world, load_policy(policy))
     if name not in BASELINES:

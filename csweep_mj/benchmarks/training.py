@@ -19,7 +19,7 @@ from tempfile import TemporaryDirectory
 import torch
 
 from csweep_mj.agents.qnet import QNet
-from csweep_mj.agents.r_learning import GroupTrainer, RLearningConfig
+from csweep_mj.agents.trainer import GroupTrainer, RLearningConfig
 from csweep_mj.benchmarks import BenchRow, median_seconds
 from csweep_mj.core.gridworld import GridWorldSpec
 

@@ -1,0 +1,389 @@
+"""The replay buffer ``D`` of Deep R-learning (Algorithm 1, lines 1, 6 and 7).
+
+``ReplayBuffer`` keeps transitions ``(s_t, a_t, r_t, s_t+1)`` with compactly stored
+observations (line 1's empty buffer, line 6's store); ``ReplayBuffer.sample`` draws line 7's
+batch as a ``ReplayBatch`` of numpy arrays, and ``TensorBatch`` holds K members' batches as
+tensors for the update rule (``csweep_mj.agents.r_learning``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from csweep_mj.agents import _replay_kernels
+from csweep_mj.agents.errors import RLearningError
+from csweep_mj.core.world import OBSTACLE_CHANNEL, ROBOT_CHANNEL
+
+REPLAY_DTYPES: dict[str, type] = {"float32": np.float32, "float16": np.float16}
+
+
+@dataclass(frozen=True)
+class ReplayBatch:
+    """Transitions drawn from a replay buffer (numpy, ready for ``torch.from_numpy``).
+
+    Attributes:
+        obs: (B, C, H, W) float32 states ``s_j``.
+        actions: (B,) int64 actions ``a_j``.
+        rewards: (B,) float32 world rewards ``r_j`` (telescoping).
+        detections: (B,) float32 detections during the step ``d_j``.
+        durations_s: (B,) float32 seconds the step took ``tau_j``.
+        next_obs: (B, C, H, W) float32 next states ``s_j+1``.
+        free: (B, H*W) bool cells that were valid actions in ``s_j``.
+        next_free: (B, H*W) bool cells that are valid actions in ``s_j+1``.
+    """
+
+    obs: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    detections: np.ndarray
+    durations_s: np.ndarray
+    next_obs: np.ndarray
+    free: np.ndarray
+    next_free: np.ndarray
+
+    @classmethod
+    def empty(
+        cls,
+        lead: tuple[int, ...],
+        channels: int,
+        grid_shape: tuple[int, int],
+        next_obs: np.ndarray | None = None,
+    ) -> ReplayBatch:
+        """Arrays to draw into: one batch (``lead = (B,)``) or K members' (``(K, B)``).
+
+        Args:
+            lead: the leading shape of every field.
+            channels, grid_shape: of the observations.
+            next_obs: the ``next_obs`` array where it must live elsewhere (a view of the
+                network's input array), or None for a new one.
+        """
+        obs_shape = (*lead, channels, *grid_shape)
+        cells = grid_shape[0] * grid_shape[1]
+        return cls(
+            obs=np.empty(obs_shape, dtype=np.float32),
+            actions=np.empty(lead, dtype=np.int64),
+            rewards=np.empty(lead, dtype=np.float32),
+            detections=np.empty(lead, dtype=np.float32),
+            durations_s=np.empty(lead, dtype=np.float32),
+            next_obs=np.empty(obs_shape, dtype=np.float32) if next_obs is None else next_obs,
+            free=np.empty((*lead, cells), dtype=bool),
+            next_free=np.empty((*lead, cells), dtype=bool),
+        )
+
+    def member(self, k: int) -> ReplayBatch:
+        """Member ``k``'s batch of a K-member one: views of row ``k`` of every field."""
+        return ReplayBatch(*(getattr(self, f.name)[k] for f in fields(ReplayBatch)))
+
+
+class ReplayBuffer:
+    """Preallocated ring of transitions with compactly stored observations.
+
+    An observation is stored once (a transition's next state is the following transition's
+    state) as the index of its static part (obstacle channel and action mask, kept once per
+    distinct map), the robot's cell (the one-hot channel) and the remaining channels
+    (uncertainty and any extra knowledge) in ``dtype``. Observations live in their own ring of
+    ``obs_capacity`` slots; a transition whose state has been overwritten there is dropped.
+
+    Use: ``begin(obs, free)`` at each reset, then ``add(...)`` after each step.
+
+    Args:
+        capacity: transitions kept.
+        grid_shape: (H, W).
+        channels: observation channels C (at least the obstacle and robot channels).
+        obs_capacity: observation slots (default ``capacity + capacity // 10 + 2``: room for a
+            reset every 10 transitions or more).
+        dtype: storage type of the non-static channels.
+    """
+
+    def __init__(
+        self,
+        capacity: int,
+        grid_shape: tuple[int, int],
+        channels: int,
+        obs_capacity: int | None = None,
+        dtype: type = np.float32,
+    ) -> None:
+        if capacity < 1:
+            raise RLearningError(f"replay capacity must be at least 1, got {capacity}")
+        if channels < 2:
+            raise RLearningError(f"observations need at least 2 channels, got {channels}")
+        self.capacity = capacity
+        self.obs_capacity = (
+            obs_capacity if obs_capacity is not None else capacity + capacity // 10 + 2
+        )
+        if self.obs_capacity < 2:
+            raise RLearningError(f"obs_capacity must be at least 2, got {self.obs_capacity}")
+        self.grid_shape = (int(grid_shape[0]), int(grid_shape[1]))
+        self.channels = channels
+        n_cells = self.grid_shape[0] * self.grid_shape[1]
+        self._dynamic = np.zeros((self.obs_capacity, channels - 2, n_cells), dtype=dtype)
+        self._static_id = np.zeros(self.obs_capacity, dtype=np.int32)
+        self._robot = np.zeros(self.obs_capacity, dtype=np.int32)
+        self._obs_id = np.zeros(capacity, dtype=np.int64)
+        self._next_id = np.zeros(capacity, dtype=np.int64)
+        self._action = np.zeros(capacity, dtype=np.int64)
+        self._reward = np.zeros(capacity, dtype=np.float32)
+        self._detections = np.zeros(capacity, dtype=np.float32)
+        self._duration = np.zeros(capacity, dtype=np.float32)
+        self._static_obstacles = np.zeros((0, n_cells), dtype=np.float32)
+        self._static_free = np.zeros((0, n_cells), dtype=bool)
+        self._static_keys: dict[bytes, int] = {}
+        self._n_obs = 0
+        self._n_transitions = 0
+        self._tail = 0
+        self._current = -1
+
+    def __len__(self) -> int:
+        """Transitions that can be drawn."""
+        return self._n_transitions - self._tail
+
+    def begin(self, obs: np.ndarray, free: np.ndarray) -> None:
+        """Notes the state a run starts from (after a reset)."""
+        self._current = self._store_obs(obs, free)
+
+    def add(
+        self,
+        action: int,
+        reward: float,
+        detections: float,
+        duration_s: float,
+        next_obs: np.ndarray,
+        next_free: np.ndarray,
+    ) -> None:
+        """Stores the transition from the current state by ``action`` to ``next_obs``.
+
+        Raises:
+            RLearningError: no ``begin`` yet.
+        """
+        if self._current < 0:
+            raise RLearningError("ReplayBuffer.add before begin: no current state")
+        next_id = self._store_obs(next_obs, next_free)
+        slot = self._n_transitions % self.capacity
+        self._obs_id[slot] = self._current
+        self._next_id[slot] = next_id
+        self._action[slot] = action
+        self._reward[slot] = reward
+        self._detections[slot] = detections
+        self._duration[slot] = duration_s
+        self._n_transitions += 1
+        self._tail = max(self._tail, self._n_transitions - self.capacity)
+        self._current = next_id
+
+    def _store_obs(self, obs: np.ndarray, free: np.ndarray) -> int:
+        height, width = self.grid_shape
+        if obs.shape != (self.channels, height, width):
+            raise RLearningError(
+                f"observation of shape {obs.shape}, the buffer holds "
+                f"{(self.channels, height, width)}"
+            )
+        robot = obs[ROBOT_CHANNEL].ravel()
+        robot_cell = int(np.argmax(robot))
+        if robot[robot_cell] != 1.0 or np.count_nonzero(robot) != 1:
+            raise RLearningError("the robot channel of an observation is not one-hot")
+        obstacles = np.ascontiguousarray(obs[OBSTACLE_CHANNEL], dtype=np.float32).ravel()
+        free = np.asarray(free, dtype=bool).ravel()
+        key = obstacles.tobytes() + free.tobytes()
+        static_id = self._static_keys.get(key)
+        if static_id is None:
+            static_id = len(self._static_keys)
+            self._static_keys[key] = static_id
+            self._static_obstacles = np.vstack([self._static_obstacles, obstacles[None]])
+            self._static_free = np.vstack([self._static_free, free[None]])
+        obs_id = self._n_obs
+        slot = obs_id % self.obs_capacity
+        self._static_id[slot] = static_id
+        self._robot[slot] = robot_cell
+        self._dynamic[slot] = obs[2:].reshape(self.channels - 2, -1)
+        self._n_obs += 1
+        # Drop the transitions whose state was in the slot just overwritten.
+        oldest_kept = obs_id - self.obs_capacity
+        while (
+            self._tail < self._n_transitions
+            and self._obs_id[self._tail % self.capacity] <= oldest_kept
+        ):
+            self._tail += 1
+        return obs_id
+
+    def _decode(self, obs_ids: np.ndarray, out: np.ndarray, free_out: np.ndarray) -> None:
+        """(B, C, H, W) float32 observations into ``out``, their (B, H*W) free masks into
+        ``free_out``.
+
+        Compiled: the obstacle row, the one-hot robot row and the remaining channels of each
+        state straight into ``out`` (channels 0 and 1 are the obstacle and robot channels).
+        """
+        slots = obs_ids % self.obs_capacity
+        n = slots.size
+        static = self._static_id[slots]
+        shape = (n, self.channels, *self.grid_shape)
+        if out.shape != shape or out.dtype != np.float32:
+            raise RLearningError(f"cannot decode {shape} float32 observations into {out.shape}")
+        if not out.flags.c_contiguous:
+            raise RLearningError("observations decode into a C-contiguous array only")
+        slots = np.ascontiguousarray(slots, dtype=np.int64)
+        _replay_kernels.decode(
+            out,
+            self.channels,
+            self.grid_shape[0] * self.grid_shape[1],
+            self._static_obstacles,
+            self._static_id,
+            self._robot,
+            self._dynamic,
+            int(self._dynamic.dtype == np.float16),
+            slots,
+        )
+        self._take(self._static_free, static, free_out)
+
+    @staticmethod
+    def _take(values: np.ndarray, rows: np.ndarray, out: np.ndarray) -> None:
+        if out.shape != (rows.size, *values.shape[1:]) or out.dtype != values.dtype:
+            raise RLearningError(
+                f"cannot draw {rows.size} {values.dtype} rows of {values.shape[1:]} into an "
+                f"array of {out.shape} {out.dtype}"
+            )
+        # (rows are in range: slots modulo the capacity, and static ids the decode checked)
+        values.take(rows, axis=0, out=out, mode="clip")
+
+    def sample(
+        self, rng: np.random.Generator, batch_size: int, out: ReplayBatch | None = None
+    ) -> ReplayBatch:
+        """``batch_size`` transitions drawn uniformly with replacement.
+
+        Args:
+            rng: the random stream of the draw.
+            batch_size: transitions drawn.
+            out: the arrays to draw into (``ReplayBatch.empty``; the observations' C-contiguous),
+                which the result is; or None for new ones.
+
+        Raises:
+            RLearningError: the buffer is empty, or an output array of the wrong shape.
+        """
+        if len(self) == 0:
+            raise RLearningError("cannot sample from an empty replay buffer")
+        if out is None:
+            out = ReplayBatch.empty((batch_size,), self.channels, self.grid_shape)
+        rows = (self._tail + rng.integers(0, len(self), size=batch_size)) % self.capacity
+        self._decode(self._obs_id[rows], out.obs, out.free)
+        self._decode(self._next_id[rows], out.next_obs, out.next_free)
+        self._take(self._action, rows, out.actions)
+        self._take(self._reward, rows, out.rewards)
+        self._take(self._detections, rows, out.detections)
+        self._take(self._duration, rows, out.durations_s)
+        return out
+
+    def state_dict(self) -> dict[str, Any]:
+        """The buffer's contents as tensors and numbers (for the resume file)."""
+        arrays = {
+            name: torch.from_numpy(getattr(self, f"_{name}").copy()) for name in _BUFFER_ARRAYS
+        }
+        return {
+            **arrays,
+            "counters": torch.tensor([self._n_obs, self._n_transitions, self._tail, self._current]),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restores ``state_dict`` output into a buffer of the same shape.
+
+        Raises:
+            RLearningError: the state does not fit this buffer.
+        """
+        for name in _BUFFER_ARRAYS:
+            array = state[name].numpy()
+            current = getattr(self, f"_{name}")
+            if name.startswith("static_"):
+                if array.shape[1:] != current.shape[1:]:
+                    raise RLearningError("resume state's replay buffer has another grid")
+            elif array.shape != current.shape or array.dtype != current.dtype:
+                raise RLearningError(
+                    f"resume state's replay buffer does not fit ({name} {array.shape} "
+                    f"{array.dtype}, want {current.shape} {current.dtype})"
+                )
+            setattr(self, f"_{name}", array.copy())
+        n_cells = self.grid_shape[0] * self.grid_shape[1]
+        if (
+            self._static_obstacles.dtype != np.float32
+            or self._static_obstacles.shape[0] != self._static_free.shape[0]
+            or not np.all((self._static_id >= 0) & (self._static_id < len(self._static_obstacles)))
+            or not np.all((self._robot >= 0) & (self._robot < n_cells))
+        ):
+            raise RLearningError("resume state's replay buffer is inconsistent")
+        self._static_keys = {
+            obstacles.tobytes() + free.tobytes(): i
+            for i, (obstacles, free) in enumerate(
+                zip(self._static_obstacles, self._static_free, strict=True)
+            )
+        }
+        self._n_obs, self._n_transitions, self._tail, self._current = (
+            int(v) for v in state["counters"].tolist()
+        )
+
+
+_BUFFER_ARRAYS = (
+    "dynamic",
+    "static_id",
+    "robot",
+    "obs_id",
+    "next_id",
+    "action",
+    "reward",
+    "detections",
+    "duration",
+    "static_obstacles",
+    "static_free",
+)
+
+
+@dataclass(frozen=True)
+class TensorBatch:
+    """K members' batches as tensors (member k's batch in row k).
+
+    Attributes:
+        obs: (K, B, C, H, W) float32.
+        actions: (K, B) int64.
+        rewards: (K, B) float32.
+        detections: (K, B) float32.
+        durations_s: (K, B) float32.
+        next_obs: (K, B, C, H, W) float32.
+        free: (K, B, H*W) bool.
+        next_free: (K, B, H*W) bool.
+    """
+
+    obs: Tensor
+    actions: Tensor
+    rewards: Tensor
+    detections: Tensor
+    durations_s: Tensor
+    next_obs: Tensor
+    free: Tensor
+    next_free: Tensor
+
+    @classmethod
+    def from_arrays(
+        cls,
+        arrays: ReplayBatch,
+        device: torch.device,
+        given: Mapping[str, Tensor] | None = None,
+    ) -> TensorBatch:
+        """The members' batches drawn into (K, B, ...) arrays, as tensors on ``device``.
+
+        Args:
+            arrays: the batches (``ReplayBatch.empty((K, B), ...)``, member k's drawn into
+                ``arrays.member(k)``).
+            device: where the tensors go.
+            given: fields already on ``device`` (e.g. the next states, a view of the
+                network's input tensor), by name.
+        """
+        given = {} if given is None else given
+        return cls(
+            **{
+                f.name: given[f.name]
+                if f.name in given
+                else torch.from_numpy(getattr(arrays, f.name)).to(device)
+                for f in fields(ReplayBatch)
+            }
+        )
