@@ -10,8 +10,8 @@ numbers its ``end if``, which makes line 15 here its line 16):
 4. for t = 1..M -- ``trainer.GroupTrainer``;
 5. choose ``a_t`` epsilon-greedily -- ``trainer.GroupTrainer.act``;
 6. execute it, store ``(s_t, a_t, r_t, s_t+1)`` in ``D`` -- the same;
-7. sample a batch from ``D`` -- ``replay.ReplayBuffer.sample`` (``trainer.GroupTrainer``),
-   handed to the update as a ``replay.TensorBatch``;
+7. sample a batch from ``D`` -- ``replay.ReplayBuffer.sample``
+   (``trainer.GroupTrainer.begin_step``), handed to the update as a ``replay.TensorBatch``;
 8. ``q_max = Q(s_j+1, argmax_a Q(s_j+1, a; theta); theta^-)`` -- ``next_state_values`` (the
    two networks' values) and ``double_q_targets``;
 9. ``y_j = r_j - rho + q_max`` -- ``double_q_targets``;
