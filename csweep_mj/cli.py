@@ -149,7 +149,7 @@ def _set_inference_threads(args: argparse.Namespace) -> None:
 
 def _cmd_grid_eval(args: argparse.Namespace) -> int:
     from csweep_mj.agents import make_agent
-    from csweep_mj.evaluation import evaluate
+    from csweep_mj.core.evaluation import evaluate
 
     _set_inference_threads(args)
     world = _grid_world(args)
@@ -171,7 +171,7 @@ def _cmd_grid_eval(args: argparse.Namespace) -> int:
 def _compare_instance(args: argparse.Namespace, instance: int) -> dict[str, Any]:
     """DPS-max against ADT-greedy on one instance, over ``args.seeds``."""
     from csweep_mj.agents import make_agent
-    from csweep_mj.evaluation import evaluate
+    from csweep_mj.core.evaluation import evaluate
 
     policy = _policy_path(args.policy, args, instance)
     world_args = argparse.Namespace(**{**vars(args), "instance": instance})
@@ -264,14 +264,15 @@ def _instances(text: str) -> list[int]:
 
 
 def _cmd_grid_train(args: argparse.Namespace) -> int:
-    from csweep_mj.agents.r_learning import ConsoleProgress, RLearningConfig, WorldSpec, train_many
-    from csweep_mj.core.gridworld import GridWorldConfig
+    from csweep_mj.agents.progress import ConsoleProgress
+    from csweep_mj.agents.trainer import RLearningConfig, train_many
+    from csweep_mj.core.gridworld import GridWorldConfig, GridWorldSpec
 
     if len(args.instance) > 1 and "{instance}" not in args.out:
         raise UsageError("several instances need an --out containing {instance}")
     configs, outs = [], []
     for instance in args.instance:
-        world = WorldSpec(
+        world = GridWorldSpec(
             events=args.events,
             bound=args.bound,
             instance=instance,
@@ -368,7 +369,7 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
         from csweep_mj.record.render import choose_gl_backend
 
         choose_gl_backend()  # before mujoco is imported
-    from csweep_mj.evaluation import evaluate
+    from csweep_mj.core.evaluation import evaluate
     from csweep_mj.sim.house_agents import make_house_agent
     from csweep_mj.sim.house_env import HouseConfig, HouseWorld
 
@@ -534,7 +535,8 @@ def _sim_progress(total_s: float, what: str) -> Any:
 
 
 def _cmd_house_train(args: argparse.Namespace) -> int:
-    from csweep_mj.agents.r_learning import ConsoleProgress, RLearningConfig
+    from csweep_mj.agents.progress import ConsoleProgress
+    from csweep_mj.agents.trainer import RLearningConfig
     from csweep_mj.sim.house_data import read_data
     from csweep_mj.sim.house_training import HouseWorldSpec, train_house
 
@@ -649,8 +651,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     """The README's main job: a recorded house run, then the baselines on the gridworld."""
     from csweep_mj.agents import AGENT_NAMES, make_agent
+    from csweep_mj.core.evaluation import evaluate
     from csweep_mj.core.gridworld import make_gridworld
-    from csweep_mj.evaluation import evaluate
     from csweep_mj.paths import RECORDINGS_DIR, SCENES_DIR
 
     stem = RECORDINGS_DIR / "demo_house"

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from csweep_mj.evaluation import evaluate
+from csweep_mj.core.evaluation import evaluate
 from csweep_mj.sim.house_agents import make_house_agent
 from csweep_mj.sim.house_env import HouseConfig, HouseError, HouseWorld
 from csweep_mj.sim.scene import SCENES_DIR, load_scene

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from csweep_mj.agents.checkpoint import CheckpointMismatchError, check_fits, load_policy
-from csweep_mj.agents.r_learning import RLearningConfig
+from csweep_mj.agents.trainer import RLearningConfig
 from csweep_mj.core.world import UNCERTAINTY_CHANNEL, telescoping_reward
 from csweep_mj.paths import SCENES_DIR
 from csweep_mj.sim.house_data import (

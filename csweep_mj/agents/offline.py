@@ -35,22 +35,14 @@ from csweep_mj.agents.checkpoint import (
     save_policy,
     world_identity,
 )
+from csweep_mj.agents.dps_max import DpsMaxAgent
+from csweep_mj.agents.errors import RLearningError
+from csweep_mj.agents.progress import Progress, ProgressStats
 from csweep_mj.agents.qnet import QNet
-from csweep_mj.agents.r_learning import (
-    DpsMaxAgent,
-    Evaluation,
-    Progress,
-    ProgressStats,
-    ReplayBatch,
-    ReplayBuffer,
-    RLearningConfig,
-    RLearningError,
-    TensorBatch,
-    TrainResult,
-    next_state_values,
-    r_learning_update,
-)
-from csweep_mj.evaluation import evaluate
+from csweep_mj.agents.r_learning import r_learning_update
+from csweep_mj.agents.replay import ReplayBatch, ReplayBuffer, TensorBatch
+from csweep_mj.agents.trainer import Evaluation, RLearningConfig, TrainResult
+from csweep_mj.core.evaluation import evaluate
 
 OFFLINE_RESUME_FORMAT = "csweep_mj.offline-r-learning-resume"
 OFFLINE_RESUME_VERSION = 1
@@ -139,10 +131,8 @@ class OfflineTrainer:
         self.buffer.sample(self.rng, self.config.batch_size, self._arrays.member(0))
         batch = TensorBatch.from_arrays(self._arrays, self.device)
         self.step += 1
-        q_online, q_target = next_state_values(self.net, self.target, batch.next_obs)
         result = r_learning_update(
-            self.net, self.target, self.optimizer, batch, q_online, q_target, self.rho,
-            self.step, self.config,
+            self.net, self.target, self.optimizer, batch, self.rho, self.step, self.config
         )
         self.rho = result.rho
 

@@ -36,11 +36,24 @@ Reset options: ``time_limit_s`` truncates the run at that time (the last step is
 the step that reaches it returns ``truncated``); ``set_time_limit`` changes it during a run. The
 attribute ``metrics`` (a ``MetricsLedger``) measures ADT and DPS, and ``dps_upper_bound`` is the
 instance's long-run bound on DPS.
+
+Agents (``Agent``) are built for one world (they may read its grid shape, free cells and planned
+paths), then driven by the evaluation loop (``csweep_mj.core.evaluation``)::
+
+    obs, info = world.reset(seed=s)
+    agent.reset(obs, info)
+    while ...:
+        action = agent.act(obs, info)
+        obs, reward, terminated, truncated, info = world.step(action)
+        agent.observe(action, reward, obs, info)
+
+A trainer builds its worlds from a ``WorldFactory`` (the gridworld's is
+``csweep_mj.core.gridworld.GridWorldSpec``).
 """
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -99,3 +112,41 @@ class PathTable(Protocol):
     cells: np.ndarray
     arrival_s: np.ndarray
     duration_s: np.ndarray
+
+
+@runtime_checkable
+class Agent(Protocol):
+    """Chooses goal cells, in the gridworld and in the house (see the module docstring)."""
+
+    name: str
+
+    def reset(self, obs: np.ndarray, info: dict[str, Any]) -> None:
+        """Forgets the previous run (not what was learned) and notes the start state."""
+        ...
+
+    def act(self, obs: np.ndarray, info: dict[str, Any]) -> int:
+        """The flat index of the next goal cell (a cell where ``info["action_mask"]`` is True)."""
+        ...
+
+    def observe(self, action: int, reward: float, obs: np.ndarray, info: dict[str, Any]) -> None:
+        """Learns from the outcome of ``action``."""
+        ...
+
+
+class WorldFactory(Protocol):
+    """How to build a world: a frozen dataclass whose fields are the recipe.
+
+    A trainer builds every world it trains and evaluates in with ``make`` and records
+    ``details`` in its policy files; it stores the factory as ``dataclasses.asdict`` in JSON (so
+    its fields must be JSON-ready values).
+    """
+
+    __dataclass_fields__: ClassVar[dict[str, Any]]
+
+    def make(self) -> Any:
+        """A fresh world serving the world interface of this module (Gymnasium API included)."""
+        ...
+
+    def details(self, world: Any) -> dict[str, Any]:
+        """How ``world`` (made by ``make``) was built, JSON-ready, for the policy metadata."""
+        ...

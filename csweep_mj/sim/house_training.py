@@ -16,13 +16,9 @@ from typing import Any
 import numpy as np
 
 from csweep_mj.agents.offline import train_offline
-from csweep_mj.agents.r_learning import (
-    REPLAY_DTYPES,
-    Progress,
-    ReplayBuffer,
-    RLearningConfig,
-    TrainResult,
-)
+from csweep_mj.agents.progress import Progress
+from csweep_mj.agents.replay import REPLAY_DTYPES, ReplayBuffer
+from csweep_mj.agents.trainer import RLearningConfig, TrainResult
 from csweep_mj.sim.house_data import HouseData, file_sha256, load_transitions
 from csweep_mj.sim.house_env import HouseConfig, HouseWorld
 from csweep_mj.sim.scene import load_scene
