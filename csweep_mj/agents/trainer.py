@@ -469,12 +469,12 @@ class GroupTrainer:
 
     def _step(self) -> None:
         """One training step, one thing at a time: line 7's draw, lines 5-6, lines 8-15."""
-        start = self.begin_step()
+        start = self.begin_step()  # line 7 comes first: see the module docstring
         with torch.no_grad():
             q_now = self.net(start.inputs[:, :1])[:, 0]
-        self.act(q_now, start.free_now)
+        self.act(q_now, start.free_now)  # lines 5-6
         if start.batch is not None:
-            update = r_learning_update(
+            update = r_learning_update(  # lines 8-15
                 self.net,
                 self.target,
                 self.optimizer,
