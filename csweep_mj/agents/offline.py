@@ -314,27 +314,3 @@ class OfflineTrainer:
             raise RLearningError(f"resume state {path} lacks {exc}; delete it") from None
         self.resumed_from_step = self.step
 
-
-def train_offline(
-    config: RLearningConfig,
-    buffer: ReplayBuffer,
-    eval_worlds: Sequence[Any],
-    policy_path: str | Path,
-    *,
-    data_sha256: str,
-    data_details: dict[str, Any] | None = None,
-    command: str = "",
-    progress: Progress | None = None,
-) -> TrainResult:
-    """Trains by the module docstring's protocol (see ``OfflineTrainer``)."""
-    return OfflineTrainer(
-        config,
-        buffer,
-        eval_worlds,
-        policy_path,
-        data_sha256=data_sha256,
-        data_details=data_details,
-        command=command,
-        progress=progress,
-    ).run()
-

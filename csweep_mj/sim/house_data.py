@@ -51,8 +51,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
-import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -60,6 +58,7 @@ from typing import Any
 
 import numpy as np
 
+from csweep_mj.agents.checkpoint import atomic_write, world_identity
 from csweep_mj.core.sweep_env import uncertainty_channel
 from csweep_mj.core.world import (
     OBSTACLE_CHANNEL,
@@ -328,8 +327,6 @@ def _start_segment(
 
 def world_identity_dict(world: HouseWorld) -> dict[str, Any]:
     """The world's identity (what a policy must fit) as JSON-ready values."""
-    from csweep_mj.agents.checkpoint import world_identity
-
     return asdict(world_identity(world))
 
 
@@ -339,17 +336,7 @@ def _config_dict(config: HouseConfig) -> dict[str, Any]:
 
 def write_data(out: str | Path, arrays: dict[str, np.ndarray]) -> None:
     """Writes a data file atomically (a temporary file beside ``out``, then a rename)."""
-    out = Path(out)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        with open(tmp, "xb") as handle:
-            np.savez_compressed(handle, **arrays)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    atomic_write(out, lambda handle: np.savez_compressed(handle, **arrays))
 
 
 # -- reading --------------------------------------------------------------------------------------

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from csweep_mj.agents.offline import train_offline
+from csweep_mj.agents.offline import OfflineTrainer
 from csweep_mj.agents.r_learning import (
     REPLAY_DTYPES,
     Progress,
@@ -123,7 +123,7 @@ def train_house(
         "relabel_every_s": relabel_every_s,
         "decisions": int(np.count_nonzero(data.arrays["decision_action"] >= 0)),
     }
-    return train_offline(
+    return OfflineTrainer(
         config,
         buffer,
         eval_worlds,
@@ -132,4 +132,4 @@ def train_house(
         data_details=details,
         command=command,
         progress=progress,
-    )
+    ).run()
