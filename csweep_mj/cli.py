@@ -353,6 +353,48 @@ def _unit_fraction(text: str) -> float:
     return value
 
 
+def _add_house_config_args(p: argparse.ArgumentParser) -> None:
+    """The house settings a user sets: cell size and actuator noise (``HouseConfig``)."""
+    p.add_argument(
+        "--resolution-m",
+        type=_positive_float,
+        default=None,
+        help="costmap cell size in m (default 0.1, or the --policy's)",
+    )
+    p.add_argument(
+        "--wheel-noise",
+        type=_unit_fraction,
+        default=0.0,
+        metavar="FRAC",
+        help="relative std of each wheel's speed about its command (0: exact)",
+    )
+    p.add_argument(
+        "--stop-prob",
+        type=_unit_fraction,
+        default=0.0,
+        metavar="P",
+        help="chance per drive of stopping midway (0: never)",
+    )
+
+
+def _house_config(args: argparse.Namespace) -> Any:
+    """The ``HouseConfig`` of ``_add_house_config_args``'s flags; the cell size defaults to the
+    policy's (``args.policy``, when the command has one) so that a policy fits its world."""
+    from csweep_mj.sim.costmap import CostmapConfig
+    from csweep_mj.sim.house_env import HouseConfig
+
+    resolution_m = args.resolution_m
+    policy = getattr(args, "policy", None)
+    if resolution_m is None and policy is not None:
+        from csweep_mj.agents.checkpoint import load_policy
+
+        resolution_m = load_policy(policy).metadata.world.resolution_m
+    costmap = CostmapConfig(resolution_m=resolution_m or CostmapConfig().resolution_m)
+    return HouseConfig(
+        wheel_speed_noise=args.wheel_noise, stop_midway_prob=args.stop_prob, costmap=costmap
+    )
+
+
 def _add_scene_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", type=Path, required=True, help="house or scene MJCF file")
     p.add_argument("--cubicle", type=_pose, default=None, help="X,Y,YAW (m, m, degrees)")
@@ -370,21 +412,36 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
 
         choose_gl_backend()  # before mujoco is imported
     from csweep_mj.core.evaluation import evaluate
+    from csweep_mj.record.house_recording import POSE_RATE_HZ, open_house_recording
     from csweep_mj.sim.house_agents import make_house_agent
-    from csweep_mj.sim.house_env import HouseConfig, HouseWorld
+    from csweep_mj.sim.house_env import HouseWorld
+    from csweep_mj.sim.house_measures import GoalTally, run_fields
 
     _set_inference_threads(args)
     scene = _load_scene(args)
-    config = HouseConfig(wheel_speed_noise=args.wheel_noise, stop_midway_prob=args.stop_prob)
-    world = HouseWorld(scene, config, event_instance=args.seed)
-    agent = make_house_agent(args.agent, world, seed=args.seed, policy=args.policy)
+    world = HouseWorld(scene, _house_config(args), event_instance=args.seed)
+    inner = make_house_agent(args.agent, world, seed=args.seed, policy=args.policy)
+    agent = GoalTally(inner, world)
     options = {"start_xy_m": args.start} if args.start is not None else None
     record = args.record
     if record is None and args.image is not None:
         record = args.image.with_suffix(".mcap")
     with contextlib.ExitStack() as stack:
         if record is not None:
-            world.observer = stack.enter_context(_house_recording(args, scene, record))
+            world.observer = stack.enter_context(
+                open_house_recording(
+                    record,
+                    scene,
+                    scene_file=args.scene,
+                    agent=args.agent,
+                    policy=args.policy,
+                    seed=args.seed,
+                    command=" ".join(["csweep", *sys.argv[1:]]),
+                    pose_rate_hz=POSE_RATE_HZ if args.pose_rate_hz is None else args.pose_rate_hz,
+                    camera_hz=args.camera_hz,
+                    camera_px=args.camera_px,
+                )
+            )
         measure = evaluate(
             world,
             agent,
@@ -406,48 +463,10 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
         "scene": args.scene.name,
         "cubicle": None if args.cubicle is None else list(args.cubicle),
         "seed": args.seed,
-        **measure.as_dict(),
-        "distance_m": world.distance_m,
-        "failures": world.failures,
-        "collisions": world.collisions,
+        **run_fields(world, agent, measure),
     }
     _print_result(result, args.json)
     return 0
-
-
-@contextlib.contextmanager
-def _house_recording(args: argparse.Namespace, scene: Any, path: Path) -> Any:
-    """An open recording of the run, closed (with its index) however the run ends."""
-    from csweep_mj.record.house_recording import POSE_RATE_HZ, HouseRecorder
-    from csweep_mj.record.writer import RecorderConfig, RunMetadata, RunRecorder
-    from csweep_mj.sim.scene import cubicle_pose
-
-    pose = cubicle_pose(scene)
-    metadata = RunMetadata(
-        scene_file=str(args.scene),
-        scene_xml=scene.mjcf_xml,
-        cubicle_pose=tuple(pose) if pose is not None else (math.nan, math.nan, math.nan),
-        policy=args.agent if args.policy is None else f"{args.agent}:{args.policy}",
-        policy_card=_policy_card(args.policy),
-        seed=args.seed,
-        command_line=" ".join(["csweep", *sys.argv[1:]]),
-    )
-    rate_hz = POSE_RATE_HZ if args.pose_rate_hz is None else args.pose_rate_hz
-    config = RecorderConfig(pose_rate_hz=rate_hz, camera_rate_hz=args.camera_hz)
-    with RunRecorder(path, metadata, config) as recorder:
-        observer = HouseRecorder(recorder, camera_px=args.camera_px)
-        try:
-            yield observer
-        finally:
-            observer.close()
-
-
-def _policy_card(policy: Path | None) -> str:
-    """The model card beside a checkpoint (``NAME.md``), or an empty string."""
-    if policy is None:
-        return ""
-    card = policy.with_suffix(".md")
-    return card.read_text() if card.is_file() else ""
 
 
 def _cmd_costmap(args: argparse.Namespace) -> int:
@@ -514,6 +533,7 @@ def _cmd_house_collect(args: argparse.Namespace) -> int:
             seed=args.seed,
             out=args.out,
             move_every_s=args.move_every_s,
+            config=_house_config(args),
             command=" ".join(["csweep", *sys.argv[1:]]),
             progress=advance,
         )
@@ -543,7 +563,7 @@ def _cmd_house_train(args: argparse.Namespace) -> int:
     _check_new_output(args.out, ".pt")
     data = read_data(args.data)
     scene = args.scene if args.scene is not None else Path(data.meta["scene"])
-    spec = HouseWorldSpec(scene=str(scene))
+    spec = HouseWorldSpec(scene=str(scene), house=data.house_config)
     overrides = {
         key: value
         for key, value in (
@@ -583,6 +603,61 @@ def _cmd_house_train(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     return 0
+
+
+def _cmd_house_furniture(args: argparse.Namespace) -> int:
+    from csweep_mj.record.render import choose_gl_backend
+
+    choose_gl_backend()  # before mujoco is imported: figure4.png is rendered offscreen
+    from csweep_mj.experiments.furniture import FurnitureGrid, run_grid, write_outputs
+
+    if args.out_dir.exists() and not args.out_dir.is_dir():
+        raise UsageError(f"{args.out_dir} is not a folder")
+    if not args.out_dir.parent.is_dir():
+        raise UsageError(f"{args.out_dir}: folder {args.out_dir.parent} does not exist")
+    agents = [a for a in args.agents.split(",") if a]
+    grid = FurnitureGrid(
+        scene=str(args.scene),
+        poses=tuple(args.poses),
+        agents=tuple(agents),
+        seeds=tuple(args.seeds),
+        duration_s=args.duration_s,
+        out_dir=str(args.out_dir),
+        warmup_s=args.warmup_s,
+        policy=None if args.policy is None else str(args.policy),
+        house=_house_config(args),
+        record=args.record,
+        command=" ".join(["csweep", *sys.argv[1:]]),
+    )
+    _check_agents(grid)
+    rows = run_grid(grid, args.workers or os.cpu_count() or 1, _runs_progress())
+    paths = write_outputs(grid, rows)
+    print(paths["results.md"].read_text())
+    for path in paths.values():
+        print(f"wrote {path}", file=sys.stderr)
+    return 0
+
+
+def _check_agents(grid: Any) -> None:
+    """Builds every agent once at the first pose, so that a bad name or policy fails before
+    any run starts (in one line, not in a worker)."""
+    from csweep_mj.sim.house_agents import make_house_agent
+    from csweep_mj.sim.house_env import HouseWorld
+    from csweep_mj.sim.scene import load_scene
+
+    world = HouseWorld(load_scene(grid.scene, cubicle_pose=grid.poses[0]), grid.house)
+    for agent in grid.agents:
+        policy = Path(grid.policy) if agent == "dps-max" else None
+        make_house_agent(agent, world, seed=0, policy=policy)
+
+
+def _runs_progress() -> Callable[[int, int], None]:
+    """Prints "runs done / all" on stderr as runs finish."""
+
+    def report(done: int, total: int) -> None:
+        print(f"run {done}/{total} done", file=sys.stderr, flush=True)
+
+    return report
 
 
 # -- recordings -------------------------------------------------------------------------------
@@ -648,50 +723,52 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_demo(args: argparse.Namespace) -> int:
-    """The README's main job: a recorded house run, then the baselines on the gridworld."""
-    from csweep_mj.agents import AGENT_NAMES, make_agent
-    from csweep_mj.core.evaluation import evaluate
-    from csweep_mj.core.gridworld import make_gridworld
-    from csweep_mj.paths import RECORDINGS_DIR, SCENES_DIR
+DEMO_POSES = "-7.5,7.5,0;-11,11,0;-11,4,-90"
+"""The demo's cubicle poses: two of house_dependent.pt's training poses, then one it never saw."""
 
-    stem = RECORDINGS_DIR / "demo_house"
-    house = build_parser().parse_args(
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    """The README's main job: the shipped house policy against the baselines on moved furniture."""
+    from csweep_mj.paths import POLICIES_DIR, RECORDINGS_DIR, SCENES_DIR
+
+    out_dir = RECORDINGS_DIR / "demo"
+    furniture = build_parser().parse_args(
         [
             "house",
-            "eval",
-            "--agent",
-            "adt-greedy",
+            "furniture",
             "--scene",
             str(SCENES_DIR / "house_default.xml"),
+            "--policy",
+            str(POLICIES_DIR / "house" / "house_dependent.pt"),
+            f"--poses={DEMO_POSES}",
+            "--agents",
+            "dps-max,adt-greedy,coverage",
+            "--seeds",
+            "0",
             "--duration-s",
             str(args.house_s),
-            "--seed",
-            "0",
+            "--wheel-noise",
+            "0.1",
+            "--stop-prob",
+            "0.05",
+            "--out-dir",
+            str(out_dir),
             "--record",
-            f"{stem}.mcap",
-            "--image",
-            f"{stem}.png",
         ]
+        + ([] if args.workers is None else ["--workers", str(args.workers)])
     )
-    print(f"house: ADT-greedy on house_default.xml for {args.house_s} simulated seconds")
-    _cmd_house_eval(house)
-    print(f"open {stem}.mcap in Foxglove; the path image is {stem}.png\n")
-
-    header = f"{'events':<9}{'bound':>6}{'inst':>5}  {'agent':<11}{'DPS':>8}{'DPS max':>8}"
-    print(f"{header}{'ADT s':>9}")
-    for events in ("binomial", "periodic"):
-        for instance in range(args.instances):
-            for name in AGENT_NAMES:
-                world = make_gridworld(events, 1, instance)
-                agent = make_agent(name, world, seed=0)
-                m = evaluate(world, agent, seed=0, steps_s=args.steps, warmup_s=args.warmup)
-                adt = f"{m.adt:9.1f}" if m.adt is not None else f"{'-':>9}"
-                print(
-                    f"{events:<9}{1:>6}{instance:>5}  {name:<11}{m.dps:8.4f}"
-                    f"{m.dps_upper_bound:8.4f}{adt}",
-                    flush=True,
-                )
+    print(
+        f"house: DPS-max (policies/house/house_dependent.pt), ADT-greedy and coverage on "
+        f"house_default.xml, {args.house_s} simulated seconds at each of three cubicle poses "
+        "(two seen in training, one not)\n",
+        flush=True,
+    )
+    _cmd_house_furniture(furniture)
+    print(
+        f"recordings (open in Foxglove): {out_dir / 'runs'}\n"
+        f"Figure 4 (the DPS-max paths): {out_dir / 'figure4.png'}\n"
+        f"table and every run: {out_dir / 'results.md'}, {out_dir / 'results.json'}"
+    )
     return 0
 
 
@@ -727,20 +804,7 @@ def build_parser() -> argparse.ArgumentParser:
     hev.add_argument("--seed", type=_int, default=0, help="run seed")
     hev.add_argument("--start", type=_xy, default=None, help="robot start X,Y (m)")
     hev.add_argument("--policy", type=Path, default=None, help="checkpoint (dps-max)")
-    hev.add_argument(
-        "--wheel-noise",
-        type=_unit_fraction,
-        default=0.0,
-        metavar="FRAC",
-        help="relative std of each wheel's speed about its command (0: exact)",
-    )
-    hev.add_argument(
-        "--stop-prob",
-        type=_unit_fraction,
-        default=0.0,
-        metavar="P",
-        help="chance per drive of stopping midway (0: never)",
-    )
+    _add_house_config_args(hev)
     hev.add_argument("--json", action="store_true", help="print one JSON object")
     _add_threads_arg(hev)
     hev.add_argument("--record", type=Path, default=None, help="write an MCAP recording")
@@ -807,6 +871,7 @@ def build_parser() -> argparse.ArgumentParser:
     col.add_argument("--duration-s", type=_positive_float, required=True, help="simulated s")
     col.add_argument("--move-every-s", type=_positive_float, default=600.0, help="s per pose")
     col.add_argument("--seed", type=_non_negative_int, default=0, help="run seed")
+    _add_house_config_args(col)
     col.add_argument("--out", type=Path, required=True, help="data file (.npz)")
     col.add_argument("--json", action="store_true", help="print one JSON object")
     col.set_defaults(func=_cmd_house_collect)
@@ -830,17 +895,33 @@ def build_parser() -> argparse.ArgumentParser:
     htr.add_argument("--device", default="cpu", help="cpu or cuda")
     htr.set_defaults(func=_cmd_house_train)
 
+    fur = house_commands.add_parser(
+        "furniture", help="the furniture experiment: every pose x agent x seed, table, figure"
+    )
+    fur.add_argument("--scene", type=Path, required=True, help="scene MJCF file")
+    fur.add_argument("--poses", type=_poses, required=True, help="X,Y,YAW;X,Y,YAW;... (degrees)")
+    fur.add_argument("--agents", default="dps-max,adt-greedy,coverage", help="names a,b,c")
+    fur.add_argument("--policy", type=Path, default=None, help="checkpoint (dps-max)")
+    fur.add_argument("--seeds", type=_seeds, default=[0, 1, 2], help="run seeds a,b,c")
+    fur.add_argument("--duration-s", type=_positive_int, required=True, help="simulated s")
+    fur.add_argument("--warmup-s", type=_non_negative_int, default=0, help="seconds run first")
+    _add_house_config_args(fur)
+    fur.add_argument("--out-dir", type=Path, required=True, help="folder of the outputs")
+    fur.add_argument("--record", action="store_true", help="record every run (MCAP)")
+    fur.add_argument(
+        "--workers", type=_positive_int, default=None, help="worker processes (default: CPUs)"
+    )
+    fur.set_defaults(func=_cmd_house_furniture)
+
     bench = commands.add_parser("bench", help="benchmarks (ratios against in-run references)")
     bench.add_argument("--json", action="store_true")
     bench.add_argument("--quick", action="store_true", help="fewer repeats")
     bench.add_argument("--only", nargs="*", default=[], help="row-name prefixes to run")
     bench.set_defaults(func=_cmd_bench)
 
-    demo = commands.add_parser("demo", help="the main job: a recorded house run, grid baselines")
-    demo.add_argument("--house-s", type=_positive_int, default=300, help="house run length (s)")
-    demo.add_argument("--instances", type=_positive_int, default=2)
-    demo.add_argument("--steps", type=_positive_int, default=20_000)
-    demo.add_argument("--warmup", type=_non_negative_int, default=2_000)
+    demo = commands.add_parser("demo", help="the main job: the house policy on moved furniture")
+    demo.add_argument("--house-s", type=_positive_int, default=600, help="run length (sim s)")
+    demo.add_argument("--workers", type=_positive_int, default=None, help="worker processes")
     demo.set_defaults(func=_cmd_demo)
     return parser
 

@@ -208,3 +208,39 @@ def test_a_policy_from_another_scene_is_refused_and_a_moved_cubicle_is_not(
     from csweep_mj.agents.checkpoint import world_identity
 
     assert world_identity(moved) == world_identity(room.make())
+
+
+def test_data_keeps_its_house_settings_and_training_builds_its_worlds_with_them(
+    tmp_path: Path,
+) -> None:
+    from csweep_mj.sim.costmap import CostmapConfig
+    from csweep_mj.sim.house_env import HouseConfig
+
+    house = HouseConfig(
+        costmap=CostmapConfig(resolution_m=0.2), wheel_speed_noise=0.1, stop_midway_prob=0.2
+    )
+    out = tmp_path / "noisy.npz"
+    summary = collect(load_scene(TINY_ROOM), load_route(TINY_ROUTE), [], duration_s=120, seed=1,
+                      out=out, config=house)
+    data = read_data(out)
+    assert data.house_config == house
+    assert data.grid_shape == (30, 30)
+    assert summary.failures > 0  # drives stopped midway, as the settings asked
+    spec = HouseWorldSpec(scene=str(TINY_ROOM), house=data.house_config)
+    config = RLearningConfig(world=spec, max_steps=50, eval_interval_steps=50, eval_duration_s=20,
+                             learning_starts=32, threads=1)
+    train_house(data, config, tmp_path / "noisy.pt")
+    check_fits(load_policy(tmp_path / "noisy.pt").metadata, spec.make())
+
+
+def test_every_cubicle_pose_is_checked_before_the_drive_starts(tmp_path: Path) -> None:
+    from csweep_mj.sim.scene import SceneError
+
+    scene = load_scene(SCENES_DIR / "empty_room_cubicle.xml")
+    route = load_route(ROUTES_DIR / "empty_room_lawnmower.json")
+    out = tmp_path / "never.npz"
+    with pytest.raises(SceneError, match=r"cubicle at \(0, 7.5"):
+        # the second pose puts the cubicle through the north wall, off the floor
+        collect(scene, route, [(-3.0, 3.0, 0.0), (0.0, 7.5, 0.0)], duration_s=3600, seed=0,
+                out=out, move_every_s=600)
+    assert not out.exists()

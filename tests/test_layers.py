@@ -1,4 +1,4 @@
-"""The layers point one way: core <- agents <- sim <- record <- cli."""
+"""The layers point one way: core <- agents <- sim <- record <- experiments <- cli."""
 
 import subprocess
 import sys
@@ -11,13 +11,17 @@ FORBIDDEN = {
         "csweep_mj.agents",
         "csweep_mj.sim",
         "csweep_mj.record",
+        "csweep_mj.experiments",
         "csweep_mj.cli",
         "torch",
         "mujoco",
     ),
-    "agents": ("csweep_mj.sim", "csweep_mj.record", "csweep_mj.cli", "mujoco"),
-    "sim": ("csweep_mj.record", "csweep_mj.cli"),
-    "record": ("csweep_mj.cli",),
+    "agents": (
+        "csweep_mj.sim", "csweep_mj.record", "csweep_mj.experiments", "csweep_mj.cli", "mujoco"
+    ),
+    "sim": ("csweep_mj.record", "csweep_mj.experiments", "csweep_mj.cli"),
+    "record": ("csweep_mj.experiments", "csweep_mj.cli"),
+    "experiments": ("csweep_mj.cli",),
 }
 
 PROBE = """

@@ -284,7 +284,7 @@ class EventField:
                     self._expire(queue, t)
                 if len(queue) < self._bound:
                     queue.append(t)
-                    self.ledger.occurred(t)
+                    self.ledger.occurred(t, cell)
                     t = self._first_candidate(i, t + 1)
                 elif lifetime is not None and queue[0] + lifetime <= limit:
                     t = self._first_candidate(i, max(t + 1, math.ceil(queue[0] + lifetime)))
@@ -314,7 +314,7 @@ class EventField:
             if n_nb:
                 cell = int(self._neighbours[cell, int(moves[k] * n_nb)])
             if leaves[k]:
-                self._occur(self._pending.setdefault(cell, deque()), t)
+                self._occur(self._pending.setdefault(cell, deque()), t, cell)
             robot = int(robot_cells[k])
             queue = self._pending.get(robot)
             if queue:
@@ -326,19 +326,19 @@ class EventField:
 
     # -- shared bookkeeping -------------------------------------------------------------------
 
-    def _occur(self, queue: deque[int], t: int) -> None:
+    def _occur(self, queue: deque[int], t: int, cell: int) -> None:
         if self.spec.lifetime_s is not None:
             self._expire(queue, t)
         if len(queue) < self._bound:
             queue.append(t)
-            self.ledger.occurred(t)
+            self.ledger.occurred(t, cell)
 
     def _observe(self, cell: int, queue: deque[int], t: int, detected: list[int]) -> None:
         if self.spec.lifetime_s is not None:
             self._expire(queue, t)
         while queue:
             occurred = queue.popleft()
-            self.ledger.detected(occurred, t)
+            self.ledger.detected(occurred, t, cell)
             detected.append(cell)
             if self.detection_listener is not None:
                 self.detection_listener(cell, occurred, t)

@@ -14,6 +14,7 @@ running sums so that both are O(1) at any time, and the tests check it against t
 from __future__ import annotations
 
 import math
+from collections import Counter
 from collections.abc import Sequence
 
 
@@ -55,22 +56,29 @@ class MetricsLedger:
         self.start_s = float(start_s)
         self.n_occurred = 0
         self.n_detected = 0
+        self.occurred_at: Counter[int] = Counter()
+        """Window events by the cell they occurred in (``occurred``'s ``cell``)."""
+        self.detected_at: Counter[int] = Counter()
+        """Window detections by the event's cell."""
         self.n_vanished = 0
         self._sum_closed_delay_s = 0.0
         self._n_pending = 0
         self._sum_pending_occurred_s = 0.0
 
-    def occurred(self, occurred_s: float) -> None:
-        """Records that an event occurred."""
+    def occurred(self, occurred_s: float, cell: int = -1) -> None:
+        """Records that an event occurred (in ``cell``, -1 when not told)."""
         if occurred_s >= self.start_s:
             self.n_occurred += 1
+            self.occurred_at[cell] += 1
             self._n_pending += 1
             self._sum_pending_occurred_s += occurred_s
 
-    def detected(self, occurred_s: float, seen_s: float) -> None:
-        """Records that an event that occurred at ``occurred_s`` was seen at ``seen_s``."""
+    def detected(self, occurred_s: float, seen_s: float, cell: int = -1) -> None:
+        """Records that an event (in ``cell``) that occurred at ``occurred_s`` was seen at
+        ``seen_s``."""
         if seen_s >= self.start_s:
             self.n_detected += 1
+            self.detected_at[cell] += 1
         self._close(occurred_s, seen_s)
 
     def vanished(self, occurred_s: float, vanished_s: float) -> None:

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import mujoco
@@ -10,12 +13,15 @@ import numpy as np
 
 from csweep_mj.record.writer import (
     EventSource,
+    RecorderConfig,
+    RunMetadata,
     RunRecorder,
     SceneBox,
     SceneCylinder,
     ScenePrimitive,
     SceneSphere,
 )
+from csweep_mj.sim.scene import Scene, cubicle_pose
 
 if TYPE_CHECKING:
     from csweep_mj.sim.house_env import HouseWorld
@@ -147,3 +153,59 @@ class HouseRecorder:
             adt_s=None if math.isnan(adt) else adt,
             detections_total=int(info["detections_total"]),
         )
+
+
+@contextlib.contextmanager
+def open_house_recording(
+    path: str | Path,
+    scene: Scene,
+    *,
+    scene_file: str | Path,
+    agent: str,
+    policy: str | Path | None,
+    seed: int,
+    command: str,
+    pose_rate_hz: float = POSE_RATE_HZ,
+    camera_hz: float = 0.0,
+    camera_px: int = 320,
+) -> Iterator[HouseRecorder]:
+    """An open recording of one house run (the world's observer), closed with its index however
+    the run ends.
+
+    Args:
+        path: the MCAP file to write.
+        scene: the run's scene (the cubicle where it stands for the run).
+        scene_file: the scene's file, as the command named it.
+        agent: the agent's name.
+        policy: its checkpoint, or None; a model card beside it (``NAME.md``) is recorded too.
+        seed: the run seed.
+        command: the command line.
+        pose_rate_hz: recorded robot poses per simulated second.
+        camera_hz: ``/camera/top`` images per simulated second (0: none).
+        camera_px: their size.
+    """
+    pose = cubicle_pose(scene)
+    metadata = RunMetadata(
+        scene_file=str(scene_file),
+        scene_xml=scene.mjcf_xml,
+        cubicle_pose=tuple(pose) if pose is not None else (math.nan, math.nan, math.nan),
+        policy=agent if policy is None else f"{agent}:{policy}",
+        policy_card=policy_card(policy),
+        seed=seed,
+        command_line=command,
+    )
+    config = RecorderConfig(pose_rate_hz=pose_rate_hz, camera_rate_hz=camera_hz)
+    with RunRecorder(path, metadata, config) as recorder:
+        observer = HouseRecorder(recorder, camera_px=camera_px)
+        try:
+            yield observer
+        finally:
+            observer.close()
+
+
+def policy_card(policy: str | Path | None) -> str:
+    """The model card beside a checkpoint (``NAME.md``), or an empty string."""
+    if policy is None:
+        return ""
+    card = Path(policy).with_suffix(".md")
+    return card.read_text() if card.is_file() else ""

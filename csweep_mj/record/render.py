@@ -64,6 +64,9 @@ class OverlayStyle:
 
     path_width_px: float = 3.0
     """Width of the driven path."""
+    path_rgb: RGB | None = None
+    """One colour for the whole path (the paper's Figure 4: black), or None to colour it by time
+    (viridis)."""
     source_radius_px: float = 9.0
     """Radius of an event source dot."""
     goal_size_px: float = 14.0
@@ -448,7 +451,17 @@ def draw_overlay(
         return max(1 << _SHIFT, round(px * scale * (1 << _SHIFT)))
 
     path_px = view.world_to_px(overlay.pose_xy_m)
-    if len(path_px) >= 2:
+    if len(path_px) >= 2 and style.path_rgb is not None:
+        cv2.polylines(
+            out,
+            [_fixed_point(path_px, _SHIFT)],
+            False,
+            style.path_rgb,
+            size(style.path_width_px),
+            cv2.LINE_AA,
+            _SHIFT,
+        )
+    elif len(path_px) >= 2:
         t0, t1 = overlay.time_range_s
         fraction = (overlay.pose_t_s[:-1] - t0) / max(t1 - t0, 1e-9)
         bins = np.clip((fraction * _COLOUR_BINS).astype(np.int64), 0, _COLOUR_BINS - 1)
@@ -585,7 +598,10 @@ def _legend(
         sx0, sx1 = x0 + pad, x0 + pad + swatch_w
         centre = np.array([(sx0 + sx1) // 2, mid_y])
         if kind == "path":
-            gradient = viridis_rgb(np.linspace(0, 1, swatch_w))
+            if style.path_rgb is not None:
+                gradient = np.tile(np.array(style.path_rgb, dtype=np.uint8), (swatch_w, 1))
+            else:
+                gradient = viridis_rgb(np.linspace(0, 1, swatch_w))
             band = max(2, round(6 * scale))
             image[mid_y - band // 2 : mid_y - band // 2 + band, sx0:sx1] = gradient[None, :, :]
         elif kind == "source":
@@ -665,6 +681,29 @@ def place_robot(
     return True
 
 
+def place_cubicle(model: mujoco.MjModel, data: mujoco.MjData, recording: Recording) -> bool:
+    """Puts the mocap body ``cubicle`` at the recording's cubicle pose (its run metadata; the
+    attached scene holds the file's pose) and runs ``mj_forward``.
+
+    Returns:
+        Whether there was a cubicle and a finite pose to put it at (nothing changed otherwise).
+    """
+    mj = _mujoco()
+    body_id = mj.mj_name2id(model, mj.mjtObj.mjOBJ_BODY, "cubicle")
+    text = recording.run_metadata.get("cubicle_pose", "")
+    try:
+        x_m, y_m, yaw_rad = (float(v) for v in text.split())
+    except ValueError:
+        return False
+    mocap_id = model.body_mocapid[body_id] if body_id >= 0 else -1
+    if mocap_id < 0 or not all(math.isfinite(v) for v in (x_m, y_m, yaw_rad)):
+        return False
+    data.mocap_pos[mocap_id, :2] = (x_m, y_m)
+    data.mocap_quat[mocap_id] = (math.cos(0.5 * yaw_rad), 0.0, 0.0, math.sin(0.5 * yaw_rad))
+    mj.mj_forward(model, data)
+    return True
+
+
 @dataclass
 class _Stage:
     """A recording's scene, ready to render frames of."""
@@ -692,6 +731,7 @@ def _stage(recording: Recording, window: Recording, config: RenderConfig) -> _St
     model = compile_scene(recording)
     data = mj.MjData(model)
     mj.mj_forward(model, data)
+    place_cubicle(model, data, recording)
     x_m, y_m = window.pose_xy_m[-1]
     robot_movable = place_robot(
         model, data, config.robot_body, float(x_m), float(y_m), float(window.pose_yaw_rad[-1])
@@ -717,6 +757,7 @@ def render_recording(
     from_s: float | None = None,
     to_s: float | None = None,
     config: RenderConfig | None = None,
+    title: str = "",
 ) -> np.ndarray:
     """A top-down picture of a run from its recording alone (the scene from its attachment).
 
@@ -725,6 +766,7 @@ def render_recording(
         from_s: start of the window drawn (simulated seconds), None for the start.
         to_s: end of the window drawn, None for the end.
         config: size and look; the defaults when None.
+        title: first line of the legend.
 
     Returns:
         (H, W, 3) uint8 RGB.
@@ -737,7 +779,8 @@ def render_recording(
     stage = _stage(recording, window, config)
     with _renderer(stage, config) as renderer:
         scene_rgb = renderer.render(stage.data)
-    return draw_overlay(scene_rgb, stage.view, Overlay.from_recording(window), config.style)
+    overlay = Overlay.from_recording(window)
+    return draw_overlay(scene_rgb, stage.view, overlay, config.style, title)
 
 
 def write_png(path: str | Path, image_rgb: np.ndarray) -> Path:

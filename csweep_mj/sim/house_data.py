@@ -66,9 +66,9 @@ from csweep_mj.core.world import (
     UNCERTAINTY_CHANNEL,
     telescoping_reward,
 )
-from csweep_mj.sim.house_env import HouseConfig, HouseWorld, mark_seen, sight_disk
+from csweep_mj.sim.house_env import HouseConfig, HouseError, HouseWorld, mark_seen, sight_disk
 from csweep_mj.sim.routes import Route, RouteAgent, check_route_inside
-from csweep_mj.sim.scene import Pose2D, Scene
+from csweep_mj.sim.scene import Pose2D, Scene, reset_scene
 
 DATA_FORMAT = "csweep_mj.house-transitions"
 DATA_VERSION = 1
@@ -248,16 +248,18 @@ def collect(
     check_route_inside(route, extent.contains, extent.describe())
     out = Path(out)
     world = HouseWorld(scene, config, event_instance=seed)
+    poses = [Pose2D(*(float(v) for v in p)) for p in cubicle_poses]
+    for pose in poses:  # every pose must fit before hours of driving start
+        _move_cubicle(world, pose)
     detections = _DetectionLog()
     world.observer = detections
     log = _Log()
     done_s, decisions, distance_m, failures = 0.0, 0, 0.0, 0
     segment = 0
     while done_s < duration_s - 1e-9:
-        pose = None
-        if cubicle_poses:
-            pose = Pose2D(*(float(v) for v in cubicle_poses[segment % len(cubicle_poses)]))
-            world.move_cubicle(pose)
+        pose = poses[segment % len(poses)] if poses else None
+        if pose is not None:
+            _move_cubicle(world, pose)
         length_s = min(move_every_s, duration_s - done_s)
         agent, obs, info = _start_segment(world, route, seed, segment, length_s)
         index = log.begin_segment(world.costmap.grid, (math.nan,) * 3 if pose is None else pose)
@@ -303,6 +305,13 @@ def collect(
         distance_m=distance_m,
         failures=failures,
     )
+
+
+def _move_cubicle(world: HouseWorld, pose: Pose2D) -> None:
+    """Moves the cubicle with the robot back at the scene's start (clear of every pose the
+    scene's start allows), so that a pose is refused only for what it overlaps itself."""
+    reset_scene(world.scene)
+    world.move_cubicle(pose)
 
 
 def _start_segment(
@@ -365,6 +374,18 @@ class HouseData:
     def alpha_per_s(self) -> float:
         """The uncertainty rate the states are built with."""
         return float(self.meta["world"]["alpha_per_s"])
+
+    @property
+    def house_config(self) -> HouseConfig:
+        """The house settings the data was collected with (cell size, noise, ...).
+
+        Raises:
+            HouseDataError: the metadata holds no valid settings.
+        """
+        try:
+            return HouseConfig.from_dict(self.meta["house_config"])
+        except (KeyError, HouseError) as error:
+            raise HouseDataError(f"{self.path} holds no valid house settings ({error})") from None
 
 
 _REQUIRED = (

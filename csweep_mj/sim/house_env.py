@@ -133,6 +133,22 @@ class HouseConfig:
                 f"{self.wheel_noise_correlation_s!r}"
             )
 
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> HouseConfig:
+        """The settings from ``dataclasses.asdict`` of one (as a data file's metadata holds them).
+
+        Raises:
+            HouseError: a name that is not a setting.
+        """
+        try:
+            nested = {
+                "costmap": CostmapConfig(**values.get("costmap", {})),
+                "pursuit": PursuitConfig(**values.get("pursuit", {})),
+            }
+            return cls(**{**values, **nested})
+        except TypeError as error:
+            raise HouseError(f"not house settings: {error}") from None
+
     @property
     def actuator_noise(self) -> bool:
         """Whether drives are noisy (wheel speeds or stops midway)."""

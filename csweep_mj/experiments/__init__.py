@@ -1,0 +1,1 @@
+"""Experiments built on the house: the paper's furniture experiment (``furniture``)."""
