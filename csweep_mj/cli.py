@@ -22,7 +22,9 @@ from typing import Any, NoReturn
 from csweep_mj import __version__
 
 EXIT_USAGE = 2
-BENCH_MODULES = ("grid", "training", "planner", "physics", "house", "costmap", "record")
+BENCH_MODULES = (
+    "grid", "training", "planner", "physics", "house", "house_training", "costmap", "record"
+)
 
 
 class UsageError(ValueError):
@@ -573,6 +575,7 @@ def _cmd_house_train(args: argparse.Namespace) -> int:
             ("patience", args.patience),
             ("threads", args.threads),
             ("learning_rate", args.learning_rate),
+            ("target_sync_steps", args.target_sync_steps),
         )
         if value is not None
     }
@@ -890,6 +893,9 @@ def build_parser() -> argparse.ArgumentParser:
     htr.add_argument("--eval-duration-s", type=_positive_float, default=None, help="s per eval")
     htr.add_argument("--patience", type=_positive_int, default=None, help="evals w/o progress")
     htr.add_argument("--learning-rate", type=_positive_float, default=None, help="Adam step")
+    htr.add_argument(
+        "--target-sync-steps", type=_positive_int, default=None, help="updates per target sync"
+    )
     htr.add_argument("--seed", type=_non_negative_int, default=0, help="training seed")
     htr.add_argument("--threads", type=_positive_int, default=None, help="CPU threads")
     htr.add_argument("--device", default="cpu", help="cpu or cuda")

@@ -56,10 +56,10 @@ def test_goals_near_cubicle_is_the_share_of_recorded_goals_within_3_m(
     recording = read_recording(path)
     start_s = 30.0
     goals = recording.goal_xy_m[recording.goal_t_s >= start_s - 1e-9]
-    near = np.hypot(goals[:, 0] - 3.0, goals[:, 1] - 3.0) <= NEAR_CUBICLE_M + 0.5 * 0.5 * math.sqrt(2)
-    far = np.hypot(goals[:, 0] - 3.0, goals[:, 1] - 3.0) <= NEAR_CUBICLE_M - 0.5 * 0.5 * math.sqrt(2)
-    # the recorded goal is the cell's centre up to half a cell: the share lies between the two
-    assert far.mean() <= row["goals_near_cubicle"] <= near.mean()
+    distance_m = np.hypot(goals[:, 0] - 3.0, goals[:, 1] - 3.0)
+    # the recorded goal is the goal cell's centre, where the tally measures from too
+    assert row["goals_near_cubicle"] == pytest.approx(np.mean(distance_m <= NEAR_CUBICLE_M))
+    assert 0 < row["goals_near_cubicle"] < 1
     assert len(goals) == row["decisions"]
 
 
