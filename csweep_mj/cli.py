@@ -594,6 +594,7 @@ def _cmd_house_train(args: argparse.Namespace) -> int:
             config,
             args.out,
             relabel_every_s=args.relabel_every_s,
+            online_steps=args.online_steps,
             command=" ".join(["csweep", *sys.argv[1:]]),
             progress=progress,
         )
@@ -887,6 +888,10 @@ def build_parser() -> argparse.ArgumentParser:
     htr.add_argument(
         "--relabel-every-s", type=_non_negative_float, default=0.0,
         help="also relabel a drive's sighting every this many s as an action (0: off)",
+    )
+    htr.add_argument(
+        "--online-steps", type=_non_negative_int, default=0,
+        help="then drive epsilon-greedily under physics for this many steps (0: off)",
     )
     htr.add_argument("--max-steps", type=_positive_int, default=None, help="update cap")
     htr.add_argument("--eval-interval", type=_positive_int, default=None, help="updates per eval")

@@ -244,3 +244,50 @@ def test_every_cubicle_pose_is_checked_before_the_drive_starts(tmp_path: Path) -
         collect(scene, route, [(-3.0, 3.0, 0.0), (0.0, 7.5, 0.0)], duration_s=3600, seed=0,
                 out=out, move_every_s=600)
     assert not out.exists()
+
+
+class _KillAfter:
+    """A progress sink that interrupts training at its n-th evaluation (a kill)."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+
+    def report(self, stats) -> None:
+        if stats.evaluated:
+            self.n -= 1
+            if self.n == 0:
+                raise KeyboardInterrupt
+
+
+def test_online_continuation_drives_stores_and_resumes_bit_for_bit(
+    tiny_data: Path, tmp_path: Path
+) -> None:
+    data = read_data(tiny_data)
+    config = RLearningConfig(
+        world=HouseWorldSpec(scene=str(TINY_ROOM)), max_steps=50, eval_interval_steps=50,
+        eval_duration_s=20, learning_starts=32, decisions_per_reset=25, threads=1,
+    )
+    whole = train_house(data, config, tmp_path / "whole.pt", online_steps=100)
+    # the offline phase stops at max_steps (50), the online phase runs 100 steps more
+    assert whole.steps == 150 and [e.step for e in whole.evaluations] == [50, 100, 150]
+    offline = train_house(data, config, tmp_path / "offline.pt")
+    assert offline.steps == 50
+    state = torch.load(tmp_path / "whole.pt.resume", weights_only=True)
+    assert state["online_from_step"] == 50
+    assert len(state["online_data"]["action"]) == 100  # one stored transition per online step
+    assert len(state["online_data"]["robot"]) == 100 + 4  # and a start state per segment
+
+    with pytest.raises(KeyboardInterrupt):  # killed after the first online evaluation
+        train_house(data, config, tmp_path / "broken.pt", online_steps=100,
+                    progress=_KillAfter(2))
+    resumed = train_house(data, config, tmp_path / "broken.pt", online_steps=100)
+    assert resumed.resumed_from_step == 100
+    assert resumed.evaluations == whole.evaluations
+    assert torch.equal(
+        load_policy(tmp_path / "broken.pt").params, load_policy(tmp_path / "whole.pt").params
+    )
+    # another number of online steps is another command: its resume state is refused
+    from csweep_mj.agents.errors import RLearningError
+
+    with pytest.raises(RLearningError, match="another training command"):
+        train_house(data, config, tmp_path / "broken.pt", online_steps=200)

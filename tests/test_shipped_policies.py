@@ -54,3 +54,57 @@ def test_shipped_policy_refuses_a_world_with_other_channels():
     world = make_gridworld("person", 1, 0, person_channel=True)
     with pytest.raises(CheckpointMismatchError, match="channels"):
         make_agent("dps-max", world, seed=0, policy=policy)
+
+
+HOUSE_POLICIES = {
+    "empty_room_dependent": "empty_room_cubicle.xml",
+    "empty_room_independent": "empty_room_fixed_sources.xml",
+    "house_dependent": "house_default.xml",
+}
+
+
+@pytest.mark.parametrize("name", sorted(HOUSE_POLICIES))
+def test_every_house_policy_has_a_card_with_its_commands_and_fits_its_scene_only(name):
+    from csweep_mj.agents.checkpoint import check_fits
+    from csweep_mj.paths import SCENES_DIR
+    from csweep_mj.sim.house_data import read_data
+    from csweep_mj.sim.house_env import HouseWorld
+    from csweep_mj.sim.scene import load_scene
+
+    policy = POLICIES_DIR / "house" / f"{name}.pt"
+    card = policy.with_suffix(".md").read_text()
+    for command in ("csweep house collect", "csweep house train", "csweep house furniture"):
+        assert command in card, command
+    metadata = load_policy(policy).metadata
+    shown = " ".join(card.replace("\\\n", " ").replace(".venv/bin/", "").split())
+    assert metadata.command.startswith("csweep house train") and metadata.command in shown
+    assert metadata.world_details["scene"] == HOUSE_POLICIES[name]
+    # the data it was trained on is shipped beside it, and is the data the policy names
+    data = read_data(POLICIES_DIR / "house" / "data" / f"{name}.npz")
+    assert metadata.world_details["data"]["file"] == f"{name}.npz"
+    house = data.house_config
+    assert house.actuator_noise  # trained with noisy drives on
+    moved = (-11.0, 4.0, -1.5) if name.startswith("house") else (0.5, -0.5, 1.0)
+    scene = load_scene(SCENES_DIR / HOUSE_POLICIES[name], cubicle_pose=moved)
+    check_fits(metadata, HouseWorld(scene, house))  # a moved cubicle fits
+    other = "house_default.xml" if name.startswith("empty") else "empty_room_cubicle.xml"
+    with pytest.raises(CheckpointMismatchError):
+        check_fits(metadata, HouseWorld(load_scene(SCENES_DIR / other), house))
+
+
+def test_the_demo_prints_the_table_and_writes_the_recordings_and_figure_4():
+    import subprocess
+    import sys
+
+    from csweep_mj.paths import RECORDINGS_DIR
+
+    done = subprocess.run(
+        [sys.executable, "-m", "csweep_mj.cli", "demo", "--house-s", "20", "--workers", "2"],
+        capture_output=True, text=True, check=True, timeout=600,
+    )
+    out = RECORDINGS_DIR / "demo"
+    assert "| pose | seen | agent | DPS |" in done.stdout
+    assert done.stdout.count("| dps-max |") == 3 and "| no | dps-max |" in done.stdout
+    assert str(out / "figure4.png") in done.stdout
+    assert len(list((out / "runs").glob("*.mcap"))) == 9
+    assert (out / "figure4.png").stat().st_size > 0 and (out / "results.json").is_file()

@@ -8,6 +8,15 @@ evaluated in the evaluation worlds (under physics in the house) for ``eval_durat
 from seeded random starts; the best mean DPS's weights are written to the policy file, and
 training stops after ``patience`` evaluations without a better one, or at ``max_steps``.
 
+Online continuation (``online_steps``, the issue's option beyond the paper's protocol): once the
+offline stopping rule ends the first phase, Algorithm 1 goes on *with* lines 5-6 for
+``online_steps`` more steps: the greedy policy of the current weights drives the online worlds
+epsilon-greedily (``epsilon_end``), one decision per update, the world reset every
+``decisions_per_reset`` decisions to a seeded random start in the next online world (the data's
+cubicle poses in turn), each new transition stored beside the data. Evaluations, the kept best
+weights and the resume file go on as before; the resume file then also holds the transitions
+driven so far (not the data's).
+
 Resume: the whole training state (weights, target weights, Adam's moments, rho, the random
 stream, the evaluation history) is written atomically to ``<policy>.resume`` after every
 evaluation, with the data's SHA-256; the same command started again continues from there and
@@ -45,12 +54,16 @@ from csweep_mj.agents.trainer import Evaluation, RLearningConfig, TrainResult
 from csweep_mj.core.evaluation import evaluate
 
 OFFLINE_RESUME_FORMAT = "csweep_mj.offline-r-learning-resume"
-OFFLINE_RESUME_VERSION = 1
-_DRAW_STREAM, _EVAL_STREAM = 0x0FF1, 0xE7A
+OFFLINE_RESUME_VERSION = 2
+_DRAW_STREAM, _EVAL_STREAM, _EXPLORE_STREAM, _START_STREAM = 0x0FF1, 0xE7A, 0xE4B, 0x57A
 
 
 def _eval_seed(seed: int, evaluation: int, world: int) -> int:
     return int(np.random.SeedSequence([seed, _EVAL_STREAM, evaluation, world]).generate_state(1)[0])
+
+
+def _start_seed(seed: int, segment: int) -> int:
+    return int(np.random.SeedSequence([seed, _START_STREAM, segment]).generate_state(1)[0])
 
 
 class OfflineTrainer:
@@ -66,6 +79,9 @@ class OfflineTrainer:
         data_details: how the data was made (recorded in the policy metadata).
         command: the exact command line.
         progress: where progress goes, or None.
+        online_worlds: the worlds driven in the online phase (needed when ``online_steps``).
+        online_steps: steps of the online phase (0: none); ``buffer`` needs room for them
+            (``ReplayBuffer.from_arrays``'s spare transitions and states).
     """
 
     def __init__(
@@ -79,9 +95,13 @@ class OfflineTrainer:
         data_details: dict[str, Any] | None = None,
         command: str = "",
         progress: Progress | None = None,
+        online_worlds: Sequence[Any] = (),
+        online_steps: int = 0,
     ) -> None:
         if len(buffer) == 0:
             raise RLearningError("the data holds no transition to learn from")
+        if online_steps < 0 or (online_steps and not online_worlds):
+            raise RLearningError("online steps must be >= 0 and need worlds to drive in")
         if not eval_worlds:
             raise RLearningError("offline training needs at least one evaluation world")
         self.config = config
@@ -120,6 +140,13 @@ class OfflineTrainer:
         self.best_step = 0
         self.evals_since_best = 0
         self.resumed_from_step: int | None = None
+        self.online_worlds = list(online_worlds)
+        self.online_steps = online_steps
+        self.online_from_step: int | None = None
+        """The step the online phase started at (None: still offline)."""
+        self.explore_rng = np.random.default_rng([config.seed, _EXPLORE_STREAM])
+        self._data_sizes = buffer.sizes
+        self._online: tuple[Any, np.ndarray, dict[str, Any]] | None = None
         self._arrays = ReplayBatch.empty(
             (1, config.batch_size), buffer.channels, buffer.grid_shape
         )
@@ -136,6 +163,32 @@ class OfflineTrainer:
         )
         self.rho = result.rho
 
+    def online_step(self) -> None:
+        """One online step: lines 5-6 in the current online world (a new segment every
+        ``decisions_per_reset`` steps), then ``update``."""
+        cfg = self.config
+        assert self.online_from_step is not None
+        done = self.step - self.online_from_step
+        if done % cfg.decisions_per_reset == 0:
+            segment = done // cfg.decisions_per_reset
+            world = self.online_worlds[segment % len(self.online_worlds)]
+            obs, info = world.reset(seed=_start_seed(cfg.seed, segment))
+            self.buffer.begin(obs, info["action_mask"])
+            self._online = (world, obs, info)
+        assert self._online is not None
+        world, obs, info = self._online
+        if self.explore_rng.random() < cfg.epsilon_end:
+            valid = np.flatnonzero(info["action_mask"])
+            action = int(valid[self.explore_rng.integers(valid.size)])
+        else:
+            action = DpsMaxAgent(self.net, self.net.params.detach()).act(obs, info)
+        obs, reward, _, _, info = world.step(action)
+        self.buffer.add(
+            action, reward, info["detections"], info["duration_s"], obs, info["action_mask"]
+        )
+        self._online = (world, obs, info)
+        self.update()
+
     def run(self) -> TrainResult:
         """Trains to the stopping rule (resuming a killed run first); returns how it ended."""
         cfg = self.config
@@ -149,11 +202,16 @@ class OfflineTrainer:
             while not finished:
                 next_eval = (self.step // cfg.eval_interval_steps + 1) * cfg.eval_interval_steps
                 while self.step < next_eval:
-                    self.update()
+                    if self.online_from_step is None:
+                        self.update()
+                    else:
+                        self.online_step()
                     if self.step % cfg.report_every_steps == 0 and self.step < next_eval:
                         last = self._report(last, evaluated=False)
                 self._evaluate()
                 finished = self._finished()
+                if finished and self.online_from_step is None and self.online_steps > 0:
+                    self.online_from_step, finished = self.step, False
                 self._save_resume(finished)
                 last = self._report(last, evaluated=True)
         finally:
@@ -169,6 +227,8 @@ class OfflineTrainer:
         )
 
     def _finished(self) -> bool:
+        if self.online_from_step is not None:
+            return self.step >= self.online_from_step + self.online_steps
         return self.evals_since_best >= self.config.patience or self.step >= self.config.max_steps
 
     def greedy_dps(self, evaluation: int) -> float:
@@ -195,7 +255,8 @@ class OfflineTrainer:
     def _metadata(self, dps: float, rho: float) -> PolicyMetadata:
         details = {
             **self.config.world.details(self.eval_worlds[0]),
-            "training": "offline",
+            "training": "offline" if self.online_from_step is None else "offline, then online",
+            "online_from_step": self.online_from_step,
             "data_sha256": self.data_sha256,
             "data": self.data_details,
             "transitions": len(self.buffer),
@@ -231,7 +292,8 @@ class OfflineTrainer:
     # -- resume after a kill ----------------------------------------------------------------------
 
     def _config_json(self) -> str:
-        return json.dumps(asdict(self.config), sort_keys=True, default=str)
+        settings = {**asdict(self.config), "online_steps": self.online_steps}
+        return json.dumps(settings, sort_keys=True, default=str)
 
     def _save_resume(self, finished: bool) -> None:
         adam = self.optimizer.state.get(self.net.params)
@@ -257,6 +319,11 @@ class OfflineTrainer:
                 "best_step": self.best_step,
                 "evals_since_best": self.evals_since_best,
                 "finished": finished,
+                "online_from_step": self.online_from_step,
+                "explore_rng": json.dumps(self.explore_rng.bit_generator.state),
+                "online_data": None
+                if self.online_from_step is None
+                else self.buffer.suffix_state(self._data_sizes),
             },
             self.resume_path,
         )
@@ -300,6 +367,10 @@ class OfflineTrainer:
             self.best_dps = float(state["best_dps"])
             self.best_step = int(state["best_step"])
             self.evals_since_best = int(state["evals_since_best"])
+            self.online_from_step = state["online_from_step"]
+            self.explore_rng.bit_generator.state = json.loads(state["explore_rng"])
+            if state["online_data"] is not None:
+                self.buffer.load_suffix_state(state["online_data"])
         except KeyError as exc:
             raise RLearningError(f"resume state {path} lacks {exc}; delete it") from None
         self.resumed_from_step = self.step

@@ -155,8 +155,11 @@ class ReplayBuffer:
         reward: np.ndarray,
         detections: np.ndarray,
         duration_s: np.ndarray,
+        spare_transitions: int = 0,
+        spare_states: int = 0,
     ) -> ReplayBuffer:
-        """A buffer holding exactly the given states and transitions (data collected before).
+        """A buffer holding the given states and transitions (data collected before), with room
+        for ``spare_transitions`` more (and ``spare_states`` more states) added later.
 
         Transitions need not form one chain: several may leave one state (relabelled data).
 
@@ -169,6 +172,8 @@ class ReplayBuffer:
             dynamic: (N, C - 2, H*W) the states' other channels (float32 or float16).
             obs_id, next_id: (T,) each transition's state and next state.
             action, reward, detections, duration_s: (T,) the transitions' outcomes.
+            spare_transitions: room for transitions ``add`` stores later (online data).
+            spare_states: room for their states (one per ``add`` and one per ``begin``).
 
         Raises:
             RLearningError: arrays of inconsistent shapes, or an index out of range.
@@ -189,29 +194,98 @@ class ReplayBuffer:
         )
         if not ids_ok:
             raise RLearningError("transitions name states, cells or static grids out of range")
-        buffer = cls(n, grid_shape, dynamic.shape[1] + 2, max(n_states, 2), dynamic.dtype.type)
-        buffer._dynamic = np.ascontiguousarray(dynamic)
-        buffer._static_id = np.ascontiguousarray(static_id, dtype=np.int32)
-        buffer._robot = np.ascontiguousarray(robot, dtype=np.int32)
+        buffer = cls(
+            n + spare_transitions,
+            grid_shape,
+            dynamic.shape[1] + 2,
+            max(n_states + spare_states, 2),
+            dynamic.dtype.type,
+        )
+        buffer._dynamic[:n_states] = dynamic
+        buffer._static_id[:n_states] = static_id
+        buffer._robot[:n_states] = robot
         buffer._static_obstacles = np.ascontiguousarray(static_obstacles, dtype=np.float32)
         buffer._static_free = np.ascontiguousarray(static_free, dtype=bool)
-        buffer._static_keys = {
-            o.tobytes() + f.tobytes(): i
-            for i, (o, f) in enumerate(
-                zip(buffer._static_obstacles, buffer._static_free, strict=True)
-            )
-        }
-        for name, values, dtype in (
-            ("obs_id", obs_id, np.int64),
-            ("next_id", next_id, np.int64),
-            ("action", action, np.int64),
-            ("reward", reward, np.float32),
-            ("detections", detections, np.float32),
-            ("duration", duration_s, np.float32),
+        buffer._index_static()
+        for name, values in (
+            ("obs_id", obs_id),
+            ("next_id", next_id),
+            ("action", action),
+            ("reward", reward),
+            ("detections", detections),
+            ("duration", duration_s),
         ):
-            setattr(buffer, f"_{name}", np.ascontiguousarray(values, dtype=dtype))
+            getattr(buffer, f"_{name}")[:n] = values
         buffer._n_obs, buffer._n_transitions = n_states, n
         return buffer
+
+    def _index_static(self) -> None:
+        """Rebuilds the lookup of static parts (obstacle grid and mask) by their bytes."""
+        self._static_keys = {
+            obstacles.tobytes() + free.tobytes(): i
+            for i, (obstacles, free) in enumerate(
+                zip(self._static_obstacles, self._static_free, strict=True)
+            )
+        }
+
+    @property
+    def sizes(self) -> tuple[int, int]:
+        """(states, transitions) stored so far, counting any overwritten."""
+        return self._n_obs, self._n_transitions
+
+    def suffix_state(self, sizes: tuple[int, int]) -> dict[str, Any]:
+        """What was stored after the buffer held ``sizes`` (``sizes`` then), for a resume file
+        that need not repeat the rest; nothing may have been overwritten since.
+
+        Raises:
+            RLearningError: the buffer has wrapped around, or holds less than ``sizes``.
+        """
+        n_obs, n_transitions = sizes
+        if self._n_obs > self.obs_capacity or self._n_transitions > self.capacity:
+            raise RLearningError("the replay buffer has wrapped around: no suffix to save")
+        if n_obs > self._n_obs or n_transitions > self._n_transitions:
+            raise RLearningError("the replay buffer holds less than the suffix's start")
+        suffix = {
+            name: torch.from_numpy(getattr(self, f"_{name}")[start : end].copy())
+            for names, start, end in (
+                (("dynamic", "static_id", "robot"), n_obs, self._n_obs),
+                (_TRANSITION_ARRAYS, n_transitions, self._n_transitions),
+            )
+            for name in names
+        }
+        return {
+            **suffix,
+            "static_obstacles": torch.from_numpy(self._static_obstacles.copy()),
+            "static_free": torch.from_numpy(self._static_free.copy()),
+            "counters": torch.tensor([n_obs, n_transitions, self._current]),
+        }
+
+    def load_suffix_state(self, state: dict[str, Any]) -> None:
+        """Adds ``suffix_state`` output to a buffer that holds what that buffer held first.
+
+        Raises:
+            RLearningError: the buffer holds something else, or the suffix does not fit.
+        """
+        n_obs, n_transitions, current = (int(v) for v in state["counters"].tolist())
+        if (n_obs, n_transitions) != self.sizes:
+            raise RLearningError(
+                f"the resume state's replay data starts after {n_obs} states and "
+                f"{n_transitions} transitions, the buffer holds {self.sizes}"
+            )
+        added_obs, added = len(state["robot"]), len(state["action"])
+        if n_obs + added_obs > self.obs_capacity or n_transitions + added > self.capacity:
+            raise RLearningError("the resume state's replay data does not fit the buffer")
+        for names, start, count in (
+            (("dynamic", "static_id", "robot"), n_obs, added_obs),
+            (_TRANSITION_ARRAYS, n_transitions, added),
+        ):
+            for name in names:
+                getattr(self, f"_{name}")[start : start + count] = state[name].numpy()
+        self._static_obstacles = state["static_obstacles"].numpy().copy()
+        self._static_free = state["static_free"].numpy().copy()
+        self._index_static()
+        self._n_obs, self._n_transitions = n_obs + added_obs, n_transitions + added
+        self._current = current
 
     def __len__(self) -> int:
         """Transitions that can be drawn."""
@@ -386,16 +460,13 @@ class ReplayBuffer:
             or not np.all((self._robot >= 0) & (self._robot < n_cells))
         ):
             raise RLearningError("resume state's replay buffer is inconsistent")
-        self._static_keys = {
-            obstacles.tobytes() + free.tobytes(): i
-            for i, (obstacles, free) in enumerate(
-                zip(self._static_obstacles, self._static_free, strict=True)
-            )
-        }
+        self._index_static()
         self._n_obs, self._n_transitions, self._tail, self._current = (
             int(v) for v in state["counters"].tolist()
         )
 
+
+_TRANSITION_ARRAYS = ("obs_id", "next_id", "action", "reward", "detections", "duration")
 
 _BUFFER_ARRAYS = (
     "dynamic",

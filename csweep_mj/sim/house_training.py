@@ -59,9 +59,14 @@ class HouseWorldSpec:
 
 
 def replay_from_data(
-    data: HouseData, relabel_every_s: float = 0.0, replay_dtype: str = "float16"
+    data: HouseData,
+    relabel_every_s: float = 0.0,
+    replay_dtype: str = "float16",
+    spare_transitions: int = 0,
+    spare_states: int = 0,
 ) -> ReplayBuffer:
-    """The data's transitions (``load_transitions``) in a replay buffer holding all of them."""
+    """The data's transitions (``load_transitions``) in a replay buffer holding all of them,
+    with room for ``spare_transitions`` more (and their ``spare_states``) driven online."""
     t = load_transitions(data, relabel_every_s, REPLAY_DTYPES[replay_dtype])
     # The buffer's static part of a state is its (obstacle grid, action mask) pair.
     pairs, static_id = np.unique(
@@ -80,6 +85,8 @@ def replay_from_data(
         reward=t.reward,
         detections=t.detections,
         duration_s=t.duration_s,
+        spare_transitions=spare_transitions,
+        spare_states=spare_states,
     )
 
 
@@ -89,34 +96,42 @@ def train_house(
     policy_path: str | Path,
     *,
     relabel_every_s: float = 0.0,
+    online_steps: int = 0,
     command: str = "",
     progress: Progress | None = None,
 ) -> TrainResult:
     """Trains a house policy off-policy from ``data`` (``csweep_mj.agents.offline``).
 
     The greedy evaluations run in ``config.world``'s scene with the cubicle at each pose of the
-    data (one evaluation world per pose), and their mean DPS picks the kept weights.
+    data (one evaluation world per pose), and their mean DPS picks the kept weights. With
+    ``online_steps``, training then goes on driving epsilon-greedily under physics, the cubicle
+    at the data's poses in turn (worlds of their own, built like the evaluation worlds).
 
     Args:
         data: the route data.
         config: the settings; ``config.world`` must be a ``HouseWorldSpec``.
         policy_path: the policy file to write.
         relabel_every_s: relabel a sighting of a drive every this many seconds (0: none).
+        online_steps: steps of online continuation after the offline phase (0: none).
         command: the exact command line.
         progress: where progress goes, or None.
     """
     spec = config.world
     poses = [tuple(float(v) for v in p) for p in data.meta["cubicle_poses"]] or [spec.cubicle]
-    eval_worlds = [
-        HouseWorldSpec(spec.scene, pose, spec.house, spec.event_instance).make() for pose in poses
-    ]
-    buffer = replay_from_data(data, relabel_every_s, config.replay_dtype)
+    specs = [HouseWorldSpec(spec.scene, pose, spec.house, spec.event_instance) for pose in poses]
+    eval_worlds = [s.make() for s in specs]
+    online_worlds = [s.make() for s in specs] if online_steps else []
+    resets = online_steps // config.decisions_per_reset + 1
+    buffer = replay_from_data(
+        data, relabel_every_s, config.replay_dtype, online_steps, online_steps + resets
+    )
     details = {
         "file": data.path.name,
         "route": Path(data.meta["route"]).name,
         "cubicle_poses": data.meta["cubicle_poses"],
         "duration_s": data.meta["duration_s"],
         "relabel_every_s": relabel_every_s,
+        "online_steps": online_steps,
         "decisions": int(np.count_nonzero(data.arrays["decision_action"] >= 0)),
     }
     return OfflineTrainer(
@@ -128,4 +143,6 @@ def train_house(
         data_details=details,
         command=command,
         progress=progress,
+        online_worlds=online_worlds,
+        online_steps=online_steps,
     ).run()
