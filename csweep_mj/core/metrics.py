@@ -45,15 +45,21 @@ class MetricsLedger:
 
     DPS counts every detection made after ``start_s``; ADT averages the events that occurred
     after ``start_s`` (events pending from before the window count as detections when seen, but
-    not in ADT, since their occurrence lies outside the window).
+    not in ADT, since their occurrence lies outside the window). After ``start_window`` "after"
+    is strict: a world starts the window at the time it has reached, so an event at exactly
+    ``start_s`` was recorded before the window began and belongs to the time before it. A fresh
+    ledger's window holds its start instant too.
     """
 
-    def __init__(self, start_s: float = 0.0) -> None:
-        self.start_window(start_s)
+    def __init__(self) -> None:
+        self.start_window(0.0)
+        self._from_s = -math.inf  # a fresh ledger's window holds time 0 too
 
     def start_window(self, start_s: float) -> None:
         """Starts measuring at ``start_s``: counts reset, events already pending left out of ADT."""
         self.start_s = float(start_s)
+        self._from_s = self.start_s
+        """Events and detections count when strictly later than this."""
         self.n_occurred = 0
         self.n_detected = 0
         self.occurred_at: Counter[int] = Counter()
@@ -67,7 +73,7 @@ class MetricsLedger:
 
     def occurred(self, occurred_s: float, cell: int = -1) -> None:
         """Records that an event occurred (in ``cell``, -1 when not told)."""
-        if occurred_s >= self.start_s:
+        if occurred_s > self._from_s:
             self.n_occurred += 1
             self.occurred_at[cell] += 1
             self._n_pending += 1
@@ -76,19 +82,19 @@ class MetricsLedger:
     def detected(self, occurred_s: float, seen_s: float, cell: int = -1) -> None:
         """Records that an event (in ``cell``) that occurred at ``occurred_s`` was seen at
         ``seen_s``."""
-        if seen_s >= self.start_s:
+        if seen_s > self._from_s:
             self.n_detected += 1
             self.detected_at[cell] += 1
         self._close(occurred_s, seen_s)
 
     def vanished(self, occurred_s: float, vanished_s: float) -> None:
         """Records that an undetected event vanished at ``vanished_s``."""
-        if occurred_s >= self.start_s:
+        if occurred_s > self._from_s:
             self.n_vanished += 1
         self._close(occurred_s, vanished_s)
 
     def _close(self, occurred_s: float, end_s: float) -> None:
-        if occurred_s >= self.start_s:
+        if occurred_s > self._from_s:
             self._n_pending -= 1
             self._sum_pending_occurred_s -= occurred_s
             self._sum_closed_delay_s += end_s - occurred_s
