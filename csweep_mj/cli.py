@@ -706,7 +706,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     choose_gl_backend()  # the record rows render offscreen: pick the backend before mujoco loads
     rows = []
     for name in BENCH_MODULES:
-        if args.only and not any(name.startswith(o) or o.startswith(name) for o in args.only):
+        heads = [o.split(".")[0] for o in args.only]  # a row prefix names its module's rows
+        if args.only and not any(name.startswith(h) or h.startswith(name) for h in heads):
             continue
         module = importlib.import_module(f"csweep_mj.benchmarks.{name}")
         for row in module.rows(quick=args.quick):
