@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from kill_after import KillAfter
 
 from csweep_mj.agents.checkpoint import CheckpointMismatchError, check_fits, load_policy
 from csweep_mj.agents.trainer import RLearningConfig
@@ -246,19 +247,6 @@ def test_every_cubicle_pose_is_checked_before_the_drive_starts(tmp_path: Path) -
     assert not out.exists()
 
 
-class _KillAfter:
-    """A progress sink that interrupts training at its n-th evaluation (a kill)."""
-
-    def __init__(self, n: int) -> None:
-        self.n = n
-
-    def report(self, stats) -> None:
-        if stats.evaluated:
-            self.n -= 1
-            if self.n == 0:
-                raise KeyboardInterrupt
-
-
 def test_online_continuation_drives_stores_and_resumes_bit_for_bit(
     tiny_data: Path, tmp_path: Path
 ) -> None:
@@ -279,7 +267,7 @@ def test_online_continuation_drives_stores_and_resumes_bit_for_bit(
 
     with pytest.raises(KeyboardInterrupt):  # killed after the first online evaluation
         train_house(data, config, tmp_path / "broken.pt", online_steps=100,
-                    progress=_KillAfter(2))
+                    progress=KillAfter(2))
     resumed = train_house(data, config, tmp_path / "broken.pt", online_steps=100)
     assert resumed.resumed_from_step == 100
     assert resumed.evaluations == whole.evaluations

@@ -10,6 +10,7 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from kill_after import KillAfter
 
 from csweep_mj.agents import _replay_kernels
 from csweep_mj.agents.checkpoint import load_policy
@@ -465,19 +466,6 @@ def test_training_on_a_tiny_map_learns_to_go_to_its_one_periodic_event(tmp_path,
     assert meta.eval_dps == result.best_dps
 
 
-class _KillAfter:
-    """A progress sink that raises after ``n`` evaluations, as a kill would stop the run."""
-
-    def __init__(self, n: int) -> None:
-        self.n = n
-
-    def report(self, stats: ProgressStats) -> None:
-        if stats.evaluated:
-            self.n -= 1
-            if self.n == 0:
-                raise KeyboardInterrupt
-
-
 def test_a_killed_run_resumes_and_ends_bit_for_bit_like_an_unbroken_run(tmp_path):
     config = _tiny_config(
         tmp_path,
@@ -489,7 +477,7 @@ def test_a_killed_run_resumes_and_ends_bit_for_bit_like_an_unbroken_run(tmp_path
     )
     whole = train(config, tmp_path / "whole.pt")
     with pytest.raises(KeyboardInterrupt):
-        train(config, tmp_path / "broken.pt", progress=_KillAfter(2))
+        train(config, tmp_path / "broken.pt", progress=KillAfter(2))
     assert (tmp_path / "broken.pt.resume").exists()
     resumed = train(config, tmp_path / "broken.pt")
     assert resumed.resumed_from_step == 200 and whole.resumed_from_step is None
@@ -498,7 +486,7 @@ def test_a_killed_run_resumes_and_ends_bit_for_bit_like_an_unbroken_run(tmp_path
         load_policy(tmp_path / "broken.pt").params, load_policy(tmp_path / "whole.pt").params
     )
     with pytest.raises(KeyboardInterrupt):
-        train(config, tmp_path / "again.pt", progress=_KillAfter(1))
+        train(config, tmp_path / "again.pt", progress=KillAfter(1))
     with pytest.raises(RLearningError, match="another training command"):
         train(dataclasses.replace(config, seed=9), tmp_path / "again.pt")
 
