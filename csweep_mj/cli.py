@@ -524,9 +524,28 @@ def _cmd_house_collect(args: argparse.Namespace) -> int:
     from csweep_mj.sim.routes import load_route
 
     _check_new_output(args.out, ".npz")
+    if args.record is not None:
+        _check_new_output(args.record, ".mcap")
     route = load_route(args.route)
     scene = _load_scene(args)
-    with _sim_progress(args.duration_s, "collect") as advance:
+    command = " ".join(["csweep", *sys.argv[1:]])
+    with contextlib.ExitStack() as stack:
+        observer = None
+        if args.record is not None:
+            from csweep_mj.record.house_recording import open_house_recording
+
+            observer = stack.enter_context(
+                open_house_recording(
+                    args.record,
+                    scene,
+                    scene_file=args.scene,
+                    agent=f"route:{args.route.name}",
+                    policy=None,
+                    seed=args.seed,
+                    command=command,
+                )
+            )
+        advance = stack.enter_context(_sim_progress(args.duration_s, "collect"))
         summary = collect(
             scene,
             route,
@@ -536,9 +555,12 @@ def _cmd_house_collect(args: argparse.Namespace) -> int:
             out=args.out,
             move_every_s=args.move_every_s,
             config=_house_config(args),
-            command=" ".join(["csweep", *sys.argv[1:]]),
+            command=command,
             progress=advance,
+            observer=observer,
         )
+    if args.record is not None:
+        print(f"recorded {args.record}", file=sys.stderr)
     print(f"wrote {args.out}", file=sys.stderr)
     _print_result({"data": str(args.out), **dataclasses.asdict(summary)}, args.json)
     return 0
@@ -878,6 +900,7 @@ def build_parser() -> argparse.ArgumentParser:
     col.add_argument("--seed", type=_non_negative_int, default=0, help="run seed")
     _add_house_config_args(col)
     col.add_argument("--out", type=Path, required=True, help="data file (.npz)")
+    col.add_argument("--record", type=Path, default=None, help="also write the drive as MCAP")
     col.add_argument("--json", action="store_true", help="print one JSON object")
     col.set_defaults(func=_cmd_house_collect)
 

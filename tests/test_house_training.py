@@ -279,3 +279,29 @@ def test_online_continuation_drives_stores_and_resumes_bit_for_bit(
 
     with pytest.raises(RLearningError, match="another training command"):
         train_house(data, config, tmp_path / "broken.pt", online_steps=200)
+
+
+def test_collect_records_every_segment_on_one_clock(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from csweep_mj.record.reader import read_recording
+
+    data, mcap = tmp_path / "d.npz", tmp_path / "d.mcap"
+    subprocess.run(
+        [sys.executable, "-m", "csweep_mj.cli", "house", "collect", "--scene",
+         str(SCENES_DIR / "empty_room_cubicle.xml"), "--route",
+         str(ROUTES_DIR / "empty_room_lawnmower.json"), "--cubicle-poses=-3,3,0;3,3,90",
+         "--duration-s", "120", "--move-every-s", "60", "--resolution-m", "0.5",
+         "--out", str(data), "--record", str(mcap)],
+        check=True, capture_output=True, timeout=300,
+    )
+    recording = read_recording(mcap)
+    # two segments of 60 s, one after the other: times keep rising, a costmap per segment
+    assert recording.pose_t_s[0] == 0.0 and recording.pose_t_s[-1] == pytest.approx(120.0)
+    assert np.all(np.diff(recording.pose_t_s) > 0)
+    assert [c.t_s for c in recording.costmaps] == pytest.approx([0.0, 60.0])
+    assert not np.array_equal(recording.costmaps[0].grid, recording.costmaps[1].grid)
+    # the recorded goals are the data's decisions
+    decisions = read_data(data).arrays["decision_action"]
+    assert len(recording.goal_t_s) == int(np.count_nonzero(decisions >= 0))

@@ -62,6 +62,9 @@ def scene_primitives(world: HouseWorld) -> list[ScenePrimitive]:
 class HouseRecorder:
     """Logs a house run to an open ``RunRecorder`` (set it as ``world.observer``).
 
+    Several runs (resets) in one recording follow each other on one clock: a run's times are
+    offset by the end of the run before it (``house collect``'s segments).
+
     Args:
         recorder: the open recorder.
         camera_px: side of the ``/camera/top`` images (rendered at the recorder's camera rate;
@@ -75,6 +78,10 @@ class HouseRecorder:
         self._sources_xy = np.zeros((0, 2))
         self._world: HouseWorld | None = None
         self._camera: Any = None
+        self._offset_s = 0.0
+        """Where this run's time 0 lies on the recording's clock."""
+        self._run_end_s = 0.0
+        """The latest time of this run logged so far (its own clock)."""
 
     def close(self) -> None:
         """Frees the camera's OpenGL context (the recorder is closed by its owner)."""
@@ -94,11 +101,13 @@ class HouseRecorder:
 
     def on_reset(self, world: HouseWorld) -> None:
         """Logs the costmap, the scene and the sources at the start of the run."""
-        self._world = world
-        if self._camera is None and self.recorder.camera_due(world.time_s):
+        if self._world is not None:  # a run before this one: this one starts where it ended
+            self._offset_s += self._run_end_s
+        self._world, self._run_end_s = world, 0.0
+        t_s = self._offset_s + world.time_s
+        if self._camera is None and self.recorder.camera_due(t_s):
             self._open_camera(world)
         costmap = world.costmap
-        t_s = world.time_s
         self.recorder.log_costmap(t_s, costmap.grid, costmap.origin_xy_m, costmap.resolution_m)
         self._sources_xy = world.source_positions_m
         sources = [
@@ -110,6 +119,8 @@ class HouseRecorder:
 
     def on_tick(self, t_s: float, pose: tuple[float, float, float]) -> None:
         """Logs the pose, and a top-down image when one is due (the recorder keeps the rates)."""
+        self._run_end_s = max(self._run_end_s, t_s)
+        t_s += self._offset_s
         self.recorder.log_pose(t_s, *pose)
         if self._camera is not None and self.recorder.camera_due(t_s):
             import cv2
@@ -128,6 +139,7 @@ class HouseRecorder:
         plan_xy_m: np.ndarray | None,
     ) -> None:
         """Logs the goal and, when the robot drives, its plan."""
+        t_s += self._offset_s
         self.recorder.log_goal(t_s, goal_cell, goal_xy_m, None)
         if plan_xy_m is not None:
             self.recorder.log_plan(t_s, plan_xy_m)
@@ -135,10 +147,10 @@ class HouseRecorder:
     def on_detection(self, t_s: float, source: int, occurred_s: float) -> None:
         """Logs one detected event."""
         self.recorder.log_detection(
-            t_s,
+            self._offset_s + t_s,
             event_id=self._n_detections,
             source_id=source,
-            occurred_s=occurred_s,
+            occurred_s=self._offset_s + occurred_s,
             xy_m=self._sources_xy[source],
         )
         self._n_detections += 1
@@ -148,7 +160,7 @@ class HouseRecorder:
         t_s = world.time_s
         adt = world.metrics.adt(t_s)
         self.recorder.log_metrics(
-            t_s,
+            self._offset_s + t_s,
             dps=world.metrics.dps(t_s) if t_s > world.metrics.start_s else 0.0,
             adt_s=None if math.isnan(adt) else adt,
             detections_total=int(info["detections_total"]),

@@ -66,7 +66,14 @@ from csweep_mj.core.world import (
     UNCERTAINTY_CHANNEL,
     telescoping_reward,
 )
-from csweep_mj.sim.house_env import HouseConfig, HouseError, HouseWorld, mark_seen, sight_disk
+from csweep_mj.sim.house_env import (
+    HouseConfig,
+    HouseError,
+    HouseWorld,
+    RunObserver,
+    mark_seen,
+    sight_disk,
+)
 from csweep_mj.sim.routes import Route, RouteAgent, check_route_inside
 from csweep_mj.sim.scene import Pose2D, Scene, reset_scene
 
@@ -103,26 +110,38 @@ class CollectSummary:
 
 
 class _DetectionLog:
-    """A run observer that notes when events are detected (the house tells observers)."""
+    """A run observer that notes when events are detected (the house tells observers), and
+    passes every call on to ``then`` (a recording), if any."""
 
-    def __init__(self) -> None:
+    def __init__(self, then: RunObserver | None = None) -> None:
         self.times_s: list[float] = []
+        self.then = then
 
     def on_reset(self, world: HouseWorld) -> None:
-        """Nothing to note."""
+        """Passes it on."""
+        if self.then is not None:
+            self.then.on_reset(world)
 
     def on_tick(self, t_s: float, pose: tuple[float, float, float]) -> None:
-        """Nothing to note."""
+        """Passes it on."""
+        if self.then is not None:
+            self.then.on_tick(t_s, pose)
 
     def on_decision(self, t_s: float, goal_cell: int, goal_xy_m: Any, plan_xy_m: Any) -> None:
-        """Nothing to note."""
+        """Passes it on."""
+        if self.then is not None:
+            self.then.on_decision(t_s, goal_cell, goal_xy_m, plan_xy_m)
 
     def on_detection(self, t_s: float, source: int, occurred_s: float) -> None:
         """Notes the detection's time."""
         self.times_s.append(float(t_s))
+        if self.then is not None:
+            self.then.on_detection(t_s, source, occurred_s)
 
     def on_step(self, world: HouseWorld, info: dict[str, Any]) -> None:
-        """Nothing to note."""
+        """Passes it on."""
+        if self.then is not None:
+            self.then.on_step(world, info)
 
 
 class _Log:
@@ -217,6 +236,7 @@ def collect(
     config: HouseConfig | None = None,
     command: str = "",
     progress: Callable[[float], None] | None = None,
+    observer: RunObserver | None = None,
 ) -> CollectSummary:
     """Drives ``route`` in ``scene`` and writes the log as a data file (module docstring).
 
@@ -232,6 +252,8 @@ def collect(
         config: house settings (fresh defaults when None).
         command: the command line, recorded in the file.
         progress: called with the simulated seconds done after each segment.
+        observer: another observer of the drive (a recording: ``csweep house collect
+            --record``), told of every segment in turn.
 
     Raises:
         HouseDataError: nothing to drive (no pose, a non-positive duration), or the scene has no
@@ -251,7 +273,7 @@ def collect(
     poses = [Pose2D(*(float(v) for v in p)) for p in cubicle_poses]
     for pose in poses:  # every pose must fit before hours of driving start
         _move_cubicle(world, pose)
-    detections = _DetectionLog()
+    detections = _DetectionLog(observer)
     world.observer = detections
     log = _Log()
     done_s, decisions, distance_m, failures = 0.0, 0, 0.0, 0
