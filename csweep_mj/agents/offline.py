@@ -36,11 +36,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from csweep_mj import __version__
 from csweep_mj.agents.checkpoint import (
     PolicyMetadata,
     atomic_torch_save,
-    network_to_dict,
     save_policy,
     world_identity,
 )
@@ -50,7 +48,8 @@ from csweep_mj.agents.progress import Progress, ProgressStats
 from csweep_mj.agents.qnet import QNet
 from csweep_mj.agents.r_learning import r_learning_update
 from csweep_mj.agents.replay import ReplayBatch, ReplayBuffer, TensorBatch
-from csweep_mj.agents.trainer import Evaluation, RLearningConfig, TrainResult
+from csweep_mj.agents.resume import read_resume_file
+from csweep_mj.agents.trainer import Evaluation, RLearningConfig, TrainResult, policy_metadata
 from csweep_mj.core.evaluation import evaluate
 
 OFFLINE_RESUME_FORMAT = "csweep_mj.offline-r-learning-resume"
@@ -261,16 +260,8 @@ class OfflineTrainer:
             "data": self.data_details,
             "transitions": len(self.buffer),
         }
-        return PolicyMetadata(
-            world=self.identity,
-            network=network_to_dict(self.net.config),
-            reward_mode=self.config.reward,
-            training_steps=self.step,
-            eval_dps=dps,
-            rho=rho,
-            package_version=__version__,
-            command=self.command,
-            world_details=details,
+        return policy_metadata(
+            self.config, self.identity, self.net, self.step, dps, rho, self.command, details
         )
 
     def _report(self, last: tuple[float, int], evaluated: bool) -> tuple[float, int]:
@@ -330,17 +321,7 @@ class OfflineTrainer:
 
     def _load_resume(self) -> None:
         path = self.resume_path
-        try:
-            state = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as exc:  # a corrupt file: torch raises many types
-            raise RLearningError(
-                f"resume state {path} cannot be read ({type(exc).__name__}); delete it to start "
-                "over"
-            ) from None
-        if not isinstance(state, dict) or state.get("format") != OFFLINE_RESUME_FORMAT:
-            raise RLearningError(f"{path} is not an offline-training resume state; delete it")
-        if state.get("format_version") != OFFLINE_RESUME_VERSION:
-            raise RLearningError(f"{path} is a resume state of another version; delete it")
+        state = read_resume_file(path, OFFLINE_RESUME_FORMAT, OFFLINE_RESUME_VERSION)
         try:
             same_data = state["data_sha256"] == self.data_sha256
             if state["config"] != self._config_json() or not same_data:

@@ -159,6 +159,28 @@ def save_resume_state(
     )
 
 
+def read_resume_file(path: Path, format_name: str, version: int) -> dict[str, Any]:
+    """The record of a resume file of format ``format_name``, version ``version``.
+
+    Raises:
+        RLearningError: the file cannot be read, or is of another format or version.
+    """
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # a corrupt file: torch raises many types
+        raise RLearningError(
+            f"resume state {path} cannot be read ({type(exc).__name__}); delete it to "
+            "start over"
+        ) from None
+    if (
+        not isinstance(state, dict)
+        or state.get("format") != format_name
+        or state.get("format_version") != version
+    ):
+        raise RLearningError(f"{path} is not a resume state of this version; delete it")
+    return state
+
+
 def load_resume_state(
     path: Path, policy_paths: Sequence[Path], configs: Sequence[Any]
 ) -> ResumeState:
@@ -173,19 +195,7 @@ def load_resume_state(
         RLearningError: the file cannot be read, is of another format, or was written for
             other policy files or configs.
     """
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # a corrupt file: torch raises many types
-        raise RLearningError(
-            f"resume state {path} cannot be read ({type(exc).__name__}); delete it to "
-            "start over"
-        ) from None
-    if (
-        not isinstance(state, dict)
-        or state.get("format") != RESUME_FORMAT
-        or (state.get("format_version") != RESUME_FORMAT_VERSION)
-    ):
-        raise RLearningError(f"{path} is not a resume state of this version; delete it")
+    state = read_resume_file(path, RESUME_FORMAT, RESUME_FORMAT_VERSION)
     records = state["instances"]
     if len(records) != len(policy_paths) or any(
         r["policy_path"] != str(policy_path) or r["config"] != config_text(config)

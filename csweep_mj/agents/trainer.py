@@ -45,6 +45,7 @@ from torch import Tensor
 from csweep_mj import __version__
 from csweep_mj.agents.checkpoint import (
     PolicyMetadata,
+    WorldIdentity,
     network_to_dict,
     save_policy,
     world_identity,
@@ -352,6 +353,30 @@ class StepStart:
     batch: TensorBatch | None
 
 
+def policy_metadata(
+    config: RLearningConfig,
+    identity: WorldIdentity,
+    net: QNet,
+    step: int,
+    dps: float,
+    rho: float,
+    command: str,
+    world_details: dict[str, Any],
+) -> PolicyMetadata:
+    """What a policy file written at ``step`` says about its weights (any trainer's)."""
+    return PolicyMetadata(
+        world=identity,
+        network=network_to_dict(net.config),
+        reward_mode=config.reward,
+        training_steps=step,
+        eval_dps=dps,
+        rho=rho,
+        package_version=__version__,
+        command=command,
+        world_details=world_details,
+    )
+
+
 class GroupTrainer:
     """Trains K instances in lockstep, their K networks evaluated as one ``QNet`` call.
 
@@ -593,16 +618,9 @@ class GroupTrainer:
                 inst.finished = True
 
     def _metadata(self, inst: _Instance, dps: float, rho: float) -> PolicyMetadata:
-        return PolicyMetadata(
-            world=inst.identity,
-            network=network_to_dict(self.net.config),
-            reward_mode=self.config.reward,
-            training_steps=self.step,
-            eval_dps=dps,
-            rho=rho,
-            package_version=__version__,
-            command=self.command,
-            world_details=inst.world_details(),
+        return policy_metadata(
+            self.config, inst.identity, self.net, self.step, dps, rho, self.command,
+            inst.world_details(),
         )
 
     def _drop_finished(self) -> None:
