@@ -13,7 +13,6 @@ import importlib
 import json
 import math
 import os
-import statistics
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -23,7 +22,14 @@ from csweep_mj import __version__
 
 EXIT_USAGE = 2
 BENCH_MODULES = (
-    "grid", "training", "planner", "physics", "house", "house_training", "costmap", "record"
+    "grid",
+    "training",
+    "planner",
+    "physics",
+    "house",
+    "house_training",
+    "costmap",
+    "record",
 )
 
 
@@ -101,21 +107,36 @@ def _add_grid_world_args(
     p.add_argument("--alpha", type=float, default=None, help="uncertainty rate alpha (1/s)")
     p.add_argument("--lifetime-s", type=float, default=None, help="events vanish after this")
     p.add_argument("--person-channel", action="store_true", help="observe the person's cell")
+    p.add_argument(
+        "--person-step",
+        choices=["second", "decision"],
+        default="second",
+        help="the person steps every second, or once per robot decision (person events)",
+    )
+    p.add_argument(
+        "--person-may-stay", action="store_true", help="the person may stand still (person events)"
+    )
+
+
+def _grid_spec(args: argparse.Namespace, instance: int | None = None) -> Any:
+    """The gridworld recipe (``GridWorldSpec``) the flags describe, for ``instance`` when given."""
+    from csweep_mj.core.gridworld import GridWorldConfig, GridWorldSpec
+
+    return GridWorldSpec(
+        events=args.events,
+        bound=args.bound,
+        instance=args.instance if instance is None else instance,
+        alpha_per_s=args.alpha if args.alpha is not None else GridWorldConfig.alpha_per_s,
+        person_channel=args.person_channel,
+        lifetime_s=args.lifetime_s,
+        map_path=None if args.map is None else str(args.map),
+        person_step=args.person_step,
+        person_may_stay=args.person_may_stay,
+    )
 
 
 def _grid_world(args: argparse.Namespace) -> Any:
-    from csweep_mj.core.gridworld import GridWorldConfig, make_gridworld
-
-    alpha = args.alpha if args.alpha is not None else GridWorldConfig.alpha_per_s
-    return make_gridworld(
-        args.events,
-        args.bound,
-        args.instance,
-        alpha_per_s=alpha,
-        person_channel=args.person_channel,
-        lifetime_s=args.lifetime_s,
-        map_path=args.map,
-    )
+    return _grid_spec(args).make()
 
 
 def _policy_path(pattern: object, args: argparse.Namespace, instance: int) -> Path:
@@ -149,14 +170,31 @@ def _set_inference_threads(args: argparse.Namespace) -> None:
         torch.set_num_threads(args.threads)
 
 
+def _write_trace(path: Path | None, trace: Any) -> None:
+    """Writes an evaluation's trace as JSON lines, atomically (``--trace``)."""
+    if path is None:
+        return
+    from csweep_mj.agents.checkpoint import atomic_write
+
+    text = "".join(f"{line}\n" for line in trace.jsonl_lines())
+    atomic_write(path, lambda handle: handle.write(text.encode()))
+    print(f"wrote {path}", file=sys.stderr)
+
+
 def _cmd_grid_eval(args: argparse.Namespace) -> int:
     from csweep_mj.agents import make_agent
-    from csweep_mj.core.evaluation import evaluate
+    from csweep_mj.core.evaluation import RunTrace, evaluate
 
+    if args.trace is not None:
+        _check_new_output(args.trace, ".jsonl")
     _set_inference_threads(args)
     world = _grid_world(args)
     agent = make_agent(args.agent, world, seed=args.seed, policy=args.policy)
-    measure = evaluate(world, agent, seed=args.seed, steps_s=args.steps, warmup_s=args.warmup)
+    trace = RunTrace() if args.trace is not None else None
+    measure = evaluate(
+        world, agent, seed=args.seed, steps_s=args.steps, warmup_s=args.warmup, trace=trace
+    )
+    _write_trace(args.trace, trace)
     result = {
         "agent": args.agent,
         "events": args.events,
@@ -170,86 +208,58 @@ def _cmd_grid_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _compare_instance(args: argparse.Namespace, instance: int) -> dict[str, Any]:
-    """DPS-max against ADT-greedy on one instance, over ``args.seeds``."""
-    from csweep_mj.agents import make_agent
-    from csweep_mj.core.evaluation import evaluate
-
-    policy = _policy_path(args.policy, args, instance)
-    world_args = argparse.Namespace(**{**vars(args), "instance": instance})
-    rows = []
-    for seed in args.seeds:
-        row: dict[str, Any] = {"seed": seed}
-        for name, agent_policy in (("dps-max", policy), ("adt-greedy", None)):
-            world = _grid_world(world_args)
-            agent = make_agent(name, world, seed=seed, policy=agent_policy)
-            m = evaluate(world, agent, seed=seed, steps_s=args.steps, warmup_s=args.warmup)
-            row[f"{name}.dps"], row[f"{name}.adt"] = m.dps, m.adt
-        row["dps_diff_pct"] = 100 * (row["dps-max.dps"] / row["adt-greedy.dps"] - 1)
-        if row["dps-max.adt"] is not None and row["adt-greedy.adt"]:
-            row["adt_diff_pct"] = 100 * (row["dps-max.adt"] / row["adt-greedy.adt"] - 1)
-        rows.append(row)
-    return {
-        "policy": str(policy),
-        "instance": instance,
-        "runs": rows,
-        "mean_dps_diff_pct": sum(r["dps_diff_pct"] for r in rows) / len(rows),
-        "mean_adt_diff_pct": sum(r.get("adt_diff_pct", math.nan) for r in rows) / len(rows),
-    }
-
-
 def _cmd_grid_compare(args: argparse.Namespace) -> int:
-    """DPS-max against ADT-greedy on the same instances and seeds (the paper's % differences).
+    """An agent (DPS-max by default) against the baselines on the same instances and seeds (the
+    paper's % differences; ``csweep_mj.experiments.grid_compare``)."""
+    from csweep_mj.agents import LEARNED
+    from csweep_mj.agents.checkpoint import atomic_write
+    from csweep_mj.experiments.grid_compare import Comparison, markdown_table, run_comparison
 
-    Several instances (``--instance 0,1,...`` with ``{instance}`` in ``--policy``) are compared
-    one by one; the overall figures are the means over instances of each instance's mean over
-    seeds, as the paper averages its instances.
-    """
-    if len(args.instance) > 1 and "{instance}" not in str(args.policy):
+    learned = args.agent in LEARNED
+    if learned and args.policy is None:
+        raise UsageError(f"agent {args.agent} needs --policy")
+    if not learned and args.policy is not None:
+        raise UsageError(f"agent {args.agent} takes no --policy")
+    if len(args.instance) > 1 and learned and "{instance}" not in str(args.policy):
         raise UsageError("several instances need a --policy containing {instance}")
-    _set_inference_threads(args)
-    per_instance = [_compare_instance(args, instance) for instance in args.instance]
-    setting = {
-        "events": args.events,
-        "bound": args.bound,
-        "steps": args.steps,
-        "warmup": args.warmup,
-    }
-    if len(per_instance) == 1:
-        summary = {**per_instance[0], **setting}
-    else:
-        summary = {
-            "policy": str(args.policy),
-            **setting,
-            "instances": per_instance,
-            "mean_dps_diff_pct": statistics.mean(i["mean_dps_diff_pct"] for i in per_instance),
-            "mean_adt_diff_pct": statistics.mean(i["mean_adt_diff_pct"] for i in per_instance),
-        }
-    if args.json:
-        print(json.dumps(summary, sort_keys=True, default=_json_value))
-        return 0
-    several = len(per_instance) > 1
-    head = f"{'instance':>8} " if several else ""
-    print(f"{head}{'seed':>5} {'DPS-max DPS':>12} {'ADT-gr. DPS':>12} {'dDPS %':>8} {'dADT %':>8}")
-    for one in per_instance:
-        for r in one["runs"]:
-            lead = f"{one['instance']:>8} " if several else ""
-            print(
-                f"{lead}{r['seed']:>5} {r['dps-max.dps']:12.4f} {r['adt-greedy.dps']:12.4f} "
-                f"{r['dps_diff_pct']:8.1f} {r.get('adt_diff_pct', math.nan):8.1f}"
-            )
-    if several:
-        for one in per_instance:
-            print(
-                f"instance {one['instance']}: DPS {one['mean_dps_diff_pct']:+.1f}%  "
-                f"ADT {one['mean_adt_diff_pct']:+.1f}%"
-            )
-    scope = f" over {len(per_instance)} instances" if several else ""
-    print(
-        f"mean{scope}  DPS {summary['mean_dps_diff_pct']:+.1f}%  "
-        f"ADT {summary['mean_adt_diff_pct']:+.1f}% (DPS-max over ADT-greedy)"
+    if args.markdown is not None:
+        _check_new_output(args.markdown, ".md")
+    policies = tuple(
+        None if args.policy is None else str(_policy_path(args.policy, args, instance))
+        for instance in args.instance
     )
+    comparison = Comparison(
+        world=_grid_spec(args, args.instance[0]),
+        agent=args.agent,
+        policies=policies,
+        baselines=tuple(args.baselines),
+        instances=tuple(args.instance),
+        seeds=tuple(args.seeds),
+        steps_s=args.steps,
+        warmup_s=args.warmup,
+    )
+    for path in policies:  # a missing policy fails here, before any run
+        if path is not None and not Path(path).is_file():
+            raise UsageError(f"{path}: no such policy file")
+    _set_inference_threads(args)
+    document = run_comparison(comparison, args.workers)
+    table = markdown_table(document)
+    if args.markdown is not None:
+        atomic_write(args.markdown, lambda handle: handle.write(table.encode()))
+        print(f"wrote {args.markdown}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(document, sort_keys=True, default=_json_value))
+    else:
+        print(table, end="")
     return 0
+
+
+def _agent_names(text: str) -> list[str]:
+    """Agent names separated by commas."""
+    names = [part.strip() for part in text.split(",") if part.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError("needs at least one agent")
+    return names
 
 
 def _seeds(text: str) -> list[int]:
@@ -268,21 +278,12 @@ def _instances(text: str) -> list[int]:
 def _cmd_grid_train(args: argparse.Namespace) -> int:
     from csweep_mj.agents.progress import ConsoleProgress
     from csweep_mj.agents.trainer import RLearningConfig, train_many
-    from csweep_mj.core.gridworld import GridWorldConfig, GridWorldSpec
 
     if len(args.instance) > 1 and "{instance}" not in args.out:
         raise UsageError("several instances need an --out containing {instance}")
     configs, outs = [], []
     for instance in args.instance:
-        world = GridWorldSpec(
-            events=args.events,
-            bound=args.bound,
-            instance=instance,
-            alpha_per_s=args.alpha if args.alpha is not None else GridWorldConfig.alpha_per_s,
-            person_channel=args.person_channel,
-            lifetime_s=args.lifetime_s,
-            map_path=None if args.map is None else str(args.map),
-        )
+        world = _grid_spec(args, instance)
         world.make()  # a bad map or event spec fails here, before any training
         overrides = {
             key: value
@@ -397,6 +398,15 @@ def _house_config(args: argparse.Namespace) -> Any:
     )
 
 
+def _add_trace_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--trace",
+        type=Path,
+        default=None,
+        help="write every event and decision as JSON lines (FILE.jsonl)",
+    )
+
+
 def _add_scene_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", type=Path, required=True, help="house or scene MJCF file")
     p.add_argument("--cubicle", type=_pose, default=None, help="X,Y,YAW (m, m, degrees)")
@@ -413,18 +423,21 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
         from csweep_mj.record.render import choose_gl_backend
 
         choose_gl_backend()  # before mujoco is imported
-    from csweep_mj.core.evaluation import evaluate
+    from csweep_mj.core.evaluation import RunTrace, evaluate
     from csweep_mj.record.house_recording import POSE_RATE_HZ, open_house_recording
     from csweep_mj.sim.house_agents import make_house_agent
     from csweep_mj.sim.house_env import HouseWorld
     from csweep_mj.sim.house_measures import GoalTally, run_fields
 
+    if args.trace is not None:
+        _check_new_output(args.trace, ".jsonl")
     _set_inference_threads(args)
     scene = _load_scene(args)
     world = HouseWorld(scene, _house_config(args), event_instance=args.seed)
     inner = make_house_agent(args.agent, world, seed=args.seed, policy=args.policy)
     agent = GoalTally(inner, world)
     options = {"start_xy_m": args.start} if args.start is not None else None
+    trace = RunTrace() if args.trace is not None else None
     record = args.record
     if record is None and args.image is not None:
         record = args.image.with_suffix(".mcap")
@@ -451,7 +464,9 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
             steps_s=args.duration_s,
             warmup_s=args.warmup_s,
             options=options,
+            trace=trace,
         )
+    _write_trace(args.trace, trace)
     if record is not None:
         print(f"recorded {record}", file=sys.stderr)
     if args.image is not None:
@@ -818,6 +833,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--warmup", type=_non_negative_int, default=0, help="seconds run first")
     ev.add_argument("--policy", type=Path, default=None, help="checkpoint (dps-max)")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_trace_arg(ev)
     _add_threads_arg(ev)
     ev.set_defaults(func=_cmd_grid_eval)
 
@@ -833,6 +849,7 @@ def build_parser() -> argparse.ArgumentParser:
     hev.add_argument("--policy", type=Path, default=None, help="checkpoint (dps-max)")
     _add_house_config_args(hev)
     hev.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_trace_arg(hev)
     _add_threads_arg(hev)
     hev.add_argument("--record", type=Path, default=None, help="write an MCAP recording")
     hev.add_argument("--image", type=Path, default=None, help="write a top-down path image")
@@ -863,15 +880,28 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("output", type=Path, help="the new MCAP to write")
     rec.set_defaults(func=_cmd_recover)
 
-    cmp_ = grid_commands.add_parser("compare", help="DPS-max against ADT-greedy, same seeds")
+    cmp_ = grid_commands.add_parser(
+        "compare", help="an agent against both readings of ADT-greedy, same seeds"
+    )
+    cmp_.add_argument("--agent", default="dps-max", help="the compared agent (dps-max)")
     cmp_.add_argument(
-        "--policy", type=Path, required=True, help="DPS-max checkpoint ({instance} for several)"
+        "--policy", type=Path, default=None, help="DPS-max checkpoint ({instance} for several)"
+    )
+    cmp_.add_argument(
+        "--baselines",
+        type=_agent_names,
+        default=["adt-greedy", "adt-greedy-total"],
+        help="agents compared with (adt-greedy,adt-greedy-total)",
     )
     _add_grid_world_args(cmp_, _instances, "instance seed, or seeds a,b,c compared one by one")
     cmp_.add_argument("--seeds", type=_seeds, default=[0, 1, 2, 3, 4], help="run seeds a,b,c")
     cmp_.add_argument("--steps", type=_positive_int, default=20_000, help="simulated seconds")
-    cmp_.add_argument("--warmup", type=_non_negative_int, default=2_000, help="seconds first")
+    cmp_.add_argument("--warmup", type=_non_negative_int, default=0, help="seconds run first")
     cmp_.add_argument("--json", action="store_true", help="print one JSON object")
+    cmp_.add_argument("--markdown", type=Path, default=None, help="write the table (FILE.md)")
+    cmp_.add_argument(
+        "--workers", type=_positive_int, default=os.cpu_count() or 1, help="worker processes"
+    )
     _add_threads_arg(cmp_)
     cmp_.set_defaults(func=_cmd_grid_compare)
 
@@ -910,11 +940,15 @@ def build_parser() -> argparse.ArgumentParser:
     htr.add_argument("--out", type=Path, required=True, help="policy file (.pt)")
     htr.add_argument("--reward", choices=["telescoping", "smdp-rate"], default="telescoping")
     htr.add_argument(
-        "--relabel-every-s", type=_non_negative_float, default=0.0,
+        "--relabel-every-s",
+        type=_non_negative_float,
+        default=0.0,
         help="also relabel a drive's sighting every this many s as an action (0: off)",
     )
     htr.add_argument(
-        "--online-steps", type=_non_negative_int, default=0,
+        "--online-steps",
+        type=_non_negative_int,
+        default=0,
         help="then drive epsilon-greedily under physics for this many steps (0: off)",
     )
     htr.add_argument("--max-steps", type=_positive_int, default=None, help="update cap")

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from csweep_mj.agents import AGENT_NAMES, make_agent
-from csweep_mj.agents.adt_greedy import AdtGreedyAgent, AdtGreedyConfig
+from csweep_mj.agents.adt_greedy import AdtGreedyAgent, AdtGreedyConfig, AdtGreedyTotalAgent
 from csweep_mj.agents.coverage import CoverageAgent, boustrophedon_order
 from csweep_mj.core.evaluation import evaluate
 from csweep_mj.core.events import EventSpec
@@ -40,6 +40,17 @@ def test_adt_greedy_scores_a_hand_computed_case():
     assert agent.act(None, {"time_s": 10.0, "robot_cell": 7}) == 10
     slower = greedy_with_rates({7: 0.0, 8: 0.1, 9: 0.0, 10: 0.1})
     assert slower.act(None, {"time_s": 10.0, "robot_cell": 7}) == 8  # (1.1 + 1.3) / 3 < 1.1
+
+
+def test_adt_greedy_total_takes_the_trip_with_the_most_expected_events():
+    """The literal reading of the paper's rule: no division by the trip's duration."""
+    agent = greedy_with_rates({7: 0.0, 8: 0.1, 9: 0.0, 10: 0.1})
+    total = AdtGreedyTotalAgent(corridor_world(), config=agent.config)
+    total.found_events, total.unseen_s = agent.found_events, agent.unseen_s
+    total.reset(None, {})
+    total.now_s = 10.0
+    assert total.scores(7) == pytest.approx([0.0, 1.1, 1.1, 2.4])
+    assert total.act(None, {"time_s": 10.0, "robot_cell": 7}) == 10  # where per second goes to 8
 
 
 def test_adt_greedy_update_follows_its_rule():

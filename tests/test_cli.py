@@ -107,20 +107,38 @@ def torch_threads_kept():
 def test_compare_over_instances_averages_the_per_instance_means(tmp_path, capsys):
     for instance in (0, 3):  # the instance-0 policy fits every instance of its map
         (tmp_path / f"p{instance}.pt").write_bytes(SHIPPED.read_bytes())
-    assert main([*COMPARE, "--instance", "0,3", "--policy", str(tmp_path / "p{instance}.pt")]) == 0
+    table = tmp_path / "table.md"
+    group = [*COMPARE, "--instance", "0,3", "--policy", str(tmp_path / "p{instance}.pt"),
+             "--markdown", str(table)]
+    assert main([*group, "--workers", "2"]) == 0
     summary = json.loads(capsys.readouterr().out)
     per_instance = summary["instances"]
     assert [one["instance"] for one in per_instance] == [0, 3]
-    for one in per_instance:
-        assert len(one["runs"]) == 2
-        runs_mean = sum(r["dps_diff_pct"] for r in one["runs"]) / 2
-        assert one["mean_dps_diff_pct"] == pytest.approx(runs_mean)
-    # Each instance alone gives the same figures as inside the group.
-    assert main([*COMPARE, "--instance", "3", "--policy", str(tmp_path / "p3.pt")]) == 0
+    for base in ("adt-greedy", "adt-greedy-total"):
+        for one in per_instance:
+            assert len(one["runs"]) == 2
+            runs_mean = sum(r[f"dps_diff_pct.{base}"] for r in one["runs"]) / 2
+            assert one[f"mean_dps_diff_pct.{base}"] == pytest.approx(runs_mean)
+        means = [one[f"mean_dps_diff_pct.{base}"] for one in per_instance]
+        overall = summary["overall"][f"dps_diff_pct.{base}"]
+        assert overall["mean"] == pytest.approx(sum(means) / 2)
+        assert overall["std"] == pytest.approx(abs(means[0] - means[1]) / 2**0.5)
+    assert "+-" in table.read_text() and "adt-greedy-total" in table.read_text()
+    # Each instance alone, and in one process, gives the same figures as inside the group.
+    assert main([*COMPARE, "--instance", "3", "--policy", str(tmp_path / "p3.pt"),
+                 "--workers", "1"]) == 0
     alone = json.loads(capsys.readouterr().out)
-    assert alone["runs"] == per_instance[1]["runs"]
-    overall = (per_instance[0]["mean_dps_diff_pct"] + per_instance[1]["mean_dps_diff_pct"]) / 2
-    assert summary["mean_dps_diff_pct"] == pytest.approx(overall)
+    assert alone["instances"][0]["runs"] == per_instance[1]["runs"]
+
+
+def test_compare_of_a_baseline_against_a_baseline_that_detects_nothing_says_so(capsys):
+    """Coverage against the random agent on a tiny window: no division by zero, no traceback."""
+    args = ["grid", "compare", "--agent", "coverage", "--baselines", "adt-greedy,random",
+            "--events", "periodic", "--bound", "1", "--instance", "0", "--seeds", "0",
+            "--steps", "2", "--workers", "1", "--json"]
+    assert main(args) == 0
+    run = json.loads(capsys.readouterr().out)["instances"][0]["runs"][0]
+    assert run["random.dps"] == 0 and run["dps_diff_pct.random"] is None
 
 
 @pytest.mark.usefixtures("torch_threads_kept")
@@ -141,3 +159,34 @@ def test_an_unknown_placeholder_in_a_policy_path_gives_one_line_and_exit_2(args)
     done = run_cli(args)
     assert done.returncode == 2 and done.stderr.count("\n") == 1
     assert "placeholders" in done.stderr
+
+
+@pytest.mark.parametrize("warmup", ["0", "300"])
+def test_adt_and_dps_recomputed_from_a_trace_file_equal_the_json(tmp_path, capsys, warmup):
+    trace_path = tmp_path / "run.jsonl"
+    args = [*EVAL[:-3], "--warmup", warmup, "--json", "--trace", str(trace_path)]
+    assert main(args) == 0
+    result = json.loads(capsys.readouterr().out)
+    lines = [json.loads(line) for line in trace_path.read_text().splitlines()]
+    run = lines[0]
+    events = [line for line in lines if line["type"] == "event"]
+    decisions = [line for line in lines if line["type"] == "decision"]
+    start, end = run["start_s"], run["end_s"]
+    assert end - start == result["sim_time_s"] == 3000
+    # The paper's formulas (section II-A), by hand: every event not closed before the window.
+    counted = [e for e in events if e["detected_s"] is None or e["detected_s"] > start]
+    delays = [(end if e["detected_s"] is None else e["detected_s"]) - e["occurred_s"]
+              for e in counted]
+    detected = [e for e in events if e["detected_s"] is not None and e["detected_s"] > start]
+    assert len(counted) == result["adt_events"] and len(detected) == result["detections"] > 0
+    assert sum(delays) / len(delays) == pytest.approx(result["adt"])
+    assert len(detected) / (end - start) == pytest.approx(result["dps"])
+    assert sum(d["detections"] for d in decisions) == sum(e["detected_s"] is not None
+                                                           for e in events)
+    assert [d["t_s"] for d in decisions] == sorted(d["t_s"] for d in decisions)
+
+
+def test_a_trace_that_is_not_jsonl_is_refused_before_the_run(tmp_path, capsys):
+    assert main([*EVAL, "--trace", str(tmp_path / "run.json")]) == 2
+    err = capsys.readouterr().err
+    assert "must end in .jsonl" in err and len(err.strip().splitlines()) == 1

@@ -2,6 +2,7 @@
 
 import math
 
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -13,29 +14,50 @@ events = st.lists(
         st.one_of(st.none(), st.integers(0, 500)),  # delay until seen, None = still pending
     ),
     max_size=40,
+    unique_by=lambda event: event[0],  # one event per cell and second, as in every world
 )
 
 
-@given(events, st.integers(0, 600))
-def test_ledger_matches_the_definitions(evts, window_start):
+def _timeline(evts, lifetime_s=None):
+    """The calls a world makes for ``evts``, in time order (a detection after its occurrence).
+
+    With a lifetime, an event not seen within it vanishes at its end.
+    """
+    calls = [(o, 0, "occurred", o, None) for o, _ in evts]
+    for o, delay in evts:
+        if lifetime_s is not None and (delay is None or delay >= lifetime_s):
+            calls.append((o + lifetime_s, 1, "vanished", o, o + lifetime_s))
+        elif delay is not None:
+            calls.append((o + delay, 1, "detected", o, o + delay))
+    return sorted(calls, key=lambda c: (c[0], c[1]))
+
+
+@given(events, st.one_of(st.none(), st.integers(1, 600)), st.one_of(st.none(), st.integers(1, 80)))
+def test_ledger_matches_the_definitions_with_or_without_a_warmup(evts, window_start, lifetime):
+    """The paper's ADT and DPS (no window), or a window's, equal the ledger's for any trace."""
     now = 2000
     ledger = MetricsLedger()
-    ledger.start_window(window_start)
-    occurred, seen = [], []
-    detections_in_window = 0
-    for o, delay in evts:
-        ledger.occurred(o)
-        if delay is not None:
-            ledger.detected(o, o + delay)
-            detections_in_window += o + delay > window_start
-        if o > window_start:
+    if window_start is not None:
+        ledger.start_window(window_start)
+    occurred, closed = [], []
+    for _, _, kind, o, end_s in _timeline(evts, lifetime):
+        if kind == "occurred":
+            ledger.occurred(o, cell=o)
             occurred.append(o)
-            seen.append(None if delay is None else o + delay)
-    expected = adt(occurred, seen, now)
+            closed.append(None)
+        else:
+            getattr(ledger, kind)(o, end_s, cell=o)
+            closed[occurred.index(o)] = end_s
+    expected = adt(occurred, closed, now, window_start)
     got = ledger.adt(now)
     assert (math.isnan(expected) and math.isnan(got)) or math.isclose(got, expected, abs_tol=1e-9)
-    assert ledger.n_detected == detections_in_window
-    assert math.isclose(ledger.dps(now), dps(detections_in_window, now - window_start))
+    start = window_start or 0
+    seen = [
+        o + d for o, d in evts if d is not None and (lifetime is None or d < lifetime)
+    ]
+    detections = sum(1 for s in seen if s > start or window_start is None)
+    assert ledger.n_detected == detections
+    assert math.isclose(ledger.dps(now), dps(detections, now - start))
 
 
 def test_undetected_event_counts_up_to_now():
@@ -59,32 +81,44 @@ def test_no_events_gives_nan_adt_and_zero_dps():
     assert math.isnan(ledger.adt(10)) and ledger.dps(10) == 0.0
 
 
-@given(events, st.integers(0, 600))
-def test_a_window_started_mid_run_measures_only_what_follows_it(evts, window_start):
-    """As a world does after a warm-up: events up to the window's start are recorded first, the
-    window starts, then the rest; an event at exactly the start belongs to the time before."""
+@given(events, st.integers(1, 600))
+def test_a_warmup_keeps_the_events_pending_when_the_window_opens(evts, window_start):
+    """A source never visited stays in ADT after a warm-up (the paper counts every event)."""
     now = 2000
     ledger = MetricsLedger()
-    timeline = sorted(
-        [(o, "occur", o, None) for o, _ in evts]
-        + [(o + d, "seen", o, o + d) for o, d in evts if d is not None],
-        key=lambda item: (item[0], item[1] == "seen"),
-    )
-    started = False
-    for t, kind, o, seen_s in timeline:
-        if not started and t > window_start:
-            ledger.start_window(window_start)
-            started = True
-        if kind == "occur":
+    ledger.start_window(window_start)
+    for _, _, kind, o, end_s in _timeline(evts):
+        if kind == "occurred":
             ledger.occurred(o)
         else:
-            ledger.detected(o, seen_s)
-    if not started:
-        ledger.start_window(window_start)
-    occurred = [o for o, _ in evts if o > window_start]
-    seen = [None if d is None else o + d for o, d in evts if o > window_start]
-    expected = adt(occurred, seen, now)
-    got = ledger.adt(now)
-    assert (math.isnan(expected) and math.isnan(got)) or math.isclose(got, expected, abs_tol=1e-9)
-    assert math.isnan(got) or got >= 0
-    assert ledger.n_detected == sum(1 for o, d in evts if d is not None and o + d > window_start)
+            ledger.detected(o, end_s)
+    pending_at_start = [
+        o for o, d in evts if o <= window_start and (d is None or o + d > window_start)
+    ]
+    in_window = [o for o, _ in evts if o > window_start]
+    assert ledger.n_adt_events == len(pending_at_start) + len(in_window)
+    assert ledger.n_occurred == len(in_window)
+    assert math.isnan(ledger.adt(now)) or ledger.adt(now) >= 0
+
+
+def test_a_window_cannot_open_in_the_past():
+    ledger = MetricsLedger()
+    ledger.occurred(50)
+    with pytest.raises(ValueError, match="before the run reaches it"):
+        ledger.start_window(10)
+
+
+def test_event_records_follow_each_event_to_its_end():
+    ledger = MetricsLedger()
+    ledger.record_events()
+    ledger.occurred(3, cell=7)
+    ledger.occurred(4, cell=8)
+    ledger.occurred(5, cell=7)
+    ledger.detected(3, 9, cell=7)
+    ledger.vanished(4, 14, cell=8)
+    records = [(e.id, e.cell, e.occurred_s, e.detected_s, e.vanished_s) for e in ledger.events]
+    assert records == [(0, 7, 3, 9, None), (1, 8, 4, None, 14), (2, 7, 5, None, None)]
+    late = MetricsLedger()
+    late.occurred(1)
+    with pytest.raises(ValueError, match="from the start"):
+        late.record_events()

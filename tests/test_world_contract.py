@@ -1,15 +1,21 @@
 """Contracts every world keeps, run over the gridworld, every house scene and a third world
 built on ``SweepEnv`` alone."""
 
+import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 from gymnasium import spaces
 
+from csweep_mj.agents.adt_greedy import AdtGreedyAgent
+from csweep_mj.agents.random_agent import RandomAgent
+from csweep_mj.core.evaluation import RunTrace, evaluate
 from csweep_mj.core.gridworld import make_gridworld
+from csweep_mj.core.metrics import adt, dps
 from csweep_mj.core.sweep_env import SweepEnv, uncertainty_channel
 from csweep_mj.core.world import UNCERTAINTY_CHANNEL
+from csweep_mj.sim.house_agents import make_house_agent
 from csweep_mj.sim.house_env import HouseWorld, mark_seen, sight_disk
 from csweep_mj.sim.scene import SCENES_DIR, load_scene, scene_files
 
@@ -247,3 +253,63 @@ def test_the_house_senses_a_disc_around_each_sighting():
     radius_cells = world.config.detection_radius_m / world.costmap.resolution_m
     d2 = (rows - row) ** 2 + (cols - col) ** 2
     assert d2.max() <= radius_cells**2 and info["seen_cells"].size == sight_disk(radius_cells).sum()
+
+
+EVENT_WORLDS = {name: make for name, make in CONTRACT_WORLDS.items() if name != "corridor"}
+"""The contract's worlds that have events and the agents' full interface."""
+
+
+def recompute_from_trace(trace):
+    """ADT and DPS by the paper's formulas from a run's trace alone (``core.metrics.adt``)."""
+    closed = [
+        e.detected_s if e.detected_s is not None else e.vanished_s for e in trace.events
+    ]
+    start_s = trace.start_s if trace.start_s > 0 else None
+    measured_adt = adt([e.occurred_s for e in trace.events], closed, trace.end_s, start_s)
+    detections = sum(
+        e.detected_s is not None and (start_s is None or e.detected_s > start_s)
+        for e in trace.events
+    )
+    return measured_adt, dps(detections, trace.end_s - trace.start_s)
+
+
+@pytest.mark.parametrize("name", EVENT_WORLDS)
+@pytest.mark.parametrize("warmup_s", [0, 37])
+def test_adt_and_dps_recomputed_from_the_trace_equal_the_measure(name, warmup_s):
+    world = EVENT_WORLDS[name]()
+    trace = RunTrace()
+    steps_s = 60 if name in HOUSE_WORLDS else 400
+    agent = (
+        make_house_agent("random", world, seed=3)
+        if name in HOUSE_WORLDS
+        else RandomAgent(world, seed=3)
+    )
+    measure = evaluate(world, agent, seed=3, steps_s=steps_s, warmup_s=warmup_s, trace=trace)
+    measured_adt, measured_dps = recompute_from_trace(trace)
+    assert trace.end_s == warmup_s + steps_s and trace.start_s == warmup_s and trace.events
+    assert math.isclose(measured_dps, measure.dps)
+    if measure.adt is None:
+        assert math.isnan(measured_adt)
+    else:
+        assert math.isclose(measured_adt, measure.adt)
+    assert sum(d.detections for d in trace.decisions) == sum(
+        e.detected_s is not None for e in trace.events
+    )
+
+
+@pytest.mark.parametrize("name", EVENT_WORLDS)
+def test_a_warmup_does_not_change_any_decision(name):
+    """The same run with and without a warm-up: only the counting differs."""
+    runs = []
+    for warmup_s, steps_s in ((0, 90), (50, 40)):
+        world = EVENT_WORLDS[name]()
+        trace = RunTrace()
+        agent = (
+            make_house_agent("adt-greedy", world, seed=0)
+            if name in HOUSE_WORLDS
+            else AdtGreedyAgent(world)
+        )
+        evaluate(world, agent, seed=5, steps_s=steps_s, warmup_s=warmup_s, trace=trace)
+        runs.append(trace)
+    assert runs[0].decisions == runs[1].decisions and len(runs[0].decisions) > 1
+    assert runs[0].events == runs[1].events

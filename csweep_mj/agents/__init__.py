@@ -1,20 +1,25 @@
-"""Agents that choose goal cells: DPS-max (learned), ADT-greedy, coverage patrol, random."""
+"""Agents that choose goal cells: DPS-max (learned), ADT-greedy (two readings), coverage patrol,
+random."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from csweep_mj.agents.adt_greedy import AdtGreedyAgent
+from csweep_mj.agents.adt_greedy import AdtGreedyAgent, AdtGreedyTotalAgent
 from csweep_mj.agents.coverage import CoverageAgent
+from csweep_mj.agents.person_follower import PersonFollowerAgent
 from csweep_mj.agents.random_agent import RandomAgent
 from csweep_mj.core.world import Agent, SweepWorld
 
 BASELINES = {
     AdtGreedyAgent.name: AdtGreedyAgent,
+    AdtGreedyTotalAgent.name: AdtGreedyTotalAgent,
     CoverageAgent.name: CoverageAgent,
     RandomAgent.name: RandomAgent,
 }
 AGENT_NAMES = tuple(BASELINES)
+ORACLES = {PersonFollowerAgent.name: PersonFollowerAgent}
+"""Agents that read what no agent may know (the world's event process): ceilings only."""
 LEARNED = ("dps-max",)
 
 
@@ -22,7 +27,7 @@ def make_agent(name: str, world: SweepWorld, seed: int, policy: Path | None = No
     """Builds an agent by name for ``world``.
 
     Args:
-        name: one of ``AGENT_NAMES``.
+        name: one of ``AGENT_NAMES``, ``ORACLES`` or ``LEARNED``.
         world: the world it will act in.
         seed: seed of the agent's own randomness.
         policy: checkpoint file (learned agents only).
@@ -37,9 +42,10 @@ def make_agent(name: str, world: SweepWorld, seed: int, policy: Path | None = No
         from csweep_mj.agents.dps_max import DpsMaxAgent
 
         return DpsMaxAgent.from_policy(world, load_policy(policy))
-    if name not in BASELINES:
-        names = ", ".join((*AGENT_NAMES, *LEARNED))
+    agents = {**BASELINES, **ORACLES}
+    if name not in agents:
+        names = ", ".join((*agents, *LEARNED))
         raise ValueError(f"unknown agent {name!r} (choose {names})")
     if policy is not None:
         raise ValueError(f"agent {name} takes no --policy")
-    return BASELINES[name](world, seed)
+    return agents[name](world, seed)

@@ -1,5 +1,11 @@
 """ADT-greedy, after Ahmadi & Stone (2005): learn per-cell event rates, go where most is expected.
 
+Two readings of the paper's rule (section III: "the target cell that leads to the path with the
+highest expected number of events"): ``adt-greedy`` (the default) divides the expected events by
+the trip's duration, as the one public reimplementation (SPUR) does, and the paper's coverage
+figure fits it better (see ``eval/README.md``); ``adt-greedy-total`` takes the words literally
+and maximises the expected events of the trip, however long.
+
 The rule, with the constants of ``AdtGreedyConfig``:
 
 Learning (the binomial assumption: cell ``g`` produces an event each second with probability
@@ -19,8 +25,9 @@ is how the original tracks a changing distribution.
 Planning. For every free target ``j`` with planned path ``c_1 .. c_L`` entered at ``a_1 .. a_L``
 seconds after departure, the expected number of events collected is, under both assumptions,
 ``E_j = sum_k p_{c_k} * (t_now + a_k - last_seen_{c_k})``; the agent goes to
-``argmax_j E_j / duration_j`` (expected detections per second of the trip), the first such
-target in free-cell order on ties. Choosing its own cell (wait) is one of the targets.
+``argmax_j E_j / duration_j`` (expected detections per second of the trip; ``adt-greedy-total``:
+``argmax_j E_j``), the first such target in free-cell order on ties. Choosing its own cell (wait)
+is one of the targets.
 """
 
 from __future__ import annotations
@@ -35,12 +42,20 @@ from csweep_mj.core.world import SweepWorld
 
 @dataclass(frozen=True)
 class AdtGreedyConfig:
-    """Constants of ADT-greedy.
+    """Constants of ADT-greedy. The paper names none of them: these are the project's, each
+    chosen once for every world and event kind, with the reason.
 
     Attributes:
         prior_rate_per_s: event rate assumed for a cell before any evidence (uniform prior).
-        prior_weight_s: how many unseen seconds the prior is worth against evidence.
-        forgetting_time_s: time constant over which old evidence fades.
+            0.01 per second is the order of one source's rate spread over its neighbourhood
+            (the paper's locations fire at 0.01-0.1 per second); it makes unseen cells worth a
+            visit without outweighing a cell that has shown events.
+        prior_weight_s: how many unseen seconds the prior is worth against evidence. 100 s is
+            a few trips: after that long unseen, a cell's own record dominates its estimate.
+        forgetting_time_s: time constant over which old evidence fades. 2,000 s spans many
+            visits to every cell of a 20 x 20 map (so a steady rate is learned well) and is
+            short against a 20,000 s run (so a moved source is relearned within it), the
+            original's "unlearning" towards uniform sweeping.
     """
 
     prior_rate_per_s: float = 0.01
@@ -58,6 +73,8 @@ class AdtGreedyAgent:
     """
 
     name = "adt-greedy"
+    per_second = True
+    """Divide a trip's expected events by its duration (False: the literal rule)."""
 
     def __init__(self, world: SweepWorld, seed: int = 0, config: AdtGreedyConfig | None = None):
         del seed
@@ -84,17 +101,18 @@ class AdtGreedyAgent:
         self.now_s = 0.0
 
     def scores(self, robot_cell: int) -> np.ndarray:
-        """(n_free,) expected events per second of the trip to each free cell."""
+        """(n_free,) expected events per second of the trip to each free cell (the trip's
+        expected events when not ``per_second``)."""
         table = self._world.path_table(robot_cell)
         cells = table.cells
         valid = cells >= 0
         rate = self.rate_per_s[cells]
         unseen = self.now_s + table.arrival_s - self.last_seen_s[cells]
         expected = np.where(valid, rate * unseen, 0.0).sum(axis=1)
-        return expected / table.duration_s
+        return expected / table.duration_s if self.per_second else expected
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> int:
-        """The free cell with the highest expected events per second of travel."""
+        """The free cell with the highest score (``scores``)."""
         self.now_s = float(info["time_s"])
         return int(self._world.free_cells[np.argmax(self.scores(int(info["robot_cell"])))])
 
@@ -111,3 +129,10 @@ class AdtGreedyAgent:
             self.unseen_s[seen] = fade * self.unseen_s[seen] + unseen
             self.last_seen_s[seen] = times
         self.now_s = float(info["time_s"])
+
+
+class AdtGreedyTotalAgent(AdtGreedyAgent):
+    """ADT-greedy read literally: the trip with the most expected events, not per second."""
+
+    name = "adt-greedy-total"
+    per_second = False

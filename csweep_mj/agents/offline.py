@@ -146,9 +146,7 @@ class OfflineTrainer:
         self.explore_rng = np.random.default_rng([config.seed, _EXPLORE_STREAM])
         self._data_sizes = buffer.sizes
         self._online: tuple[Any, np.ndarray, dict[str, Any]] | None = None
-        self._arrays = ReplayBatch.empty(
-            (1, config.batch_size), buffer.channels, buffer.grid_shape
-        )
+        self._arrays = ReplayBatch.empty((1, config.batch_size), buffer.channels, buffer.grid_shape)
 
     # -- Algorithm 1 without acting ----------------------------------------------------------------
 
@@ -355,4 +353,3 @@ class OfflineTrainer:
         except KeyError as exc:
             raise RLearningError(f"resume state {path} lacks {exc}; delete it") from None
         self.resumed_from_step = self.step
-

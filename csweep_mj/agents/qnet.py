@@ -566,8 +566,13 @@ class QNet(nn.Module):
                     )
         if compiled:
             return self._plan.td_gradient(
-                self.params.detach(), obs.contiguous(), actions, targets, self._threads(),
-                meanwhile, adam,
+                self.params.detach(),
+                obs.contiguous(),
+                actions,
+                targets,
+                self._threads(),
+                meanwhile,
+                adam,
             )
         with torch.enable_grad():
             q = self._forward_conv(obs, self.params)

@@ -246,7 +246,7 @@ class ReplayBuffer:
         if n_obs > self._n_obs or n_transitions > self._n_transitions:
             raise RLearningError("the replay buffer holds less than the suffix's start")
         suffix = {
-            name: torch.from_numpy(getattr(self, f"_{name}")[start : end].copy())
+            name: torch.from_numpy(getattr(self, f"_{name}")[start:end].copy())
             for names, start, end in (
                 (("dynamic", "static_id", "robot"), n_obs, self._n_obs),
                 (_TRANSITION_ARRAYS, n_transitions, self._n_transitions),

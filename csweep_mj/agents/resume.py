@@ -169,8 +169,7 @@ def read_resume_file(path: Path, format_name: str, version: int) -> dict[str, An
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # a corrupt file: torch raises many types
         raise RLearningError(
-            f"resume state {path} cannot be read ({type(exc).__name__}); delete it to "
-            "start over"
+            f"resume state {path} cannot be read ({type(exc).__name__}); delete it to start over"
         ) from None
     if (
         not isinstance(state, dict)

@@ -530,9 +530,7 @@ class GroupTrainer:
             inputs[k, 0] = inst.obs
             inst.buffer.sample(inst.rng, cfg.batch_size, arrays.member(k))
         network_inputs = torch.from_numpy(inputs).to(self.device)
-        batch = TensorBatch.from_arrays(
-            arrays, self.device, {"next_obs": network_inputs[:, 1:]}
-        )
+        batch = TensorBatch.from_arrays(arrays, self.device, {"next_obs": network_inputs[:, 1:]})
         return StepStart(free_now, network_inputs, batch)
 
     def act(self, q_now: Tensor, free_now: Tensor) -> None:
@@ -619,7 +617,13 @@ class GroupTrainer:
 
     def _metadata(self, inst: _Instance, dps: float, rho: float) -> PolicyMetadata:
         return policy_metadata(
-            self.config, inst.identity, self.net, self.step, dps, rho, self.command,
+            self.config,
+            inst.identity,
+            self.net,
+            self.step,
+            dps,
+            rho,
+            self.command,
             inst.world_details(),
         )
 
@@ -719,7 +723,6 @@ class GroupTrainer:
         return [inst.policy_path for inst in self.instances], [
             inst.config for inst in self.instances
         ]
-
 
 
 def train_many(

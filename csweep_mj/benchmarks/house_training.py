@@ -44,8 +44,13 @@ ROUTES = {
 def _collect(tmp: Path, scene: str, house: HouseConfig, sim_s: float, name: str) -> Path:
     out = tmp / f"{name}.npz"
     collect(
-        load_scene(SCENES_DIR / scene), load_route(ROUTES[scene]), [], duration_s=sim_s, seed=0,
-        out=out, config=house,
+        load_scene(SCENES_DIR / scene),
+        load_route(ROUTES[scene]),
+        [],
+        duration_s=sim_s,
+        seed=0,
+        out=out,
+        config=house,
     )
     return out
 
@@ -56,7 +61,10 @@ def _updates_per_s(tmp: Path, data_path: Path, threads: int, updates: int, repea
     spec = HouseWorldSpec(scene=data.meta["scene"], house=data.house_config)
     config = RLearningConfig(world=spec, threads=threads, replay_dtype="float16")
     trainer = OfflineTrainer(
-        config, replay_from_data(data, 2.0, "float16"), [spec.make()], tmp / "bench.pt",
+        config,
+        replay_from_data(data, 2.0, "float16"),
+        [spec.make()],
+        tmp / "bench.pt",
         data_sha256="bench",
     )
     previous = torch.get_num_threads()

@@ -7,6 +7,11 @@ Kinds:
         in [10, 50] per location, phase uniform in [0, T)); long-run rate ``1/T``.
     person: a random walker on free cells (one 4-neighbour move per second, uniformly among the
         free neighbours) leaves an event at its cell with probability 0.3 each second; rate 0.3.
+        The paper says only "a 30% chance in each step"; the choices it leaves open are options
+        (``EventSpec``): ``person_step`` "decision" makes a step (a move, then the 30% chance)
+        once per robot decision, at its first second, instead of every second;
+        ``person_may_stay`` adds standing still to the walker's choices; and the lifetime
+        below ("events can also stop", section II-B).
 
 Common rules:
     * A per-cell bound ``B`` (``None`` = unbounded): an event that would make a cell hold more
@@ -45,6 +50,13 @@ class EventKind(StrEnum):
     PERSON = "person"
 
 
+class PersonStep(StrEnum):
+    """When the person of person events takes a step (a move and its chance of an event)."""
+
+    SECOND = "second"
+    DECISION = "decision"
+
+
 class EventSpecError(ValueError):
     """An event specification that cannot be used."""
 
@@ -61,7 +73,10 @@ class EventSpec:
         n_locations: number of event locations (location processes).
         binomial_p_range: range of the per-second probability of a binomial location.
         period_range_s: range of the period of a periodic location, in whole seconds.
-        person_event_prob: per-second probability that the person leaves an event.
+        person_event_prob: probability that the person leaves an event at each of its steps.
+        person_step: a person step every second (default) or once per robot decision.
+        person_may_stay: the person may also stand still (one more choice beside its free
+            neighbours); default: it always moves where it can.
     """
 
     kind: EventKind
@@ -72,6 +87,8 @@ class EventSpec:
     binomial_p_range: tuple[float, float] = (1 / 50, 1 / 10)
     period_range_s: tuple[int, int] = (10, 50)
     person_event_prob: float = 0.3
+    person_step: PersonStep = PersonStep.SECOND
+    person_may_stay: bool = False
 
     def __post_init__(self) -> None:
         try:
@@ -79,6 +96,16 @@ class EventSpec:
         except ValueError:
             kinds = ", ".join(k.value for k in EventKind)
             raise EventSpecError(f"unknown event kind {self.kind!r} (choose {kinds})") from None
+        try:
+            object.__setattr__(self, "person_step", PersonStep(self.person_step))
+        except ValueError:
+            steps = ", ".join(k.value for k in PersonStep)
+            raise EventSpecError(
+                f"unknown person step {self.person_step!r} (choose {steps})"
+            ) from None
+        person_options = self.person_step is not PersonStep.SECOND or self.person_may_stay
+        if person_options and self.kind is not EventKind.PERSON:
+            raise EventSpecError("the person's step and stay options need person events")
         if self.bound is not None and self.bound < 1:
             raise EventSpecError(f"bound must be at least 1 (or unbounded), got {self.bound}")
         if self.lifetime_s is not None and self.lifetime_s <= 0:
@@ -281,7 +308,7 @@ class EventField:
         for limit, observe in [*((v, True) for v in visits), (t_end, False)]:
             while t <= limit:
                 if lifetime is not None:
-                    self._expire(queue, t)
+                    self._expire(queue, t, cell)
                 if len(queue) < self._bound:
                     queue.append(t)
                     self.ledger.occurred(t, cell)
@@ -297,24 +324,30 @@ class EventField:
                 if t == _BLOCKED:
                     t = self._first_candidate(i, limit + 1)
         if lifetime is not None:
-            self._expire(queue, t_end)
+            self._expire(queue, t_end, cell)
         return t
 
     # -- person process -----------------------------------------------------------------------
 
     def _advance_person(self, robot_cells: np.ndarray, t0_s: int) -> list[int]:
+        """The person's steps over one decision's seconds (``robot_cells``), one per second or
+        only at the first (``PersonStep.DECISION``)."""
         n_s = int(robot_cells.size)
-        moves = self._rng.random(n_s)
-        leaves = self._rng.random(n_s) < self.spec.person_event_prob
+        n_steps = min(n_s, 1) if self.spec.person_step is PersonStep.DECISION else n_s
+        moves = self._rng.random(n_steps)
+        leaves = self._rng.random(n_steps) < self.spec.person_event_prob
+        stay = int(self.spec.person_may_stay)
         detected: list[int] = []
         cell = self.person_cell
         for k in range(n_s):
             t = t0_s + 1 + k
-            n_nb = self._n_neighbours[cell]
-            if n_nb:
-                cell = int(self._neighbours[cell, int(moves[k] * n_nb)])
-            if leaves[k]:
-                self._occur(self._pending.setdefault(cell, deque()), t, cell)
+            if k < n_steps:
+                n_choices = self._n_neighbours[cell] + stay
+                choice = int(moves[k] * n_choices)
+                if choice < self._n_neighbours[cell]:
+                    cell = int(self._neighbours[cell, choice])
+                if leaves[k]:
+                    self._occur(self._pending.setdefault(cell, deque()), t, cell)
             robot = int(robot_cells[k])
             queue = self._pending.get(robot)
             if queue:
@@ -328,14 +361,14 @@ class EventField:
 
     def _occur(self, queue: deque[int], t: int, cell: int) -> None:
         if self.spec.lifetime_s is not None:
-            self._expire(queue, t)
+            self._expire(queue, t, cell)
         if len(queue) < self._bound:
             queue.append(t)
             self.ledger.occurred(t, cell)
 
     def _observe(self, cell: int, queue: deque[int], t: int, detected: list[int]) -> None:
         if self.spec.lifetime_s is not None:
-            self._expire(queue, t)
+            self._expire(queue, t, cell)
         while queue:
             occurred = queue.popleft()
             self.ledger.detected(occurred, t, cell)
@@ -343,14 +376,14 @@ class EventField:
             if self.detection_listener is not None:
                 self.detection_listener(cell, occurred, t)
 
-    def _expire(self, queue: deque[int], t: int) -> None:
+    def _expire(self, queue: deque[int], t: int, cell: int) -> None:
         lifetime = self.spec.lifetime_s
         assert lifetime is not None
         while queue and queue[0] + lifetime <= t:
             occurred = queue.popleft()
-            self.ledger.vanished(occurred, occurred + lifetime)
+            self.ledger.vanished(occurred, occurred + lifetime, cell)
 
     def _expire_all(self, t: int) -> None:
-        for queue in self._pending.values():
+        for cell, queue in self._pending.items():
             if queue:
-                self._expire(queue, t)
+                self._expire(queue, t, cell)

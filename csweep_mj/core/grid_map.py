@@ -53,9 +53,10 @@ class GridMap:
 
     def to_text(self) -> str:
         """The canonical text of the map (the format it is loaded from)."""
-        return "\n".join(
-            "".join(WALL_CHAR if b else FREE_CHAR for b in row) for row in self.blocked
-        ) + "\n"
+        return (
+            "\n".join("".join(WALL_CHAR if b else FREE_CHAR for b in row) for row in self.blocked)
+            + "\n"
+        )
 
 
 def parse_grid_map(text: str, name: str = "<text>") -> GridMap:

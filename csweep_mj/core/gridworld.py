@@ -14,6 +14,7 @@ from csweep_mj.core.events import (
     EventField,
     EventKind,
     EventSpec,
+    PersonStep,
     dps_upper_bound,
     draw_locations,
 )
@@ -257,6 +258,8 @@ class GridWorldSpec:
         n_locations: event locations of a location process (paper: 5).
         period_range_s: range of a periodic location's period (paper: 10 to 50 s).
         binomial_p_range: range of a binomial location's per-second probability (1/50 to 1/10).
+        person_step: "second" or "decision": when the person steps (``EventSpec``).
+        person_may_stay: the person may stand still (``EventSpec``).
     """
 
     events: str = "periodic"
@@ -269,6 +272,8 @@ class GridWorldSpec:
     n_locations: int = N_LOCATIONS
     period_range_s: tuple[int, int] = EventSpec.period_range_s
     binomial_p_range: tuple[float, float] = EventSpec.binomial_p_range
+    person_step: str = PersonStep.SECOND.value
+    person_may_stay: bool = False
 
     def make(self) -> GridWorld:
         """A fresh world."""
@@ -281,6 +286,8 @@ class GridWorldSpec:
             n_locations=self.n_locations,
             period_range_s=tuple(self.period_range_s),
             binomial_p_range=tuple(self.binomial_p_range),
+            person_step=PersonStep(self.person_step),
+            person_may_stay=self.person_may_stay,
         )
         config = GridWorldConfig(alpha_per_s=self.alpha_per_s, person_channel=self.person_channel)
         return GridWorld(grid_map, events, config)
@@ -299,6 +306,8 @@ def make_gridworld(
     person_channel: bool = False,
     lifetime_s: float | None = None,
     map_path: str | Path | None = None,
+    person_step: str = PersonStep.SECOND.value,
+    person_may_stay: bool = False,
 ) -> GridWorld:
     """Builds a gridworld from plain arguments (the CLI's entry point; ``GridWorldSpec.make``).
 
@@ -310,6 +319,8 @@ def make_gridworld(
         person_channel: add the person channel (person events only).
         lifetime_s: optional event lifetime.
         map_path: map file (default ``assets/grids/house20.txt``).
+        person_step: when the person steps, "second" or "decision" (person events).
+        person_may_stay: the person may stand still (person events).
     """
     return GridWorldSpec(
         events=events,
@@ -319,4 +330,6 @@ def make_gridworld(
         person_channel=person_channel,
         lifetime_s=lifetime_s,
         map_path=None if map_path is None else str(map_path),
+        person_step=person_step,
+        person_may_stay=person_may_stay,
     ).make()

@@ -4,7 +4,7 @@
 (``csweep_mj.sim.house_agents``), ``csweep_mj.core.evaluation.evaluate``, and the run's fields
 (``csweep_mj.sim.house_measures.run_fields``: DPS, ADT, per-source detections,
 ``goals_near_cubicle``, distance, failures), optionally recorded as MCAP. ``run_grid`` sends the
-runs of a ``FurnitureGrid`` to worker processes (``concurrent.futures``) and returns their rows in
+runs of a ``FurnitureGrid`` to worker processes (``experiments.pool``) and returns their rows in
 the grid's order, whatever order they finish in. ``write_outputs`` writes ``results.json``, the
 Markdown table ``results.md`` and ``figure4.png``: the paper's Figure 4 for these poses, one panel
 per pose with the first seed's greedy path (the first agent's) in black and the event sources in
@@ -16,11 +16,9 @@ from recordings; ``record`` records the others too.
 
 from __future__ import annotations
 
-import concurrent.futures
 import contextlib
 import json
 import math
-import multiprocessing
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -30,6 +28,7 @@ import numpy as np
 
 from csweep_mj.agents.checkpoint import atomic_write, load_policy
 from csweep_mj.core.evaluation import evaluate
+from csweep_mj.experiments.pool import map_in_workers
 from csweep_mj.record.house_recording import open_house_recording
 from csweep_mj.sim.house_agents import make_house_agent
 from csweep_mj.sim.house_env import HouseConfig, HouseWorld
@@ -190,13 +189,6 @@ def is_trained_pose(pose: Pose, trained: Sequence[Pose]) -> bool:
     )
 
 
-def _worker_init() -> None:
-    """A worker's torch runs on one thread (the workers share the CPUs)."""
-    import torch
-
-    torch.set_num_threads(1)
-
-
 def run_grid(
     grid: FurnitureGrid,
     workers: int,
@@ -212,26 +204,8 @@ def run_grid(
     Returns:
         One row per run (``run_house``), in ``grid.runs()``'s order.
     """
-    runs = grid.runs()
     (Path(grid.out_dir) / "runs").mkdir(parents=True, exist_ok=True)
-    if workers <= 1:
-        rows = []
-        for k, run in enumerate(runs):
-            rows.append(run_house(run))
-            if progress is not None:
-                progress(k + 1, len(runs))
-        return rows
-    results: list[dict[str, Any] | None] = [None] * len(runs)
-    context = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(
-        max_workers=workers, mp_context=context, initializer=_worker_init
-    ) as pool:
-        futures = {pool.submit(run_house, run): k for k, run in enumerate(runs)}
-        for done, future in enumerate(concurrent.futures.as_completed(futures), start=1):
-            results[futures[future]] = future.result()
-            if progress is not None:
-                progress(done, len(runs))
-    return [row for row in results if row is not None]
+    return map_in_workers(run_house, grid.runs(), workers, progress)
 
 
 # -- outputs ----------------------------------------------------------------------------------
@@ -284,8 +258,17 @@ def _same(row_pose: list[float] | None, pose: Pose) -> bool:
 def markdown_table(grid: FurnitureGrid, summary: Sequence[dict[str, Any]]) -> str:
     """The summary as a Markdown table (one row per pose x agent)."""
     names = list(summary[0]["detections_by_source"]) if summary else []
-    head = ["pose", "seen", "agent", "DPS", "ADT (s)", *[f"det. {n}" for n in names],
-            "goals near cubicle", "distance (m)", "failures"]
+    head = [
+        "pose",
+        "seen",
+        "agent",
+        "DPS",
+        "ADT (s)",
+        *[f"det. {n}" for n in names],
+        "goals near cubicle",
+        "distance (m)",
+        "failures",
+    ]
     lines = [
         f"Scene `{Path(grid.scene).name}`, {grid.duration_s:g} s measured per run"
         f" after {grid.warmup_s:g} s of warm-up, seeds {', '.join(map(str, grid.seeds))};"
@@ -363,4 +346,3 @@ def write_outputs(grid: FurnitureGrid, rows: Sequence[dict[str, Any]]) -> dict[s
         raise FurnitureError("cannot encode figure4.png")
     atomic_write(paths["figure4.png"], lambda f: f.write(png.tobytes()))
     return paths
-

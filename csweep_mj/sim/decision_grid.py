@@ -174,4 +174,3 @@ class CoarseAgent:
         assert self.coarse is not None and self.inner is not None
         coarse_action = self.coarse.block_of(action)
         self.inner.observe(coarse_action, reward, obs, self.coarse.translate_info(info))
-

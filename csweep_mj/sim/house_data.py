@@ -411,10 +411,22 @@ class HouseData:
 
 
 _REQUIRED = (
-    "obstacles", "masks", "segment_obstacles", "segment_cubicle", "decision_segment", "decision_n",
-    "decision_t_s", "decision_robot_cell", "decision_action", "decision_mask",
-    "decision_detections_total", "sight_segment", "sight_cell", "sight_t_s",
-    "detection_segment", "detection_t_s",
+    "obstacles",
+    "masks",
+    "segment_obstacles",
+    "segment_cubicle",
+    "decision_segment",
+    "decision_n",
+    "decision_t_s",
+    "decision_robot_cell",
+    "decision_action",
+    "decision_mask",
+    "decision_detections_total",
+    "sight_segment",
+    "sight_cell",
+    "sight_t_s",
+    "detection_segment",
+    "detection_t_s",
 )
 
 
@@ -572,8 +584,10 @@ def load_transitions(
                 next_sight += 1
                 due = relabel_every_s > 0 and t_k - last_relabel >= relabel_every_s - 1e-9
                 if n > 0 and due and t_k < t_end - 1e-9 and masks[mask_id, cell_k]:
-                    det = int(np.searchsorted(det_t, t_k, "right") - np.searchsorted(
-                        det_t, start_t, "right"))
+                    det = int(
+                        np.searchsorted(det_t, t_k, "right")
+                        - np.searchsorted(det_t, start_t, "right")
+                    )
                     phi = start_total + det
                     reward = telescoping_reward(n, phi, t_k, start_total, start_t)
                     state = add_state(obstacle_id, mask_id, cell_k, last_seen, t_k)
@@ -585,8 +599,13 @@ def load_transitions(
             if n > 0:
                 reward = telescoping_reward(n, total, t_end, start_total, start_t)
                 add_edge(
-                    prev_state, state, int(a["decision_action"][row]), reward,
-                    total - start_total, t_end - start_t, False,
+                    prev_state,
+                    state,
+                    int(a["decision_action"][row]),
+                    reward,
+                    total - start_total,
+                    t_end - start_t,
+                    False,
                 )
             prev_state = state
     return Transitions(

@@ -36,8 +36,13 @@ class RunObserver(Protocol):
         """The robot is at ``pose`` after a control period."""
         ...
 
-    def on_decision(self, t_s: float, goal_cell: int, goal_xy_m: tuple[float, float],
-                    plan_xy_m: np.ndarray | None) -> None:
+    def on_decision(
+        self,
+        t_s: float,
+        goal_cell: int,
+        goal_xy_m: tuple[float, float],
+        plan_xy_m: np.ndarray | None,
+    ) -> None:
         """A goal was chosen (and planned, unless the robot waits)."""
         ...
 
@@ -275,7 +280,10 @@ class HouseWorld(SweepEnv):
         ids = self.scene.static_geom_ids
         digest = hashlib.sha256()
         for array in (
-            model.geom_type[ids], model.geom_size[ids], data.geom_xpos[ids], data.geom_xmat[ids]
+            model.geom_type[ids],
+            model.geom_size[ids],
+            data.geom_xpos[ids],
+            data.geom_xmat[ids],
         ):
             digest.update(np.ascontiguousarray(np.round(array, 6)).tobytes())
         digest.update(repr((self.costmap.shape, self.costmap.origin_xy_m)).encode())
@@ -368,9 +376,7 @@ class HouseWorld(SweepEnv):
             cell = self.cell_of(*source.position_m[:2])
             if source.period_s is not None:
                 period = max(1, round(source.period_s))
-                locations.append(
-                    EventLocation(cell=cell, rate_per_s=1.0 / period, period_s=period)
-                )
+                locations.append(EventLocation(cell=cell, rate_per_s=1.0 / period, period_s=period))
             else:
                 rate = float(source.rate_per_s)
                 if not 0 < rate <= 1:

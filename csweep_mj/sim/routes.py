@@ -67,7 +67,7 @@ def load_route(path: str | Path) -> Route:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise RouteError(f"route file {path} cannot be read ({exc})") from None
     if not isinstance(raw, dict) or raw.get("format") != ROUTE_FORMAT:
-        raise RouteError(f"{path} is not a route file (no \"format\": \"{ROUTE_FORMAT}\")")
+        raise RouteError(f'{path} is not a route file (no "format": "{ROUTE_FORMAT}")')
     if raw.get("version") != ROUTE_VERSION:
         raise RouteError(
             f"{path} has route version {raw.get('version')}, this csweep_mj reads {ROUTE_VERSION}"
