@@ -14,6 +14,7 @@ import json
 import math
 import os
 import sys
+import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
@@ -186,7 +187,7 @@ def _cmd_grid_eval(args: argparse.Namespace) -> int:
     from csweep_mj.core.evaluation import RunTrace, evaluate
 
     if args.trace is not None:
-        _check_new_output(args.trace, ".jsonl")
+        _check_new_output(args.trace, ".jsonl", args.force)
     _set_inference_threads(args)
     world = _grid_world(args)
     agent = make_agent(args.agent, world, seed=args.seed, policy=args.policy)
@@ -223,7 +224,7 @@ def _cmd_grid_compare(args: argparse.Namespace) -> int:
     if len(args.instance) > 1 and learned and "{instance}" not in str(args.policy):
         raise UsageError("several instances need a --policy containing {instance}")
     if args.markdown is not None:
-        _check_new_output(args.markdown, ".md")
+        _check_new_output(args.markdown, ".md", args.force)
     policies = tuple(
         None if args.policy is None else str(_policy_path(args.policy, args, instance))
         for instance in args.instance
@@ -300,10 +301,10 @@ def _cmd_grid_train(args: argparse.Namespace) -> int:
                 world=world, reward=args.reward, seed=args.seed, device=args.device, **overrides
             )
         )
-        out = _policy_path(args.out, args, instance)
-        if out.exists() and not Path(f"{out}.resume").exists():
-            raise UsageError(f"{out} is a finished policy: remove it or choose another --out")
-        outs.append(out)
+        outs.append(_policy_path(args.out, args, instance))
+    resume = Path(f"{outs[0]}.resume")
+    for out in outs if not resume.exists() else []:  # a group resumes from beside its first
+        _check_policy_output(out, args.force)
     progress = ConsoleProgress(total_steps=configs[0].max_steps)
     command = " ".join(["csweep", *sys.argv[1:]])
     try:
@@ -430,7 +431,11 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
     from csweep_mj.sim.house_measures import GoalTally, run_fields
 
     if args.trace is not None:
-        _check_new_output(args.trace, ".jsonl")
+        _check_new_output(args.trace, ".jsonl", args.force)
+    if args.record is not None:
+        _check_new_output(args.record, ".mcap", args.force)
+    if args.image is not None:
+        _check_new_output(args.image, ".png", args.force)
     _set_inference_threads(args)
     scene = _load_scene(args)
     world = HouseWorld(scene, _house_config(args), event_instance=args.seed)
@@ -438,43 +443,45 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
     agent = GoalTally(inner, world)
     options = {"start_xy_m": args.start} if args.start is not None else None
     trace = RunTrace() if args.trace is not None else None
-    record = args.record
-    if record is None and args.image is not None:
-        record = args.image.with_suffix(".mcap")
-    with contextlib.ExitStack() as stack:
-        if record is not None:
-            world.observer = stack.enter_context(
-                open_house_recording(
-                    record,
-                    scene,
-                    scene_file=args.scene,
-                    agent=args.agent,
-                    policy=args.policy,
-                    seed=args.seed,
-                    command=" ".join(["csweep", *sys.argv[1:]]),
-                    pose_rate_hz=POSE_RATE_HZ if args.pose_rate_hz is None else args.pose_rate_hz,
-                    camera_hz=args.camera_hz,
-                    camera_px=args.camera_px,
+    pose_rate_hz = POSE_RATE_HZ if args.pose_rate_hz is None else args.pose_rate_hz
+    with contextlib.ExitStack() as scratch:
+        record = args.record
+        if record is None and args.image is not None:  # the image needs a recording: a scratch one
+            record = Path(scratch.enter_context(tempfile.TemporaryDirectory())) / "run.mcap"
+        with contextlib.ExitStack() as stack:
+            if record is not None:
+                world.observer = stack.enter_context(
+                    open_house_recording(
+                        record,
+                        scene,
+                        scene_file=args.scene,
+                        agent=args.agent,
+                        policy=args.policy,
+                        seed=args.seed,
+                        command=" ".join(["csweep", *sys.argv[1:]]),
+                        pose_rate_hz=pose_rate_hz,
+                        camera_hz=args.camera_hz,
+                        camera_px=args.camera_px,
+                    )
                 )
+            measure = evaluate(
+                world,
+                agent,
+                seed=args.seed,
+                steps_s=args.duration_s,
+                warmup_s=args.warmup_s,
+                options=options,
+                trace=trace,
             )
-        measure = evaluate(
-            world,
-            agent,
-            seed=args.seed,
-            steps_s=args.duration_s,
-            warmup_s=args.warmup_s,
-            options=options,
-            trace=trace,
-        )
-    _write_trace(args.trace, trace)
-    if record is not None:
-        print(f"recorded {record}", file=sys.stderr)
-    if args.image is not None:
-        from csweep_mj.record.reader import read_recording
-        from csweep_mj.record.render import render_recording, write_png
+        _write_trace(args.trace, trace)
+        if args.record is not None:
+            print(f"recorded {args.record}", file=sys.stderr)
+        if args.image is not None:
+            from csweep_mj.record.reader import read_recording
+            from csweep_mj.record.render import render_recording, write_png
 
-        write_png(args.image, render_recording(read_recording(record)))
-        print(f"wrote {args.image}", file=sys.stderr)
+            write_png(args.image, render_recording(read_recording(record)))
+            print(f"wrote {args.image}", file=sys.stderr)
     result = {
         "agent": args.agent,
         "scene": args.scene.name,
@@ -489,6 +496,9 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
 def _cmd_costmap(args: argparse.Namespace) -> int:
     from csweep_mj.sim.costmap import CostmapRasterizer, write_costmap
 
+    _check_new_output(args.out, ".npy", args.force)
+    if args.png is not None:
+        _check_new_output(args.png, ".png", args.force)
     scene = _load_scene(args)
     costmap = CostmapRasterizer(scene.model, scene.data).rasterize(scene.data)
     write_costmap(costmap, args.out, args.png)
@@ -526,21 +536,59 @@ def _positive_float(text: str) -> float:
     return value
 
 
-def _check_new_output(path: Path, suffix: str) -> None:
-    """Refuses an output path before any work: a wrong suffix or a missing folder."""
+def _check_new_output(path: Path, suffix: str, force: bool) -> None:
+    """Refuses an output path before any work: a wrong suffix, a missing folder, a folder, or
+    (without ``--force``) a file that exists: no command replaces a file unasked."""
     if path.suffix != suffix:
         raise UsageError(f"{path}: the output must end in {suffix}")
     if not path.parent.is_dir():
         raise UsageError(f"{path}: folder {path.parent} does not exist")
+    if path.is_dir():
+        raise UsageError(f"{path} is a folder")
+    if path.exists() and not force:
+        raise UsageError(f"{path} exists: pass --force to replace it")
+
+
+def _check_policy_output(out: Path, force: bool) -> None:
+    """A training's ``--out``: a resume state beside it resumes the training; an unfinished
+    policy with none (a training killed before its first resume state) trains again; a finished
+    policy, or any other file, needs ``--force``.
+
+    Raises:
+        UsageError: ``out`` holds a finished policy or another file, and ``force`` is not set.
+    """
+    from csweep_mj.agents.checkpoint import CheckpointError, load_policy
+
+    resume = Path(f"{out}.resume")
+    if out.is_dir():
+        raise UsageError(f"{out} is a folder")
+    if not out.exists():
+        return
+    try:
+        finished = load_policy(out).metadata.finished
+    except CheckpointError:
+        finished = True  # not a policy that a training left: somebody's file
+    if finished and not force:
+        raise UsageError(
+            f"{out} is a finished policy: pass --force to train it again, or choose another --out"
+        )
+    if finished:
+        resume.unlink(missing_ok=True)  # the finished training's state: --force starts over
+    elif not resume.exists():
+        print(f"{out}: unfinished and no resume state beside it: training again", file=sys.stderr)
+
+
+def _add_force_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--force", action="store_true", help="replace output files that exist")
 
 
 def _cmd_house_collect(args: argparse.Namespace) -> int:
     from csweep_mj.sim.house_data import collect
     from csweep_mj.sim.routes import load_route
 
-    _check_new_output(args.out, ".npz")
+    _check_new_output(args.out, ".npz", args.force)
     if args.record is not None:
-        _check_new_output(args.record, ".mcap")
+        _check_new_output(args.record, ".mcap", args.force)
     route = load_route(args.route)
     scene = _load_scene(args)
     command = " ".join(["csweep", *sys.argv[1:]])
@@ -599,7 +647,9 @@ def _cmd_house_train(args: argparse.Namespace) -> int:
     from csweep_mj.sim.house_data import read_data
     from csweep_mj.sim.house_training import HouseWorldSpec, train_house
 
-    _check_new_output(args.out, ".pt")
+    if args.out.suffix != ".pt" or not args.out.parent.is_dir():
+        raise UsageError(f"{args.out}: the policy must be a .pt file in an existing folder")
+    _check_policy_output(args.out, args.force)
     data = read_data(args.data)
     scene = args.scene if args.scene is not None else Path(data.meta["scene"])
     spec = HouseWorldSpec(scene=str(scene), house=data.house_config)
@@ -656,6 +706,8 @@ def _cmd_house_furniture(args: argparse.Namespace) -> int:
         raise UsageError(f"{args.out_dir} is not a folder")
     if not args.out_dir.parent.is_dir():
         raise UsageError(f"{args.out_dir}: folder {args.out_dir.parent} does not exist")
+    if args.out_dir.is_dir() and any(args.out_dir.iterdir()) and not args.force:
+        raise UsageError(f"{args.out_dir} holds earlier results: pass --force to replace them")
     agents = [a for a in args.agents.split(",") if a]
     grid = FurnitureGrid(
         scene=str(args.scene),
@@ -714,6 +766,9 @@ def _cmd_render(args: argparse.Namespace) -> int:
         write_video,
     )
 
+    _check_new_output(args.out, ".png", args.force)
+    if args.video is not None:
+        _check_new_output(args.video, ".mp4", args.force)
     choose_gl_backend()
     recording = read_recording(args.recording)
     config = RenderConfig(width_px=args.size_px, height_px=args.size_px)
@@ -729,6 +784,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
 def _cmd_recover(args: argparse.Namespace) -> int:
     from csweep_mj.record.recover import recover
 
+    _check_new_output(args.output, ".mcap", args.force)
     summary = recover(args.input, args.output)
     print(json.dumps(dataclasses.asdict(summary), sort_keys=True, default=str))
     return 0
@@ -796,6 +852,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             "--out-dir",
             str(out_dir),
             "--record",
+            "--force",  # the demo's own folder: each demo replaces the last one's
         ]
         + ([] if args.workers is None else ["--workers", str(args.workers)])
     )
@@ -834,6 +891,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--policy", type=Path, default=None, help="checkpoint (dps-max)")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     _add_trace_arg(ev)
+    _add_force_arg(ev)
     _add_threads_arg(ev)
     ev.set_defaults(func=_cmd_grid_eval)
 
@@ -850,6 +908,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_house_config_args(hev)
     hev.add_argument("--json", action="store_true", help="print one JSON object")
     _add_trace_arg(hev)
+    _add_force_arg(hev)
     _add_threads_arg(hev)
     hev.add_argument("--record", type=Path, default=None, help="write an MCAP recording")
     hev.add_argument("--image", type=Path, default=None, help="write a top-down path image")
@@ -864,6 +923,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scene_args(cost)
     cost.add_argument("--out", type=Path, required=True, help="output .npy (uint8, 1 = obstacle)")
     cost.add_argument("--png", type=Path, default=None, help="also write a picture (north up)")
+    _add_force_arg(cost)
     cost.set_defaults(func=_cmd_costmap)
 
     render = commands.add_parser("render", help="draw a recording top-down (PNG, optional MP4)")
@@ -873,11 +933,13 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--to-s", type=float, default=None, help="end of the window (s)")
     render.add_argument("--size", dest="size_px", type=_positive_int, default=1024, help="pixels")
     render.add_argument("--video", type=Path, default=None, help="also write an MP4 of the run")
+    _add_force_arg(render)
     render.set_defaults(func=_cmd_render)
 
     rec = commands.add_parser("recover", help="rewrite a killed run's recording, indexed")
     rec.add_argument("input", type=Path, help="the damaged or unfinished MCAP")
     rec.add_argument("output", type=Path, help="the new MCAP to write")
+    _add_force_arg(rec)
     rec.set_defaults(func=_cmd_recover)
 
     cmp_ = grid_commands.add_parser(
@@ -899,6 +961,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--warmup", type=_non_negative_int, default=0, help="seconds run first")
     cmp_.add_argument("--json", action="store_true", help="print one JSON object")
     cmp_.add_argument("--markdown", type=Path, default=None, help="write the table (FILE.md)")
+    _add_force_arg(cmp_)
     cmp_.add_argument(
         "--workers", type=_positive_int, default=os.cpu_count() or 1, help="worker processes"
     )
@@ -917,6 +980,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--threads", type=_positive_int, default=None, help="CPU threads (default 2; same weights)"
     )
     tr.add_argument("--device", default="cpu", help="cpu or cuda")
+    _add_force_arg(tr)
     tr.set_defaults(func=_cmd_grid_train)
 
     col = house_commands.add_parser("collect", help="drive a route, log off-policy data")
@@ -932,6 +996,7 @@ def build_parser() -> argparse.ArgumentParser:
     col.add_argument("--out", type=Path, required=True, help="data file (.npz)")
     col.add_argument("--record", type=Path, default=None, help="also write the drive as MCAP")
     col.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_force_arg(col)
     col.set_defaults(func=_cmd_house_collect)
 
     htr = house_commands.add_parser("train", help="train DPS-max off-policy from route data")
@@ -962,6 +1027,7 @@ def build_parser() -> argparse.ArgumentParser:
     htr.add_argument("--seed", type=_non_negative_int, default=0, help="training seed")
     htr.add_argument("--threads", type=_positive_int, default=None, help="CPU threads")
     htr.add_argument("--device", default="cpu", help="cpu or cuda")
+    _add_force_arg(htr)
     htr.set_defaults(func=_cmd_house_train)
 
     fur = house_commands.add_parser(
@@ -977,6 +1043,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_house_config_args(fur)
     fur.add_argument("--out-dir", type=Path, required=True, help="folder of the outputs")
     fur.add_argument("--record", action="store_true", help="record every run (MCAP)")
+    _add_force_arg(fur)
     fur.add_argument(
         "--workers", type=_positive_int, default=None, help="worker processes (default: CPUs)"
     )

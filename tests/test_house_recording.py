@@ -4,11 +4,10 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
-from child_process import default_signals
+from child_process import default_signals, recorded_poses, wait_until
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
@@ -120,7 +119,7 @@ def test_killed_recording_run_is_readable_and_recovers(tmp_path):
          "--scene", str(SCENE), "--duration-s", "100000", "--record", str(path)],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
     )
-    time.sleep(6.0)
+    wait_until(lambda: recorded_poses(path) > 10, what="a recorded chunk")
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     with pytest.raises(RecordingError, match="recover"):
@@ -146,7 +145,7 @@ def test_interrupted_recording_run_closes_the_file(tmp_path):
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
         preexec_fn=default_signals,
     )
-    time.sleep(6.0)
+    wait_until(lambda: recorded_poses(path) > 10, what="a recorded chunk")
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode != 0

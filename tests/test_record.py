@@ -9,14 +9,13 @@ import struct
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import zstandard
-from child_process import default_signals
+from child_process import default_signals, recorded_poses, wait_until
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from mcap.data_stream import ReadDataStream
@@ -356,7 +355,7 @@ def start_child(path: Path) -> subprocess.Popen:
 def test_sigkill_leaves_every_complete_chunk_readable_and_recover_indexes_it(tmp_path):
     path = tmp_path / "killed.mcap"
     child = start_child(path)
-    time.sleep(2.0)
+    wait_until(lambda: recorded_poses(path) > 100, what="100 poses in complete chunks")
     child.kill()
     assert child.wait(timeout=30) == -signal.SIGKILL
     assert not has_footer(path)
@@ -396,8 +395,7 @@ def test_sigkill_leaves_every_complete_chunk_readable_and_recover_indexes_it(tmp
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
 def test_sigterm_and_sigint_close_the_file_properly(tmp_path, signum):
     path = tmp_path / f"stopped_{signum}.mcap"
-    child = start_child(path)
-    time.sleep(0.5)
+    child = start_child(path)  # it has logged 100 poses and handles the signal
     child.send_signal(signum)
     assert child.wait(timeout=30) == -signum
     assert has_footer(path)

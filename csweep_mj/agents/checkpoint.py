@@ -20,11 +20,12 @@ the attributes ``world_kind``, ``map_sha256`` and ``alpha_per_s`` (and, for a me
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import uuid
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -112,6 +113,9 @@ class PolicyMetadata:
         rho: the average-reward estimate at that point.
         package_version: csweep_mj version that trained it.
         command: the exact command line that trained it.
+        finished: whether its training ended (False while a training may still replace it;
+            written last, after the training's resume state, so that a killed training's
+            policy is never taken for a finished one). Files without the field are finished.
     """
 
     world: WorldIdentity
@@ -123,6 +127,7 @@ class PolicyMetadata:
     package_version: str
     command: str
     world_details: dict[str, Any] = field(default_factory=dict)
+    finished: bool = True
 
     def to_json(self) -> str:
         """The metadata as one JSON object."""
@@ -217,15 +222,25 @@ def atomic_write(path: str | Path, write: Callable[[BinaryIO], None]) -> None:
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp, path)
+    except OSError as err:  # a full disk, a size limit, a read-only folder: name the file
+        tmp.unlink(missing_ok=True)
+        raise OSError(err.errno, f"cannot write {path}: {err.strerror or err}") from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
 
 
 def atomic_torch_save(obj: Any, path: str | Path) -> None:
-    """``torch.save`` of ``obj`` written atomically (``atomic_write``), its folder made first."""
+    """``torch.save`` of ``obj`` written atomically (``atomic_write``), its folder made first.
+
+    The archive is built in memory and then written with plain writes: torch's own writer takes
+    a short write (a full disk) for a bug of its own and raises a ``RuntimeError``, where a plain
+    write raises the ``OSError`` that says what happened.
+    """
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(path, lambda handle: torch.save(obj, handle))
+    archive = io.BytesIO()
+    torch.save(obj, archive)
+    atomic_write(path, lambda handle: handle.write(archive.getbuffer()))
 
 
 def save_policy(path: str | Path, params: Tensor, metadata: PolicyMetadata) -> None:
@@ -243,6 +258,17 @@ def save_policy(path: str | Path, params: Tensor, metadata: PolicyMetadata) -> N
         "params": params.detach().to("cpu", torch.float32).contiguous().clone(),
     }
     atomic_torch_save(record, path)
+
+
+def mark_policy_finished(path: str | Path) -> None:
+    """Rewrites the policy file at ``path`` (atomically) with ``finished`` set; idempotent.
+
+    Raises:
+        CheckpointError: ``path`` is not a readable policy file.
+    """
+    policy = load_policy(path)
+    if not policy.metadata.finished:
+        save_policy(path, policy.params, replace(policy.metadata, finished=True))
 
 
 def load_policy(path: str | Path) -> Policy:

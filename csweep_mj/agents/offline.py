@@ -39,6 +39,7 @@ import torch
 from csweep_mj.agents.checkpoint import (
     PolicyMetadata,
     atomic_torch_save,
+    mark_policy_finished,
     save_policy,
     world_identity,
 )
@@ -211,6 +212,8 @@ class OfflineTrainer:
                     self.online_from_step, finished = self.step, False
                 self._save_resume(finished)
                 last = self._report(last, evaluated=True)
+            if self.policy_path.exists():  # after the last resume state: "finished" comes last
+                mark_policy_finished(self.policy_path)
         finally:
             torch.set_num_threads(previous_threads)
         return TrainResult(

@@ -46,6 +46,7 @@ from csweep_mj import __version__
 from csweep_mj.agents.checkpoint import (
     PolicyMetadata,
     WorldIdentity,
+    mark_policy_finished,
     network_to_dict,
     save_policy,
     world_identity,
@@ -363,7 +364,8 @@ def policy_metadata(
     command: str,
     world_details: dict[str, Any],
 ) -> PolicyMetadata:
-    """What a policy file written at ``step`` says about its weights (any trainer's)."""
+    """What a policy file written at ``step`` says about its weights (any trainer's); it is
+    unfinished until the trainer marks it (``mark_policy_finished``) after its last resume state."""
     return PolicyMetadata(
         world=identity,
         network=network_to_dict(net.config),
@@ -374,6 +376,7 @@ def policy_metadata(
         package_version=__version__,
         command=command,
         world_details=world_details,
+        finished=False,
     )
 
 
@@ -573,6 +576,9 @@ class GroupTrainer:
                 self._save_resume_state()
                 last_time, last_step = self._report(last_time, last_step, True)
                 self._drop_finished()
+            for inst in self.instances:  # after the last resume state: "finished" comes last
+                if inst.policy_path.exists():
+                    mark_policy_finished(inst.policy_path)
             self.resume_path.unlink(missing_ok=True)
         return [inst.result(self.resumed_from_step) for inst in self.instances]
 

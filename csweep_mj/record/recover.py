@@ -15,7 +15,12 @@ from pathlib import Path
 from mcap.records import Attachment, Channel, Message, Metadata, Schema
 
 from csweep_mj.record.reader import McapScan, RecordingError
-from csweep_mj.record.writer import AppendOnlyFile, RecorderConfig, make_mcap_writer
+from csweep_mj.record.writer import (
+    AppendOnlyFile,
+    RecorderConfig,
+    RecorderError,
+    make_mcap_writer,
+)
 
 RECOVERY_METADATA_NAME = "csweep.recovery"
 
@@ -55,21 +60,38 @@ def recover(
 
     Args:
         in_path: a recording, closed or not (e.g. left by a SIGKILLed run).
-        out_path: the file to write (replaced if it exists; must not be ``in_path``).
+        out_path: the file to write (must not be ``in_path``). It is written beside itself
+            under a temporary name and renamed into place, so a failure midway leaves an
+            existing ``out_path`` as it was.
         config: chunk size and compression of the output; the recorder's defaults when None.
 
     Returns:
         What was copied and what was lost.
 
     Raises:
-        RecordingError: the input is missing, empty or not MCAP, or is the output itself.
+        RecordingError: the input is missing, empty or not MCAP, or is the output itself, or
+            the output cannot be written (a full disk, a size limit).
     """
     in_path, out_path = Path(in_path), Path(out_path)
     scan = McapScan(in_path)
     if out_path.exists() and os.path.samefile(in_path, out_path):
         raise RecordingError(f"recover would overwrite its input {in_path}: name another output")
     config = config if config is not None else RecorderConfig()
-    sink = AppendOnlyFile(out_path)
+    tmp_path = out_path.with_name(f".{out_path.name}.{os.getpid()}.recover.tmp")
+    try:
+        summary = _copy(scan, in_path, tmp_path, config)
+        os.replace(tmp_path, out_path)
+    except (OSError, RecorderError) as err:
+        reason = err.strerror if isinstance(err, OSError) and err.strerror else str(err)
+        raise RecordingError(f"cannot write {out_path}: {reason}") from None
+    finally:
+        tmp_path.unlink(missing_ok=True)
+    return summary
+
+
+def _copy(scan: McapScan, in_path: Path, out_path: Path, config: RecorderConfig) -> RecoverySummary:
+    """``recover``'s copy of every readable record of ``scan`` into the new file ``out_path``."""
+    sink = AppendOnlyFile(out_path, fsync_on_flush=True)
     writer = make_mcap_writer(sink, config)
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, int] = {}
@@ -139,6 +161,7 @@ def recover(
             },
         )
         writer.finish()
+        sink.flush()
     finally:
         sink.close()
     return summary

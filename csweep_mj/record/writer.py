@@ -30,6 +30,7 @@ for SIGINT, the default termination for SIGTERM).
 
 from __future__ import annotations
 
+import fcntl
 import json
 import math
 import os
@@ -366,17 +367,30 @@ class AppendOnlyFile:
     """
 
     def __init__(self, path: str | Path, fsync_on_flush: bool = False) -> None:
-        """Creates (or truncates) ``path`` for appending.
+        """Creates (or empties) ``path`` for appending, locked against a second writer.
+
+        The file is locked (``flock``, exclusive) before it is emptied and held until ``close``,
+        so a second recorder on the same path fails at once and the first one's records stay.
 
         Args:
             path: the file to write.
             fsync_on_flush: whether ``flush`` also fsyncs the file.
+
+        Raises:
+            RecorderError: the file cannot be opened, or another process is recording into it.
         """
-        flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND | getattr(os, "O_CLOEXEC", 0)
+        flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND | getattr(os, "O_CLOEXEC", 0)
         try:
-            self._fd: int | None = os.open(path, flags, 0o644)
+            fd = os.open(path, flags, 0o644)
         except OSError as err:
             raise RecorderError(f"cannot open {path} for writing: {err.strerror}") from err
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            raise RecorderError(f"{path} is being recorded by another process") from None
+        os.ftruncate(fd, 0)
+        self._fd: int | None = fd
         self._position_bytes = 0
         self._fsync_on_flush = fsync_on_flush
 

@@ -1,0 +1,214 @@
+"""Nothing lost under faults: a second writer, a kill between two writes, a full disk.
+
+Each test makes the fault happen for real (a second process, a process that dies at a chosen
+point, a file-size limit that fails the write as a full disk does) and then checks that every file
+written before it is intact and that the command said so in one line.
+"""
+
+import json
+import resource
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+from child_process import default_signals, recorded_poses, wait_until
+from mcap.reader import make_reader
+
+from csweep_mj.agents.checkpoint import load_policy
+from csweep_mj.paths import SCENES_DIR
+from csweep_mj.record.reader import read_recording
+from csweep_mj.record.writer import AppendOnlyFile, RecorderError
+
+SCENE = SCENES_DIR / "house_default.xml"
+CLI = [sys.executable, "-m", "csweep_mj.cli"]
+TRAIN = ["grid", "train", "--events", "periodic", "--bound", "1", "--instance", "0",
+         "--max-steps", "300", "--eval-interval", "100", "--patience", "10", "--threads", "1"]
+
+# A child that runs the CLI but dies (as a SIGKILL would: no cleanup) at a chosen point.
+DIE_AFTER_POLICY = textwrap.dedent(
+    """
+    import os, sys
+    from csweep_mj.agents import trainer
+    trainer.GroupTrainer._save_resume_state = lambda self: os._exit(9)  # before the first state
+    from csweep_mj.cli import main
+    sys.exit(main(sys.argv[1:]))
+    """
+)
+DIE_AFTER_RESUME = textwrap.dedent(
+    """
+    import os, sys
+    from csweep_mj.agents import trainer
+    save = trainer.GroupTrainer._save_resume_state
+    def save_then_die(self):
+        save(self)
+        os._exit(9)
+    trainer.GroupTrainer._save_resume_state = save_then_die
+    from csweep_mj.cli import main
+    sys.exit(main(sys.argv[1:]))
+    """
+)
+
+
+def run(args, limit_bytes=None, script=None):
+    """The CLI in a child, optionally under a file-size limit (writes past it fail, EFBIG)."""
+
+    def limit():
+        default_signals()
+        if limit_bytes is not None:
+            resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+
+    head = [sys.executable, "-c", script] if script is not None else CLI
+    return subprocess.run([*head, *map(str, args)], capture_output=True, text=True,
+                          check=False, preexec_fn=limit)
+
+
+def one_line_error(done, fragment):
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.count("\n") == 1 and "Traceback" not in done.stderr, done.stderr
+    assert fragment in done.stderr, done.stderr
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+# -- a second writer ----------------------------------------------------------------------------
+
+
+def test_a_second_writer_on_a_recording_in_progress_is_refused_and_the_first_is_kept(tmp_path):
+    path = tmp_path / "run.mcap"
+    first = AppendOnlyFile(path)
+    first.write(b"the first run's records")
+    with pytest.raises(RecorderError, match="being recorded by another process"):
+        AppendOnlyFile(path)
+    first.close()
+    assert path.read_bytes() == b"the first run's records"
+    AppendOnlyFile(path).close()  # once the first writer is done, the path is free again
+
+
+def test_two_house_runs_recording_to_one_path_leave_the_first_run_readable(tmp_path):
+    path = tmp_path / "c.mcap"
+    eval_ = ["house", "eval", "--agent", "coverage", "--scene", SCENE, "--duration-s", "100000",
+             "--record", path]
+    first = subprocess.Popen([*CLI, *map(str, eval_)], stdout=subprocess.DEVNULL,
+                             stderr=subprocess.PIPE, text=True, preexec_fn=default_signals)
+    try:
+        wait_until(lambda: recorded_poses(path) > 10, what="the first run's first chunk")
+        one_line_error(run(eval_), "exists: pass --force")
+        one_line_error(run([*eval_, "--force"]), "being recorded by another process")
+    finally:
+        first.send_signal(signal.SIGINT)
+        first.communicate(timeout=60)
+    with path.open("rb") as stream:  # the stock reader: a footer, an index, one run
+        summary = make_reader(stream).get_summary()
+    assert summary is not None and summary.statistics.message_count > 10
+    recording = read_recording(path)
+    assert not recording.truncated and (recording.pose_t_s[1:] > recording.pose_t_s[:-1]).all()
+
+
+# -- a kill between two writes ------------------------------------------------------------------
+
+
+def test_a_training_killed_before_its_first_resume_state_trains_again(tmp_path):
+    out = tmp_path / "p.pt"
+    killed = run([*TRAIN, "--out", out], script=DIE_AFTER_POLICY)
+    assert killed.returncode == 9
+    assert out.exists() and not Path(f"{out}.resume").exists()
+    assert not load_policy(out).metadata.finished
+    again = run([*TRAIN, "--out", out])
+    assert again.returncode == 0, again.stderr
+    assert "training again" in again.stderr
+    assert load_policy(out).metadata.finished and not Path(f"{out}.resume").exists()
+    one_line_error(run([*TRAIN, "--out", out]), "is a finished policy")
+
+
+def test_a_training_whose_corrupt_resume_file_was_deleted_as_advised_trains_again(tmp_path):
+    out = tmp_path / "p.pt"
+    assert run([*TRAIN, "--out", out], script=DIE_AFTER_RESUME).returncode == 9
+    resume = Path(f"{out}.resume")
+    resume.write_bytes(resume.read_bytes()[:100])  # cut short
+    broken = run([*TRAIN, "--out", out])
+    one_line_error(broken, str(resume))
+    resume.unlink()
+    again = run([*TRAIN, "--out", out])
+    assert again.returncode == 0, again.stderr
+    assert load_policy(out).metadata.finished
+
+
+def test_force_trains_a_finished_policy_again(tmp_path):
+    out = tmp_path / "p.pt"
+    assert run([*TRAIN, "--out", out]).returncode == 0
+    before = load_policy(out).metadata
+    assert before.finished
+    forced = run([*TRAIN, "--out", out, "--force", "--seed", "1"])
+    assert forced.returncode == 0, forced.stderr
+    assert load_policy(out).metadata.command.endswith("--seed 1")
+
+
+# -- a full disk --------------------------------------------------------------------------------
+
+
+def test_a_full_disk_during_training_keeps_the_last_policy_and_resume_state(tmp_path):
+    out = tmp_path / "p.pt"
+    assert run([*TRAIN, "--out", out], script=DIE_AFTER_RESUME).returncode == 9
+    before = snapshot(tmp_path)
+    assert set(before) == {"p.pt", "p.pt.resume"}
+    full = run([*TRAIN, "--out", out], limit_bytes=4096)
+    one_line_error(full, "too large")
+    assert snapshot(tmp_path) == before  # no half-written file, no temporary left behind
+    resumed = run([*TRAIN, "--out", out])
+    assert resumed.returncode == 0, resumed.stderr
+    assert load_policy(out).metadata.finished
+
+
+def test_a_full_disk_during_recording_keeps_what_was_recorded(tmp_path):
+    path = tmp_path / "run.mcap"
+    full = run(["house", "eval", "--agent", "coverage", "--scene", SCENE,
+                "--duration-s", "100000", "--record", path], limit_bytes=400_000)
+    one_line_error(full, "too large")
+    partial = read_recording(path, allow_truncated=True)
+    assert partial.truncated and partial.pose_t_s.size > 100
+    fixed = tmp_path / "fixed.mcap"
+    assert run(["recover", path, fixed]).returncode == 0
+    assert read_recording(fixed).pose_t_s.size == partial.pose_t_s.size
+
+
+def test_a_full_disk_during_recover_leaves_the_old_output_as_it_was(tmp_path):
+    source = tmp_path / "run.mcap"
+    made = run(["house", "eval", "--agent", "coverage", "--scene", SCENE, "--duration-s", "300",
+                "--record", source])
+    assert made.returncode == 0, made.stderr
+    out = tmp_path / "out.mcap"
+    out.write_bytes(b"an earlier recovery")
+    before = snapshot(tmp_path)
+    full = run(["recover", source, out, "--force"], limit_bytes=source.stat().st_size // 2)
+    one_line_error(full, str(out))
+    assert snapshot(tmp_path) == before
+    done = run(["recover", source, out, "--force"])
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["had_footer"] is True
+
+
+# -- outputs the command line does not name -----------------------------------------------------
+
+
+def test_an_image_without_a_recording_writes_no_mcap(tmp_path):
+    keep = tmp_path / "keep.mcap"
+    keep.write_bytes(b"somebody's recording")
+    done = run(["house", "eval", "--agent", "coverage", "--scene", SCENE, "--duration-s", "60",
+                "--image", tmp_path / "keep.png"])
+    assert done.returncode == 0, done.stderr
+    assert keep.read_bytes() == b"somebody's recording"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.mcap", "keep.png"]
+
+
+def test_an_image_path_that_is_not_png_is_refused_before_the_run(tmp_path):
+    img = tmp_path / "img.mcap"
+    img.write_bytes(b"somebody's recording")
+    done = run(["house", "eval", "--agent", "coverage", "--scene", SCENE, "--duration-s", "60",
+                "--image", img, "--force"])
+    one_line_error(done, "must end in .png")
+    assert img.read_bytes() == b"somebody's recording"
