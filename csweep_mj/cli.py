@@ -102,11 +102,20 @@ def _add_grid_world_args(
     from csweep_mj.core.events import EventKind
 
     p.add_argument("--events", required=True, choices=[k.value for k in EventKind])
-    p.add_argument("--bound", required=True, type=_bound, help="per-cell bound (1-6, or inf)")
+    p.add_argument(
+        "--bound",
+        required=True,
+        type=_bound,
+        help="per-cell bound (the paper's 1-6, any n >= 1, or inf)",
+    )
     p.add_argument("--instance", required=True, type=instance, help=instance_help)
     p.add_argument("--map", type=Path, default=None, help="map file (default: house20)")
-    p.add_argument("--alpha", type=float, default=None, help="uncertainty rate alpha (1/s)")
-    p.add_argument("--lifetime-s", type=float, default=None, help="events vanish after this")
+    p.add_argument(
+        "--alpha", type=_positive_float, default=None, help="uncertainty rate alpha (1/s)"
+    )
+    p.add_argument(
+        "--lifetime-s", type=_positive_float, default=None, help="events vanish after this"
+    )
     p.add_argument("--person-channel", action="store_true", help="observe the person's cell")
     p.add_argument(
         "--person-step",
@@ -134,6 +143,31 @@ def _grid_spec(args: argparse.Namespace, instance: int | None = None) -> Any:
         person_step=args.person_step,
         person_may_stay=args.person_may_stay,
     )
+
+
+TRAINING_FIELDS = ("events", "bound", "instance", "lifetime_s", "person_step", "person_may_stay")
+"""The event settings a gridworld policy's metadata is compared with (it fits any of them)."""
+
+
+def _warn_if_trained_elsewhere(policy: Path, spec: Any) -> None:
+    """One warning line when ``policy`` was trained on other events than ``spec`` describes.
+
+    Such a policy fits the world (same map and channels) and runs; the warning says that its
+    figures are not those of a policy trained for these events.
+    """
+    from csweep_mj.agents.checkpoint import load_policy
+
+    trained = load_policy(policy).metadata.world_details
+    wanted = dataclasses.asdict(spec)
+    differ = [
+        f"{key} {wanted[key]} (trained: {trained[key]})"
+        for key in TRAINING_FIELDS
+        if key in trained and key in wanted and trained[key] != wanted[key]
+    ]
+    if differ:
+        print(
+            f"csweep: warning: {policy} was trained elsewhere: {'; '.join(differ)}", file=sys.stderr
+        )
 
 
 def _grid_world(args: argparse.Namespace) -> Any:
@@ -191,6 +225,8 @@ def _cmd_grid_eval(args: argparse.Namespace) -> int:
     _set_inference_threads(args)
     world = _grid_world(args)
     agent = make_agent(args.agent, world, seed=args.seed, policy=args.policy)
+    if args.policy is not None:
+        _warn_if_trained_elsewhere(args.policy, _grid_spec(args))
     trace = RunTrace() if args.trace is not None else None
     measure = evaluate(
         world, agent, seed=args.seed, steps_s=args.steps, warmup_s=args.warmup, trace=trace
@@ -239,9 +275,11 @@ def _cmd_grid_compare(args: argparse.Namespace) -> int:
         steps_s=args.steps,
         warmup_s=args.warmup,
     )
-    for path in policies:  # a missing policy fails here, before any run
+    for path, instance in zip(policies, args.instance, strict=True):  # before any run
         if path is not None and not Path(path).is_file():
             raise UsageError(f"{path}: no such policy file")
+        if path is not None:
+            _warn_if_trained_elsewhere(Path(path), _grid_spec(args, instance))
     _set_inference_threads(args)
     document = run_comparison(comparison, args.workers)
     table = markdown_table(document)
@@ -264,8 +302,8 @@ def _agent_names(text: str) -> list[str]:
 
 
 def _seeds(text: str) -> list[int]:
-    """Run seeds separated by commas."""
-    return [_int(part) for part in text.split(",")]
+    """Run seeds separated by commas (each >= 0)."""
+    return [_non_negative_int(part) for part in text.split(",")]
 
 
 def _instances(text: str) -> list[int]:
@@ -343,7 +381,20 @@ def _xy(text: str) -> tuple[float, float]:
         x_m, y_m = (float(p) for p in text.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected X,Y in metres, got {text!r}") from None
+    if not (math.isfinite(x_m) and math.isfinite(y_m)):
+        raise argparse.ArgumentTypeError(f"X,Y must be finite, got {text!r}")
     return x_m, y_m
+
+
+MAX_IMAGE_PX = 4096
+"""The largest offscreen image side rendered (a GL framebuffer holds 4096 px everywhere)."""
+
+
+def _image_px(text: str) -> int:
+    value = _positive_int(text)
+    if value > MAX_IMAGE_PX:
+        raise argparse.ArgumentTypeError(f"at most {MAX_IMAGE_PX} px, got {text!r}")
+    return value
 
 
 def _unit_fraction(text: str) -> float:
@@ -420,7 +471,15 @@ def _load_scene(args: argparse.Namespace) -> Any:
 
 
 def _cmd_house_eval(args: argparse.Namespace) -> int:
-    if args.image is not None or args.camera_hz > 0:
+    recording_flags = ("pose_rate_hz", "camera_hz", "camera_px")
+    if args.record is None and any(getattr(args, f) is not None for f in recording_flags):
+        given = [
+            f"--{f.replace('_', '-')}" for f in recording_flags if getattr(args, f) is not None
+        ]
+        raise UsageError(f"{', '.join(given)} set what --record writes: add --record FILE.mcap")
+    camera_hz = 0.0 if args.camera_hz is None else args.camera_hz
+    camera_px = 320 if args.camera_px is None else args.camera_px
+    if args.image is not None or camera_hz > 0:
         from csweep_mj.record.render import choose_gl_backend
 
         choose_gl_backend()  # before mujoco is imported
@@ -460,8 +519,8 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
                         seed=args.seed,
                         command=" ".join(["csweep", *sys.argv[1:]]),
                         pose_rate_hz=pose_rate_hz,
-                        camera_hz=args.camera_hz,
-                        camera_px=args.camera_px,
+                        camera_hz=camera_hz,
+                        camera_px=camera_px,
                     )
                 )
             measure = evaluate(
@@ -796,10 +855,20 @@ def _cmd_recover(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from csweep_mj.record.render import choose_gl_backend
 
+    heads = [o.split(".")[0] for o in args.only]  # a row prefix names its module's rows
+    unknown = [
+        o
+        for o, h in zip(args.only, heads, strict=True)
+        if not any(name.startswith(h) or h.startswith(name) for name in BENCH_MODULES)
+    ]
+    if unknown:
+        raise UsageError(
+            f"no benchmark rows start with {', '.join(unknown)}; "
+            f"the rows' groups are {', '.join(BENCH_MODULES)}"
+        )
     choose_gl_backend()  # the record rows render offscreen: pick the backend before mujoco loads
     rows = []
     for name in BENCH_MODULES:
-        heads = [o.split(".")[0] for o in args.only]  # a row prefix names its module's rows
         if args.only and not any(name.startswith(h) or h.startswith(name) for h in heads):
             continue
         module = importlib.import_module(f"csweep_mj.benchmarks.{name}")
@@ -818,6 +887,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
                 )
     if args.json:
         print(json.dumps([row.as_dict() for row in rows], indent=1))
+    missed = [o for o in args.only if not any(row.name.startswith(o) for row in rows)]
+    if missed:
+        raise UsageError(f"no benchmark rows start with {', '.join(missed)}")
     return 0
 
 
@@ -885,7 +957,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev = grid_commands.add_parser("eval", help="evaluate an agent on a gridworld instance")
     ev.add_argument("--agent", required=True, help="adt-greedy, coverage, random, dps-max")
     _add_grid_world_args(ev, _non_negative_int, "instance seed")
-    ev.add_argument("--seed", type=_int, default=0, help="run seed")
+    ev.add_argument("--seed", type=_non_negative_int, default=0, help="run seed")
     ev.add_argument("--steps", type=_positive_int, required=True, help="simulated seconds")
     ev.add_argument("--warmup", type=_non_negative_int, default=0, help="seconds run first")
     ev.add_argument("--policy", type=Path, default=None, help="checkpoint (dps-max)")
@@ -902,7 +974,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scene_args(hev)
     hev.add_argument("--duration-s", type=_positive_int, required=True, help="simulated seconds")
     hev.add_argument("--warmup-s", type=_non_negative_int, default=0, help="seconds run first")
-    hev.add_argument("--seed", type=_int, default=0, help="run seed")
+    hev.add_argument("--seed", type=_non_negative_int, default=0, help="run seed")
     hev.add_argument("--start", type=_xy, default=None, help="robot start X,Y (m)")
     hev.add_argument("--policy", type=Path, default=None, help="checkpoint (dps-max)")
     _add_house_config_args(hev)
@@ -913,10 +985,20 @@ def build_parser() -> argparse.ArgumentParser:
     hev.add_argument("--record", type=Path, default=None, help="write an MCAP recording")
     hev.add_argument("--image", type=Path, default=None, help="write a top-down path image")
     hev.add_argument(
-        "--pose-rate-hz", type=float, default=None, help="recorded robot poses per second (5)"
+        "--pose-rate-hz",
+        type=_positive_float,
+        default=None,
+        help="recorded robot poses per second (5; with --record)",
     )
-    hev.add_argument("--camera-hz", type=float, default=0.0, help="/camera/top rate (0: off)")
-    hev.add_argument("--camera-px", type=_positive_int, default=320, help="/camera/top size")
+    hev.add_argument(
+        "--camera-hz",
+        type=_non_negative_float,
+        default=None,
+        help="/camera/top rate (0: off; with --record)",
+    )
+    hev.add_argument(
+        "--camera-px", type=_image_px, default=None, help="/camera/top size (320; with --record)"
+    )
     hev.set_defaults(func=_cmd_house_eval)
 
     cost = commands.add_parser("costmap", help="rasterise a scene to an occupancy grid")
@@ -931,7 +1013,7 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--out", type=Path, required=True, help="output PNG")
     render.add_argument("--from-s", type=float, default=None, help="start of the window (s)")
     render.add_argument("--to-s", type=float, default=None, help="end of the window (s)")
-    render.add_argument("--size", dest="size_px", type=_positive_int, default=1024, help="pixels")
+    render.add_argument("--size", dest="size_px", type=_image_px, default=1024, help="pixels")
     render.add_argument("--video", type=Path, default=None, help="also write an MP4 of the run")
     _add_force_arg(render)
     render.set_defaults(func=_cmd_render)
@@ -970,7 +1052,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     tr = grid_commands.add_parser("train", help="train DPS-max (Deep R-learning) on instances")
     _add_grid_world_args(tr, _instances, "instance seed, or seeds a,b,c trained together")
-    tr.add_argument("--seed", type=_int, default=0, help="training seed")
+    tr.add_argument("--seed", type=_non_negative_int, default=0, help="training seed")
     tr.add_argument("--out", required=True, help="policy file ({instance} for several)")
     tr.add_argument("--reward", choices=["telescoping", "smdp-rate"], default="telescoping")
     tr.add_argument("--max-steps", type=_positive_int, default=None, help="training-step cap")

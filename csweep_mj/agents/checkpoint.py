@@ -163,15 +163,26 @@ def network_from_dict(raw: dict[str, Any]) -> QNetConfig:
         CheckpointError: missing or malformed layers.
     """
     try:
-        return QNetConfig(
+        config = QNetConfig(
             conv1=ConvSpec(**raw["conv1"]),
             pool=int(raw["pool"]),
             conv2=ConvSpec(**raw["conv2"]),
             conv3=ConvSpec(**raw["conv3"]),
             fc_units=int(raw["fc_units"]),
         )
-    except (TypeError, KeyError) as exc:
+    except (TypeError, KeyError, ValueError) as exc:
         raise CheckpointError(f"malformed network layers in policy metadata ({exc})") from None
+    bad = [f"{k}={v}" for k, v in (("pool", config.pool), ("fc_units", config.fc_units)) if v < 1]
+    for name in ("conv1", "conv2", "conv3"):
+        spec = getattr(config, name)
+        bad += [
+            f"{name}.{k}={getattr(spec, k)}"
+            for k in ("out_channels", "kernel", "stride", "padding")
+            if getattr(spec, k) < (0 if k == "padding" else 1)
+        ]
+    if bad:
+        raise CheckpointError(f"policy metadata has impossible network layers: {', '.join(bad)}")
+    return config
 
 
 @dataclass(frozen=True)
@@ -294,6 +305,9 @@ def load_policy(path: str | Path) -> Policy:
     params = record.get("params")
     if not isinstance(params, Tensor) or params.dim() != 1:
         raise CheckpointError(f"{path} holds no parameter vector")
+    if not bool(torch.isfinite(params).all()):
+        bad = int((~torch.isfinite(params)).sum())
+        raise CheckpointError(f"{path} has {bad} weights that are NaN or infinite")
     return Policy(metadata=PolicyMetadata.from_json(str(record.get("metadata"))), params=params)
 
 

@@ -353,6 +353,9 @@ class OfflineTrainer:
             self.explore_rng.bit_generator.state = json.loads(state["explore_rng"])
             if state["online_data"] is not None:
                 self.buffer.load_suffix_state(state["online_data"])
-        except KeyError as exc:
-            raise RLearningError(f"resume state {path} lacks {exc}; delete it") from None
+        except (KeyError, TypeError, ValueError) as exc:
+            raise RLearningError(
+                f"resume state {path} is incomplete ({type(exc).__name__}: {exc}); delete it to "
+                "start over"
+            ) from None
         self.resumed_from_step = self.step

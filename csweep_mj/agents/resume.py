@@ -195,20 +195,26 @@ def load_resume_state(
             other policy files or configs.
     """
     state = read_resume_file(path, RESUME_FORMAT, RESUME_FORMAT_VERSION)
-    records = state["instances"]
-    if len(records) != len(policy_paths) or any(
-        r["policy_path"] != str(policy_path) or r["config"] != config_text(config)
-        for r, policy_path, config in zip(records, policy_paths, configs, strict=False)
-    ):
-        raise RLearningError(
-            f"resume state {path} was written by another training command; rerun that "
-            "command or delete the file to start over"
+    try:
+        records = state["instances"]
+        if len(records) != len(policy_paths) or any(
+            r["policy_path"] != str(policy_path) or r["config"] != config_text(config)
+            for r, policy_path, config in zip(records, policy_paths, configs, strict=False)
+        ):
+            raise RLearningError(
+                f"resume state {path} was written by another training command; rerun that "
+                "command or delete the file to start over"
+            )
+        return ResumeState(
+            step=int(state["step"]),
+            adam_step=state["adam_step"],
+            instances=tuple(_instance_state(record) for record in records),
         )
-    return ResumeState(
-        step=int(state["step"]),
-        adam_step=state["adam_step"],
-        instances=tuple(_instance_state(record) for record in records),
-    )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise RLearningError(
+            f"resume state {path} is incomplete ({type(exc).__name__}: {exc}); delete it to "
+            "start over"
+        ) from None
 
 
 def _instance_state(record: dict[str, Any]) -> InstanceState:

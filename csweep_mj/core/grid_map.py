@@ -10,6 +10,7 @@ Cells are addressed by flat index ``row * W + col``.
 from __future__ import annotations
 
 import hashlib
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -168,6 +169,18 @@ class GridPathTable:
     duration_s: np.ndarray
 
 
+ALL_PAIRS_BYTES_PER_PAIR = 12
+"""Bytes per pair of nodes in ``ShortestPaths``: a float64 distance and an int32 predecessor."""
+MAX_ALL_PAIRS_BYTES = 8 * 2**30
+"""The largest all-pairs table built (8 GiB): a third of this machine's memory."""
+MAX_FREE_CELLS = math.isqrt(MAX_ALL_PAIRS_BYTES // ALL_PAIRS_BYTES_PER_PAIR)
+"""The most nodes a path graph may have (26,754: e.g. the 120 x 120 house grid, not 300 x 300)."""
+
+
+class PathGraphTooLargeError(ValueError):
+    """A map with more free cells than the all-pairs path table can hold in memory."""
+
+
 class ShortestPaths:
     """All-pairs shortest paths over a graph whose nodes are grid cells, computed once.
 
@@ -182,6 +195,13 @@ class ShortestPaths:
 
     def __init__(self, graph: csr_matrix, node_cells: np.ndarray, wait_s: float = 1.0) -> None:
         self._free = np.asarray(node_cells, dtype=np.int64)
+        n = self._free.size
+        if n * n * ALL_PAIRS_BYTES_PER_PAIR > MAX_ALL_PAIRS_BYTES:
+            raise PathGraphTooLargeError(
+                f"{n:,} free cells: the all-pairs path table would take "
+                f"{n * n * ALL_PAIRS_BYTES_PER_PAIR / 2**30:.1f} GiB; at most {MAX_FREE_CELLS:,} "
+                "free cells are supported (use coarser cells or a smaller map)"
+            )
         self._dense = {int(cell): i for i, cell in enumerate(self._free.tolist())}
         self._wait_s = float(wait_s)
         dist, pred = shortest_path(graph, method="D", return_predecessors=True)

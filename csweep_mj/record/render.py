@@ -321,9 +321,14 @@ class TopDownRenderer:
         try:
             self._renderer = mj.Renderer(self._model, view.height_px, view.width_px)
         except (RuntimeError, ImportError, AttributeError, OSError, mj.FatalError) as err:
+            backend = os.environ.get("MUJOCO_GL", "")
+            advice = (
+                f"is {view.width_px} x {view.height_px} px more than this GL's framebuffer holds?"
+                if backend
+                else "set MUJOCO_GL=egl or osmesa before mujoco is imported"
+            )
             raise RenderError(
-                f"cannot create an OpenGL context (MUJOCO_GL={os.environ.get('MUJOCO_GL', '')}): "
-                f"{err}; set MUJOCO_GL=egl or osmesa before mujoco is imported"
+                f"cannot create an OpenGL context (MUJOCO_GL={backend}): {err}; {advice}"
             ) from err
         for flag in (mj.mjtRndFlag.mjRND_SHADOW, mj.mjtRndFlag.mjRND_REFLECTION):
             self._renderer.scene.flags[flag] = 0

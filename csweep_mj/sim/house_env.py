@@ -22,7 +22,14 @@ from csweep_mj.sim.actuator_noise import ActuatorNoise
 from csweep_mj.sim.costmap import Costmap, CostmapConfig, CostmapRasterizer
 from csweep_mj.sim.planner import NoPathError, astar, distance_field_m, smooth_path
 from csweep_mj.sim.pure_pursuit import PursuitConfig, PursuitStatus, pursuit_step
-from csweep_mj.sim.scene import Pose2D, Scene, check_robot, event_sources, set_cubicle_pose
+from csweep_mj.sim.scene import (
+    Pose2D,
+    Scene,
+    check_robot,
+    event_sources,
+    set_cubicle_pose,
+    static_geom_at,
+)
 
 
 class RunObserver(Protocol):
@@ -373,7 +380,14 @@ class HouseWorld(SweepEnv):
         spec = EventSpec(EventKind.PERIODIC, bound, self._event_instance)
         locations = []
         for source in declared:
-            cell = self.cell_of(*source.position_m[:2])
+            x_m, y_m = source.position_m[:2]
+            wall = static_geom_at(self.scene, source.position_m)
+            if wall is not None:
+                raise HouseError(
+                    f"event source {source.name} at ({x_m:g}, {y_m:g}) m is inside geom {wall}: "
+                    "the robot can never see it"
+                )
+            cell = self.cell_of(x_m, y_m)
             if source.period_s is not None:
                 period = max(1, round(source.period_s))
                 locations.append(EventLocation(cell=cell, rate_per_s=1.0 / period, period_s=period))

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -321,6 +321,26 @@ def set_cubicle_pose(scene: Scene, pose: Pose2D | tuple[float, float, float]) ->
     # mj_resetData restores mocap bodies from body_pos / body_quat: keep the new pose there too.
     model.body_pos[scene.cubicle_body_id] = data.mocap_pos[mocap_id]
     model.body_quat[scene.cubicle_body_id] = data.mocap_quat[mocap_id]
+
+
+def static_geom_at(scene: Scene, point_m: Sequence[float]) -> str | None:
+    """The static geom (welded to the world: a wall, a shelf; not the cubicle, not the floor)
+    whose bounding box, in its own frame, holds ``point_m`` (x, y, z); None when there is none.
+
+    A box's bounding box is the box; other shapes count their box (a conservative test).
+    """
+    model, data = scene.model, scene.data
+    point = np.asarray(point_m, dtype=float)
+    for geom in range(model.ngeom):
+        static = model.body_weldid[model.geom_bodyid[geom]] == 0
+        if not static or model.geom_type[geom] == mujoco.mjtGeom.mjGEOM_PLANE:
+            continue
+        centre, half = model.geom_aabb[geom, :3], model.geom_aabb[geom, 3:]
+        local = data.geom_xmat[geom].reshape(3, 3).T @ (point - data.geom_xpos[geom]) - centre
+        if (np.abs(local) < half).all():
+            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, geom)
+            return name or f"#{geom}"
+    return None
 
 
 def event_sources(scene: Scene) -> list[EventSource]:

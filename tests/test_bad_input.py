@@ -1,0 +1,140 @@
+"""Bad input to every command: one line on stderr, exit 2, no traceback, no file changed.
+
+Each case runs in a folder that already holds one output of every kind a command writes
+(a trace, a table, a recording, a costmap, a policy, a furniture folder) and the damaged inputs
+the cases name; after the command the folder must be exactly as it was.
+"""
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from csweep_mj.agents.resume import RESUME_FORMAT, RESUME_FORMAT_VERSION
+from csweep_mj.cli import main
+from csweep_mj.paths import POLICIES_DIR, SCENES_DIR
+
+SHIPPED = POLICIES_DIR / "grid" / "periodic_b1_i0.pt"
+HOUSE = str(SCENES_DIR / "house_default.xml")
+TINY_ROOM = Path(__file__).parent / "data" / "tiny_room.xml"
+GRID = ["--events", "periodic", "--bound", "1", "--instance", "0"]
+EVAL = ["grid", "eval", "--agent", "adt-greedy", *GRID, "--steps", "100"]
+DPS_MAX = ["grid", "eval", "--agent", "dps-max", *GRID, "--steps", "100", "--policy"]
+HOUSE_EVAL = ["house", "eval", "--agent", "random", "--scene", HOUSE, "--duration-s", "5"]
+TRAIN = ["grid", "train", *GRID, "--max-steps", "10", "--out"]
+
+
+def _policy_record(path: Path) -> dict:
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+@pytest.fixture
+def folder(tmp_path, monkeypatch):
+    """A folder with every kind of output already there, and the damaged inputs."""
+    monkeypatch.chdir(tmp_path)
+    Path("old.jsonl").write_text("{}\n")
+    Path("old.md").write_text("a table\n")
+    Path("old.mcap").write_bytes(b"an earlier recording")
+    Path("old.npy").write_bytes(b"an earlier costmap")
+    Path("old.png").write_bytes(b"an earlier picture")
+    Path("old.npz").write_bytes(b"earlier data")
+    Path("finished.pt").write_bytes(SHIPPED.read_bytes())
+    Path("results").mkdir()
+    Path("results", "results.md").write_text("earlier results\n")
+    record = _policy_record(SHIPPED)
+    torch.save({**record, "params": torch.full_like(record["params"], float("nan"))}, "nan.pt")
+    meta = json.loads(record["metadata"])
+    meta["network"]["fc_units"] = -5
+    torch.save({**record, "metadata": json.dumps(meta)}, "fc.pt")
+    torch.save({"format": RESUME_FORMAT, "format_version": RESUME_FORMAT_VERSION}, "p.pt.resume")
+    rows = ["#" * 500] + ["#" + "." * 498 + "#"] * 498 + ["#" * 500]
+    Path("big.txt").write_text("\n".join(rows) + "\n")
+    text = TINY_ROOM.read_text()
+    Path("huge.xml").write_text(text.replace('size="3 3 0.05"', 'size="150 150 0.05"'))
+    Path("in_wall.xml").write_text(text.replace('pos="2.2 2.2 0.05"', 'pos="2.9 0 0.05"'))
+    return tmp_path
+
+
+def _snapshot(root: Path) -> dict[str, bytes]:
+    files = sorted(p for p in root.rglob("*") if p.is_file())
+    return {str(p.relative_to(root)): p.read_bytes() for p in files}
+
+
+CASES = {
+    # the gridworld
+    "negative seed": ([*EVAL, "--seed", "-1"], "non-negative"),
+    "nan alpha": ([*EVAL, "--alpha", "nan"], "finite"),
+    "infinite alpha": ([*EVAL, "--alpha", "inf"], "finite"),
+    "zero alpha": ([*EVAL, "--alpha", "0"], "positive"),
+    "negative alpha": ([*EVAL, "--alpha", "-0.1"], "finite number >= 0"),
+    "nan lifetime": ([*EVAL, "--lifetime-s", "nan"], "finite"),
+    "a map too large": ([*EVAL, "--map", "big.txt"], "free cells are supported"),
+    "a policy with NaN weights": ([*DPS_MAX, "nan.pt"], "NaN or infinite"),
+    "impossible layers": ([*DPS_MAX, "fc.pt"], "fc_units=-5"),
+    "trace not jsonl": ([*EVAL, "--trace", "t.txt"], "must end in .jsonl"),
+    "trace exists": ([*EVAL, "--trace", "old.jsonl"], "exists: pass --force"),
+    "compare table exists": (
+        ["grid", "compare", "--agent", "coverage", *GRID, "--markdown", "old.md"],
+        "exists: pass --force",
+    ),
+    "negative compare seed": (["grid", "compare", "--agent", "coverage", *GRID, "--seeds", "0,-2"],
+                              "non-negative"),
+    "resume file missing keys": ([*TRAIN, "p.pt"], "incomplete"),
+    "train over a finished policy": ([*TRAIN, "finished.pt"], "finished policy"),
+    "negative training seed": ([*TRAIN, "new.pt", "--seed", "-3"], "non-negative"),
+    # the house
+    "nan start": ([*HOUSE_EVAL, "--start=nan,nan"], "finite"),
+    "camera too large": ([*HOUSE_EVAL, "--record", "r.mcap", "--camera-px", "100000"],
+                         "at most 4096"),
+    "camera without a recording": ([*HOUSE_EVAL, "--camera-hz", "1"], "add --record"),
+    "pose rate without a recording": ([*HOUSE_EVAL, "--pose-rate-hz", "10"], "add --record"),
+    "image named .mcap": ([*HOUSE_EVAL, "--image", "old.mcap", "--force"], "must end in .png"),
+    "recording exists": ([*HOUSE_EVAL, "--record", "old.mcap"], "exists: pass --force"),
+    "image exists": ([*HOUSE_EVAL, "--image", "old.png"], "exists: pass --force"),
+    "a house too large": (["house", "eval", "--agent", "random", "--scene", "huge.xml",
+                           "--duration-s", "5"], "free cells are supported"),
+    "a source inside a wall": (["house", "eval", "--agent", "random", "--scene", "in_wall.xml",
+                                "--duration-s", "5"], "inside geom wall_e"),
+    "costmap png named .jpg": (["costmap", "--scene", HOUSE, "--out", "c.npy", "--png", "c.jpg"],
+                               "must end in .png"),
+    "costmap exists": (["costmap", "--scene", HOUSE, "--out", "old.npy"], "exists: pass --force"),
+    "collect data exists": (["house", "collect", "--scene", HOUSE, "--route",
+                             str(TINY_ROOM.parent / "tiny_room_route.json"), "--duration-s", "5",
+                             "--out", "old.npz"], "exists: pass --force"),
+    "house train over a finished policy": (["house", "train", "--data", "old.npz", "--out",
+                                            "finished.pt"], "finished policy"),
+    "furniture folder holds results": (["house", "furniture", "--scene", HOUSE, "--poses",
+                                        "0,0,0", "--duration-s", "5", "--out-dir", "results"],
+                                       "holds earlier results"),
+    # recordings and the rest
+    "render png exists": (["render", "old.mcap", "--out", "old.png"], "exists: pass --force"),
+    "render size too large": (["render", "old.mcap", "--out", "r.png", "--size", "99999"],
+                              "at most 4096"),
+    "recover output exists": (["recover", "old.mcap", "old.npy"], "must end in .mcap"),
+    "recover over an earlier output": (["recover", "x.mcap", "old.mcap"], "exists: pass --force"),
+    "bench of an unknown row": (["bench", "--only", "nonsense"], "no benchmark rows"),
+}
+
+
+@pytest.mark.parametrize(("args", "fragment"), CASES.values(), ids=CASES.keys())
+def test_bad_input_is_one_line_exit_2_and_changes_no_file(folder, capsys, args, fragment):
+    before = _snapshot(folder)
+    try:
+        code = main(args)
+    except SystemExit as exit_:  # argparse's refusals
+        code = exit_.code
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert fragment in err, err
+    assert _snapshot(folder) == before
+
+
+def test_a_policy_trained_on_other_events_runs_with_a_warning(capsys):
+    code = main(["grid", "eval", "--agent", "dps-max", "--events", "binomial", "--bound", "1",
+                 "--instance", "3", "--steps", "100", "--policy", str(SHIPPED), "--json"])
+    err = capsys.readouterr().err
+    assert code == 0
+    assert err.count("\n") == 1 and "warning" in err
+    assert "events binomial (trained: periodic)" in err and "instance 3 (trained: 0)" in err
