@@ -31,6 +31,7 @@ BENCH_MODULES = (
     "house_training",
     "costmap",
     "record",
+    "sweep",
 )
 
 
@@ -849,6 +850,123 @@ def _cmd_recover(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- sweep ------------------------------------------------------------------------------------
+
+
+def _names(choices: Sequence[str]) -> Callable[[str], list[str]]:
+    """A type for ``a,b,c`` lists of ``choices``."""
+
+    def parse(text: str) -> list[str]:
+        names = [part.strip() for part in text.split(",") if part.strip()]
+        wrong = [n for n in names if n not in choices]
+        if not names or wrong:
+            raise argparse.ArgumentTypeError(
+                f"expected some of {', '.join(choices)} separated by commas, got {text!r}"
+            )
+        return names
+
+    return parse
+
+
+def _int_list(text: str) -> list[int]:
+    """``a,b,c`` or ``a-b`` (inclusive), each >= 0, none repeated."""
+    values: list[int] = []
+    for part in text.split(","):
+        low, dash, high = part.partition("-")
+        if dash:
+            first, last = _non_negative_int(low), _non_negative_int(high)
+            if last < first:
+                raise argparse.ArgumentTypeError(f"empty range {part!r}")
+            values += range(first, last + 1)
+        else:
+            values.append(_non_negative_int(part))
+    if len(set(values)) != len(values):
+        raise argparse.ArgumentTypeError(f"values repeat: {text!r}")
+    return values
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    """Trains and compares every configuration of the paper's grid (``experiments.sweep``)."""
+    from csweep_mj.experiments.sweep import (
+        Sweep,
+        SweepTask,
+        check_settings,
+        grid_tasks,
+        pending,
+        run_sweep,
+    )
+
+    if args.dir is None:
+        raise UsageError("sweep needs --dir SWEEP_DIR (or: csweep sweep report SWEEP_DIR)")
+    if args.dir.exists() and not args.dir.is_dir():
+        raise UsageError(f"{args.dir} is not a folder")
+    if not args.dir.parent.is_dir():
+        raise UsageError(f"{args.dir}: folder {args.dir.parent} does not exist")
+    if any(b < 1 for b in args.bounds):
+        raise UsageError("--bounds must be at least 1")
+    template = SweepTask(
+        events="",
+        bound=0,
+        reward="",
+        instances=tuple(args.instances),
+        max_steps=args.max_steps,
+        eval_interval_steps=args.eval_interval,
+        eval_duration_s=args.eval_duration_s,
+        patience=args.patience,
+        train_seed=args.seed,
+        seeds=tuple(args.seeds),
+        steps_s=args.steps,
+        device=args.device,
+    )
+    tasks = grid_tasks(args.events, args.bounds, args.reward, template)
+    sweep = Sweep(directory=str(args.dir), tasks=tasks)
+    check_settings(sweep)
+    todo = pending(sweep)
+    print(
+        f"sweep {args.dir}: {len(tasks)} tasks, {len(tasks) - len(todo)} done, {len(todo)} to "
+        f"run ({args.executor} executor)",
+        file=sys.stderr,
+        flush=True,
+    )
+
+    def report(task: Any, done: int, total: int) -> None:
+        result = json.loads(sweep.result_path(task).read_text())
+        cell = result["comparison"]["overall"]["dps_diff_pct.adt-greedy"]
+        shown = "-" if cell["mean"] is None else f"{cell['mean']:+.1f}%"
+        print(
+            f"task {task.name} done ({done}/{total} of this run): DPS {shown} vs adt-greedy",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    args.dir.mkdir(exist_ok=True)
+    run_sweep(sweep, args.executor, args.workers, args.ray_address, report)
+    print(
+        f"all {len(tasks)} tasks done; the report: csweep sweep report {args.dir} --out DIR",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def _cmd_sweep_report(args: argparse.Namespace) -> int:
+    from csweep_mj.experiments.sweep_report import write_report
+
+    if args.out.exists() and not args.out.is_dir():
+        raise UsageError(f"{args.out} is not a folder")
+    if not args.out.parent.is_dir():
+        raise UsageError(f"{args.out}: folder {args.out.parent} does not exist")
+    names = ("paper_grid.json", "paper_grid.md", "figure3_dps.png", "figure3_adt.png")
+    existing = [n for n in names if (args.out / n).exists()]
+    if existing and not args.force:
+        raise UsageError(f"{args.out} holds {', '.join(existing)}: pass --force to replace them")
+    args.out.mkdir(exist_ok=True)
+    paths = write_report(args.sweep_dir, args.out)
+    print(paths["paper_grid.md"].read_text(), end="")
+    for path in paths.values():
+        print(f"wrote {path}", file=sys.stderr)
+    return 0
+
+
 # -- bench, demo ------------------------------------------------------------------------------
 
 
@@ -1130,6 +1248,41 @@ def build_parser() -> argparse.ArgumentParser:
         "--workers", type=_positive_int, default=None, help="worker processes (default: CPUs)"
     )
     fur.set_defaults(func=_cmd_house_furniture)
+
+    sw = commands.add_parser(
+        "sweep", help="the paper's grid: train and compare every events x bound x reward"
+    )
+    sw.add_argument(
+        "--events", type=_names(("binomial", "periodic")), default=["binomial", "periodic"]
+    )
+    sw.add_argument("--bounds", type=_int_list, default=[1, 2, 3, 4, 5, 6], help="e.g. 1-6")
+    sw.add_argument("--instances", type=_int_list, default=list(range(8)), help="e.g. 0-7")
+    sw.add_argument("--reward", type=_names(("telescoping", "smdp-rate")), default=["telescoping"])
+    sw.add_argument("--dir", type=Path, default=None, help="the sweep's folder (SWEEP_DIR)")
+    sw.add_argument("--executor", choices=["local", "ray"], default="local")
+    sw.add_argument(
+        "--ray-address", default=None, help="a running Ray cluster (default: start one)"
+    )
+    sw.add_argument(
+        "--workers", type=_positive_int, default=os.cpu_count() or 1, help="local tasks at once"
+    )
+    sw.add_argument("--max-steps", type=_positive_int, default=200_000, help="training-step cap")
+    sw.add_argument("--eval-interval", type=_positive_int, default=20_000, help="steps per eval")
+    sw.add_argument(
+        "--eval-duration-s", type=_positive_float, default=2_000.0, help="s per greedy eval"
+    )
+    sw.add_argument("--patience", type=_positive_int, default=10, help="evals w/o progress")
+    sw.add_argument("--seed", type=_non_negative_int, default=0, help="training seed")
+    sw.add_argument("--seeds", type=_seeds, default=[0, 1, 2, 3, 4], help="comparison seeds")
+    sw.add_argument("--steps", type=_positive_int, default=20_000, help="s per comparison run")
+    sw.add_argument("--device", default="cpu", help="cpu or cuda")
+    sw.set_defaults(func=_cmd_sweep)
+    sweep_commands = sw.add_subparsers(dest="sweep_command", parser_class=_Parser)
+    srep = sweep_commands.add_parser("report", help="the sweep's table and Figure 3")
+    srep.add_argument("sweep_dir", type=Path, help="the sweep's folder")
+    srep.add_argument("--out", type=Path, required=True, help="folder of the report")
+    _add_force_arg(srep)
+    srep.set_defaults(func=_cmd_sweep_report)
 
     bench = commands.add_parser("bench", help="benchmarks (ratios against in-run references)")
     bench.add_argument("--json", action="store_true")

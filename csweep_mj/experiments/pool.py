@@ -22,6 +22,7 @@ def map_in_workers(
     items: Sequence[Item],
     workers: int,
     progress: Callable[[int, int], None] | None = None,
+    on_result: Callable[[int, Any], None] | None = None,
 ) -> list[Any]:
     """``[run(item) for item in items]`` on ``workers`` processes (1: in this process).
 
@@ -33,11 +34,14 @@ def map_in_workers(
         items: its arguments, one run each.
         workers: worker processes.
         progress: called with (runs done, runs in all) as runs finish.
+        on_result: called with (the item's index, its result) as each run finishes.
     """
     if workers <= 1:
         results = []
         for k, item in enumerate(items):
             results.append(run(item))
+            if on_result is not None:
+                on_result(k, results[-1])
             if progress is not None:
                 progress(k + 1, len(items))
         return results
@@ -49,6 +53,8 @@ def map_in_workers(
         futures = {pool.submit(run, item): k for k, item in enumerate(items)}
         for done, future in enumerate(concurrent.futures.as_completed(futures), start=1):
             ordered[futures[future]] = future.result()
+            if on_result is not None:
+                on_result(futures[future], ordered[futures[future]])
             if progress is not None:
                 progress(done, len(items))
     return ordered

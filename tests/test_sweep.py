@@ -1,0 +1,139 @@
+"""The sweep: the same result files on both executors, resumption after a kill, the report."""
+
+import json
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from child_process import default_signals, wait_until
+
+from csweep_mj.cli import main
+
+TINY = [
+    "--events",
+    "periodic,binomial",
+    "--bounds",
+    "1",
+    "--instances",
+    "0,1",
+    "--max-steps",
+    "400",
+    "--eval-interval",
+    "200",
+    "--eval-duration-s",
+    "300",
+    "--seeds",
+    "0",
+    "--steps",
+    "500",
+    "--workers",
+    "1",
+]
+TASKS = ("binomial_b1_telescoping", "periodic_b1_telescoping")
+
+
+def sweep_cli(*args, **popen):
+    return subprocess.Popen(
+        [sys.executable, "-m", "csweep_mj.cli", "sweep", *map(str, args)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=default_signals,
+        **popen,
+    )
+
+
+def files(folder: Path) -> dict[str, bytes]:
+    return {
+        str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()
+    }
+
+
+@pytest.fixture(scope="module")
+def unbroken(tmp_path_factory):
+    """A tiny sweep run once, uninterrupted, on the local executor, and its report."""
+    folder = tmp_path_factory.mktemp("sweep") / "local"
+    proc = sweep_cli(*TINY, "--dir", folder)
+    _, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err
+    report = folder.parent / "report"
+    assert main(["sweep", "report", str(folder), "--out", str(report)]) == 0
+    return folder, report
+
+
+def test_a_tiny_sweep_writes_one_result_per_task_and_the_report(unbroken):
+    folder, report = unbroken
+    assert sorted(p.name for p in folder.iterdir()) == sorted(TASKS)
+    for task in TASKS:
+        result = json.loads((folder / task / "result.json").read_text())
+        assert result["task"]["instances"] == [0, 1]
+        assert [one["policy"] for one in result["comparison"]["instances"]] == ["i0.pt", "i1.pt"]
+        assert str(folder) not in (folder / task / "result.json").read_text()  # no absolute path
+    rows = json.loads((report / "paper_grid.json").read_text())["rows"]
+    assert [(r["events"], r["bound"]) for r in rows] == [("binomial", 1), ("periodic", 1)]
+    periodic = rows[1]
+    assert periodic["paper"] == {"dps-max.dps.adt-greedy": 43.7, "dps-max.adt.adt-greedy": -38.4}
+    assert set(periodic["differences"]) >= {"dps-max.dps.adt-greedy", "coverage.dps.adt-greedy"}
+    assert "| periodic | 1 | telescoping |" in (report / "paper_grid.md").read_text()
+    for name in ("figure3_dps.png", "figure3_adt.png"):
+        assert (report / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_ray_executor_writes_the_same_files_as_the_local_one(unbroken, tmp_path):
+    pytest.importorskip("ray", reason="Ray is not installed (pip install -e '.[ray]')")
+    folder, _ = unbroken
+    on_ray = tmp_path / "ray"
+    proc = sweep_cli(*TINY, "--dir", on_ray, "--executor", "ray")
+    _, err = proc.communicate(timeout=900)
+    assert proc.returncode == 0, err
+    assert files(on_ray) == files(folder)
+
+
+def test_a_killed_sweep_rerun_gives_the_same_report_as_an_unbroken_one(unbroken, tmp_path):
+    folder, report = unbroken
+    broken = tmp_path / "broken"
+    proc = sweep_cli(*TINY, "--dir", broken)
+    resume = broken / TASKS[1] / "i0.pt.resume"  # the first task's training, midway
+    try:
+        wait_until(resume.exists, timeout_s=600, what="the first task's first checkpoint")
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.communicate(timeout=60)
+    assert not (broken / TASKS[1] / "result.json").exists()
+    rerun = sweep_cli(*TINY, "--dir", broken)
+    _, err = rerun.communicate(timeout=600)
+    assert rerun.returncode == 0, err
+    assert "2 tasks, 0 done, 2 to run" in err
+    again = tmp_path / "report"
+    assert main(["sweep", "report", str(broken), "--out", str(again)]) == 0
+    for name in ("paper_grid.json", "paper_grid.md"):
+        assert (again / name).read_bytes() == (report / name).read_bytes()
+    assert files(broken) == files(folder)
+
+
+def test_a_finished_sweep_rerun_runs_nothing(unbroken):
+    folder, _ = unbroken
+    before = files(folder)
+    proc = sweep_cli(*TINY, "--dir", folder)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert "2 tasks, 2 done, 0 to run" in err
+    assert files(folder) == before
+
+
+def test_a_rerun_with_other_settings_is_refused_in_one_line(tmp_path):
+    folder = tmp_path / "s"
+    (folder / TASKS[1]).mkdir(parents=True)
+    (folder / TASKS[1] / "task.json").write_text('{"max_steps": 1}\n')
+    proc = sweep_cli(*TINY, "--dir", folder)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2 and err.count("\n") == 1 and "other settings" in err
+    assert not (folder / TASKS[0]).exists()  # refused before any task ran
+
+
+def test_a_report_of_a_folder_without_results_is_one_line(tmp_path, capsys):
+    assert main(["sweep", "report", str(tmp_path), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no finished task" in err
