@@ -282,7 +282,9 @@ def _cmd_grid_compare(args: argparse.Namespace) -> int:
         if path is not None:
             _warn_if_trained_elsewhere(Path(path), _grid_spec(args, instance))
     _set_inference_threads(args)
-    document = run_comparison(comparison, args.workers)
+    runs = len(comparison.runs())
+    with _progress_bar(runs, "runs", "grid compare") as advance:
+        document = run_comparison(comparison, args.workers, lambda done, _total: advance(done))
     table = markdown_table(document)
     if args.markdown is not None:
         atomic_write(args.markdown, lambda handle: handle.write(table.encode()))
@@ -461,7 +463,14 @@ def _add_trace_arg(p: argparse.ArgumentParser) -> None:
 
 
 def _add_scene_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scene", type=Path, required=True, help="house or scene MJCF file")
+    from csweep_mj.paths import SCENES_DIR
+
+    p.add_argument(
+        "--scene",
+        type=Path,
+        default=SCENES_DIR / "house_default.xml",
+        help="house or scene MJCF file (default: assets/scenes/house_default.xml)",
+    )
     p.add_argument("--cubicle", type=_pose, default=None, help="X,Y,YAW (m, m, degrees)")
 
 
@@ -524,6 +533,8 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
                         camera_px=camera_px,
                     )
                 )
+            total_s = args.warmup_s + args.duration_s
+            advance = stack.enter_context(_progress_bar(total_s, "sim s", "house eval"))
             measure = evaluate(
                 world,
                 agent,
@@ -532,6 +543,7 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
                 warmup_s=args.warmup_s,
                 options=options,
                 trace=trace,
+                progress=advance,
             )
         _write_trace(args.trace, trace)
         if args.record is not None:
@@ -668,7 +680,7 @@ def _cmd_house_collect(args: argparse.Namespace) -> int:
                     command=command,
                 )
             )
-        advance = stack.enter_context(_sim_progress(args.duration_s, "collect"))
+        advance = stack.enter_context(_progress_bar(args.duration_s, "sim s", "collect"))
         summary = collect(
             scene,
             route,
@@ -690,13 +702,14 @@ def _cmd_house_collect(args: argparse.Namespace) -> int:
 
 
 @contextlib.contextmanager
-def _sim_progress(total_s: float, what: str) -> Any:
-    """A progress bar over simulated seconds on a terminal (none otherwise)."""
+def _progress_bar(total: float, unit: str, what: str) -> Any:
+    """A progress bar on stderr when it is a terminal (none otherwise); yields a function that
+    moves it to the amount done so far."""
     from tqdm import tqdm
 
-    bar = tqdm(total=total_s, unit="sim s", desc=what, disable=not sys.stderr.isatty())
+    bar = tqdm(total=total, unit=unit, desc=what, disable=not sys.stderr.isatty())
     try:
-        yield lambda done_s: bar.update(done_s - bar.n)
+        yield lambda done: bar.update(done - bar.n)
     finally:
         bar.close()
 
@@ -836,7 +849,16 @@ def _cmd_render(args: argparse.Namespace) -> int:
     write_png(args.out, image)
     print(f"wrote {args.out}")
     if args.video is not None:
-        write_video(recording, args.video, from_s=args.from_s, to_s=args.to_s, config=config)
+        frames = max(1, round(config.video_duration_s * config.video_fps))
+        with _progress_bar(frames, "frames", "render") as advance:
+            write_video(
+                recording,
+                args.video,
+                from_s=args.from_s,
+                to_s=args.to_s,
+                config=config,
+                progress=advance,
+            )
         print(f"wrote {args.video}")
     return 0
 

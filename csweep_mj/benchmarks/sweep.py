@@ -63,6 +63,7 @@ def rows(quick: bool) -> list[BenchRow]:
         import ray
     except ImportError:
         return out  # the ray rows need the optional extra
+
     def on_ray(directory: str) -> None:
         run_sweep(Sweep(directory, (TASK,)), "ray")
 

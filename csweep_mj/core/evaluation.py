@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -94,6 +94,7 @@ def evaluate(
     warmup_s: float = 0.0,
     options: dict[str, Any] | None = None,
     trace: RunTrace | None = None,
+    progress: Callable[[float], None] | None = None,
 ) -> RunMeasure:
     """Runs ``agent`` in ``world`` for ``warmup_s + steps_s`` simulated seconds and measures the
     last ``steps_s``.
@@ -111,6 +112,7 @@ def evaluate(
         warmup_s: simulated seconds run first, not measured (>= 0).
         options: further reset options of the world (e.g. a start position).
         trace: filled with every event and decision of the run when given.
+        progress: called with the simulated seconds run so far after each decision.
     """
     if not steps_s > 0:
         raise ValueError(f"--steps must be positive, got {steps_s}")
@@ -136,6 +138,8 @@ def evaluate(
             trace.decisions.append(
                 Decision(t_s, int(action), float(info["duration_s"]), int(info["detections"]))
             )
+        if progress is not None:
+            progress(float(info["time_s"]))
     now_s = world.time_s
     if trace is not None:
         trace.start_s, trace.end_s, trace.events = metrics.start_s, now_s, metrics.events

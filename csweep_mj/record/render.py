@@ -811,11 +811,14 @@ def write_video(
     from_s: float | None = None,
     to_s: float | None = None,
     config: RenderConfig | None = None,
+    progress: Callable[[int], None] | None = None,
 ) -> int:
     """Writes an MP4 (mp4v) movie of the run from its recorded poses.
 
     The window is played in ``config.video_duration_s`` at ``config.video_fps``; each frame
-    shows the path so far, the detections so far, the sources, and the robot where it was.
+    shows the path so far, the detections so far, the sources, and the robot where it was. The
+    movie is written beside ``path`` under a temporary name and renamed into place at the end.
+    ``progress`` is called with the frames written so far.
 
     Returns:
         The number of frames written.
@@ -833,18 +836,20 @@ def write_video(
     frame_times = np.linspace(t[0], t[-1], frame_count)
     full = Overlay.from_recording(window)
     path = Path(path)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
     writer = cv2.VideoWriter(
-        str(path),
+        str(tmp),
         cv2.VideoWriter_fourcc(*"mp4v"),
         config.video_fps,
         (config.width_px, config.height_px),
     )
     if not writer.isOpened():
+        tmp.unlink(missing_ok=True)
         raise RenderError(f"cannot write the movie {path}")
     try:
         with _renderer(stage, config) as renderer:
             scene_rgb = None
-            for frame_t in frame_times:
+            for done, frame_t in enumerate(frame_times, start=1):
                 last = int(np.searchsorted(t, frame_t, side="right"))
                 x_m = float(np.interp(frame_t, t, window.pose_xy_m[:, 0]))
                 y_m = float(np.interp(frame_t, t, window.pose_xy_m[:, 1]))
@@ -867,6 +872,11 @@ def write_video(
                     scene_rgb, stage.view, overlay, config.style, title=f"t = {frame_t:.1f} s"
                 )
                 writer.write(np.ascontiguousarray(frame[:, :, ::-1]))
+                if progress is not None:
+                    progress(done)
+        writer.release()
+        os.replace(tmp, path)
     finally:
         writer.release()
+        tmp.unlink(missing_ok=True)
     return frame_count
