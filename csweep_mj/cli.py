@@ -22,17 +22,18 @@ from typing import Any, NoReturn
 from csweep_mj import __version__
 
 EXIT_USAGE = 2
-BENCH_MODULES = (
-    "grid",
-    "training",
-    "planner",
-    "physics",
-    "house",
-    "house_training",
-    "costmap",
-    "record",
-    "sweep",
-)
+BENCH_MODULES = {
+    "grid": ("grid",),
+    "training": ("training", "qnet"),
+    "planner": ("planner",),
+    "physics": ("physics",),
+    "house": ("house",),
+    "house_training": ("house",),
+    "costmap": ("costmap",),
+    "record": ("record",),
+    "sweep": ("sweep",),
+}
+"""The modules of ``csweep bench`` and the groups (first name parts) of their rows."""
 
 
 class UsageError(ValueError):
@@ -995,21 +996,18 @@ def _cmd_sweep_report(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from csweep_mj.record.render import choose_gl_backend
 
-    heads = [o.split(".")[0] for o in args.only]  # a row prefix names its module's rows
-    unknown = [
-        o
-        for o, h in zip(args.only, heads, strict=True)
-        if not any(name.startswith(h) or h.startswith(name) for name in BENCH_MODULES)
-    ]
+    heads = {o.split(".")[0] for o in args.only}  # a row prefix names its group's rows
+    groups = sorted({g for row_groups in BENCH_MODULES.values() for g in row_groups})
+    unknown = [o for o in args.only if o.split(".")[0] not in groups]
     if unknown:
         raise UsageError(
-            f"no benchmark rows start with {', '.join(unknown)}; "
-            f"the rows' groups are {', '.join(BENCH_MODULES)}"
+            f"no benchmark rows start with {', '.join(unknown)}; the rows' groups are "
+            f"{', '.join(groups)}"
         )
     choose_gl_backend()  # the record rows render offscreen: pick the backend before mujoco loads
     rows = []
-    for name in BENCH_MODULES:
-        if args.only and not any(name.startswith(h) or h.startswith(name) for h in heads):
+    for name, row_groups in BENCH_MODULES.items():
+        if args.only and not heads & set(row_groups):
             continue
         module = importlib.import_module(f"csweep_mj.benchmarks.{name}")
         for row in module.rows(quick=args.quick):
@@ -1042,6 +1040,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from csweep_mj.paths import POLICIES_DIR, RECORDINGS_DIR, SCENES_DIR
 
     out_dir = RECORDINGS_DIR / "demo"
+    RECORDINGS_DIR.mkdir(parents=True, exist_ok=True)  # an installed package: under this folder
     furniture = build_parser().parse_args(
         [
             "house",

@@ -2,7 +2,9 @@
 
 One training step is one environment decision plus one batch update (Algorithm 1, one pass of
 lines 5-15), on the 20x20 periodic gridworld with the paper's batch of 32. Every figure is taken
-with ``TORCH_THREADS`` torch threads. References, measured in the same process:
+at its own best thread count (every count from 1 to the machine's cores is tried, in the same
+run, and the row names the one that won), the references as well as ours: a reference at its
+worst setting would flatter the ratio. References, measured in the same process:
 
 * the same work through the plain network: the conv backend (torch's convolutions) in the
   default contiguous memory format, one model per instance;
@@ -12,6 +14,8 @@ with ``TORCH_THREADS`` torch threads. References, measured in the same process:
 
 from __future__ import annotations
 
+import os
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from tempfile import TemporaryDirectory
@@ -23,7 +27,8 @@ from csweep_mj.agents.trainer import GroupTrainer, RLearningConfig
 from csweep_mj.benchmarks import BenchRow, median_seconds
 from csweep_mj.core.gridworld import GridWorldSpec
 
-TORCH_THREADS = 2
+THREAD_COUNTS = tuple(range(1, (os.cpu_count() or 1) + 1))
+"""The thread counts each figure is measured at; it is reported at its best."""
 SINGLE_STEPS_PER_S_TARGET = 250.0
 GROUP_SIZE = 8
 GROUP_STEPS_PER_S_TARGET = 3 * SINGLE_STEPS_PER_S_TARGET
@@ -39,7 +44,6 @@ def _config(instance: int, **overrides: object) -> RLearningConfig:
         seed=instance,
         buffer_size=5_000,
         learning_starts=32,
-        threads=TORCH_THREADS,
     )
     return replace(base, **overrides)
 
@@ -86,73 +90,116 @@ def _forward_backward_ms(net: QNet, batch: int, repeats: int) -> float:
     return 1e3 * median_seconds(run, repeats, warmup=3)
 
 
+def _best(measure: Callable[[], float], higher_is_better: bool) -> tuple[float, int]:
+    """``measure()`` at every count of ``THREAD_COUNTS`` torch threads: (the best figure, its
+    thread count)."""
+    figures = {}
+    for threads in THREAD_COUNTS:
+        torch.set_num_threads(threads)
+        figures[threads] = measure()
+    best = (max if higher_is_better else min)(figures, key=figures.__getitem__)
+    return figures[best], best
+
+
 def rows(quick: bool) -> list[BenchRow]:
-    """The training rows of ``csweep bench``."""
+    """The training rows of ``csweep bench``: every figure at its best thread count."""
     steps, group_steps, repeats = (40, 10, 3) if quick else (100, 25, 5)
     previous_threads = torch.get_num_threads()
-    torch.set_num_threads(TORCH_THREADS)
+    grid = {
+        "im2col": QNet((20, 20), 3, backend="im2col"),
+        "channels_last": QNet((20, 20), 3, backend="conv"),
+        "plain": QNet((20, 20), 3, **PLAIN),
+    }
+    house = {"auto": QNet((300, 300), 3), "plain": QNet((300, 300), 3, **PLAIN)}
+    best: dict[str, tuple[float, int]] = {}
     try:
-        single = _training_steps_per_s(1, steps, repeats)
-        plain_single = _training_steps_per_s(1, steps, repeats, **PLAIN)
-        group = _training_steps_per_s(GROUP_SIZE, group_steps, repeats)
-        grid = {
-            "im2col": QNet((20, 20), 3, backend="im2col"),
-            "channels_last": QNet((20, 20), 3, backend="conv"),
-            "plain": QNet((20, 20), 3, **PLAIN),
-        }
-        house = {"auto": QNet((300, 300), 3), "plain": QNet((300, 300), 3, **PLAIN)}
-        forward_grid = {k: _forward_ms(net, 1, repeats * 10) for k, net in grid.items()}
-        train_grid = {k: _forward_backward_ms(net, 32, repeats * 4) for k, net in grid.items()}
-        forward_house = {k: _forward_ms(net, 1, repeats * 4) for k, net in house.items()}
+        for name, settings in (("single", {}), ("plain_single", PLAIN)):
+            best[name] = _best(
+                lambda s=settings: _training_steps_per_s(
+                    1, steps, repeats, threads=torch.get_num_threads(), **s
+                ),
+                higher_is_better=True,
+            )
+        best["group"] = _best(
+            lambda: _training_steps_per_s(
+                GROUP_SIZE, group_steps, repeats, threads=torch.get_num_threads()
+            ),
+            higher_is_better=True,
+        )
+        for key, net in grid.items():
+            best[f"forward.{key}"] = _best(
+                lambda n=net: _forward_ms(n, 1, repeats * 10), higher_is_better=False
+            )
+            best[f"train.{key}"] = _best(
+                lambda n=net: _forward_backward_ms(n, 32, repeats * 4), higher_is_better=False
+            )
+        for key, net in house.items():
+            best[f"house.{key}"] = _best(
+                lambda n=net: _forward_ms(n, 1, repeats * 4), higher_is_better=False
+            )
     finally:
         torch.set_num_threads(previous_threads)
+
+    def value(key: str) -> float:
+        return best[key][0]
+
+    def threaded(key: str, unit: str) -> str:
+        return f"{unit} ({best[key][1]} thr)"
+
+    def at(key: str, name: str) -> str:
+        return f"{name}, at its best thread count ({best[key][1]})"
+
+    single, plain_single, group = value("single"), value("plain_single"), value("group")
+    forward_grid = {k: value(f"forward.{k}") for k in grid}
+    train_grid = {k: value(f"train.{k}") for k in grid}
+    forward_house = {k: value(f"house.{k}") for k in house}
     return [
         BenchRow(
             name="training.steps_per_s.one_instance",
             value=single,
-            unit="steps/s",
+            unit=threaded("single", "steps/s"),
             reference=plain_single,
-            reference_name=PLAIN_NAME,
+            reference_name=at("plain_single", PLAIN_NAME),
             target=SINGLE_STEPS_PER_S_TARGET,
         ),
         BenchRow(
             name=f"training.steps_per_s.{GROUP_SIZE}_instances_batched",
             value=group,
-            unit="steps/s (sum)",
+            unit=threaded("group", "steps/s (sum)"),
             reference=single,
-            reference_name="one instance trained alone",
+            reference_name=at("single", "one instance trained alone"),
             target=GROUP_STEPS_PER_S_TARGET,
         ),
         BenchRow(
             name="qnet.forward_ms.grid20_batch1",
             value=forward_grid["im2col"],
-            unit="ms",
+            unit=threaded("forward.im2col", "ms"),
             reference=forward_grid["plain"],
-            reference_name=PLAIN_NAME,
+            reference_name=at("forward.plain", PLAIN_NAME),
             higher_is_better=False,
         ),
         BenchRow(
             name="qnet.forward_backward_ms.grid20_batch32",
             value=train_grid["im2col"],
-            unit="ms",
+            unit=threaded("train.im2col", "ms"),
             reference=train_grid["plain"],
-            reference_name=PLAIN_NAME,
+            reference_name=at("train.plain", PLAIN_NAME),
             higher_is_better=False,
         ),
         BenchRow(
             name="qnet.forward_backward_ms.grid20_batch32.channels_last",
             value=train_grid["channels_last"],
-            unit="ms",
+            unit=threaded("train.channels_last", "ms"),
             reference=train_grid["plain"],
-            reference_name="the same torch convolutions in contiguous memory",
+            reference_name=at("train.plain", "the same torch convolutions in contiguous memory"),
             higher_is_better=False,
         ),
         BenchRow(
             name="qnet.forward_ms.house300_batch1",
             value=forward_house["auto"],
-            unit="ms",
+            unit=threaded("house.auto", "ms"),
             reference=forward_house["plain"],
-            reference_name=PLAIN_NAME,
+            reference_name=at("house.plain", PLAIN_NAME),
             target=HOUSE_FORWARD_MS_TARGET,
             higher_is_better=False,
         ),
