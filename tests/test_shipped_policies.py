@@ -12,8 +12,11 @@ from csweep_mj.paths import POLICIES_DIR
 
 SHIPPED = ["periodic", "binomial"]
 POLICY_NAME = re.compile(
-    r"(?P<events>[a-z]+)_b(?P<bound>\d+|inf)_i(?P<instance>\d+)(?P<person>_with_person)?"
+    r"(?P<events>[a-z]+)(?P<variant>(?:_decision)?(?:_life(?P<life>\d+))?)"
+    r"_b(?P<bound>\d+|inf)_i(?P<instance>\d+)(?P<person>_with_person)?(?P<smdp>_smdp)?"
 )
+"""``<events>[_decision][_life<S>]_b<bound>_i<instance>[_with_person][_smdp]``: a person step per
+decision, events that last S seconds, the person channel, the smdp-rate reward."""
 
 
 @pytest.mark.parametrize("policy", sorted((POLICIES_DIR / "grid").glob("*.pt")), ids=str)
@@ -21,13 +24,17 @@ def test_every_shipped_policy_has_a_card_and_says_what_it_was_trained_for(policy
     card = policy.with_suffix(".md").read_text()
     assert "csweep grid train" in card and "csweep grid compare" in card
     name = POLICY_NAME.fullmatch(policy.stem)
-    assert name is not None, f"{policy.name} does not follow <events>_b<bound>_i<instance>"
+    assert name is not None, f"{policy.name} does not follow POLICY_NAME"
     metadata = load_policy(policy).metadata
     details = metadata.world_details
     assert details["events"] == name["events"]
     assert str(details["bound"] if details["bound"] is not None else "inf") == name["bound"]
     assert details["instance"] == int(name["instance"])
     assert details["person_channel"] == (name["person"] is not None)
+    assert details.get("lifetime_s") == (None if name["life"] is None else float(name["life"]))
+    decision = "_decision" in name["variant"]
+    assert details.get("person_step", "second") == ("decision" if decision else "second")
+    assert metadata.reward_mode == ("smdp-rate" if name["smdp"] else "telescoping")
     # The card shows the command that trained the weights (shell line breaks and quotes aside).
     shown = " ".join(card.replace("\\\n", " ").replace(".venv/bin/", "").replace("'", "").split())
     assert metadata.command.startswith("csweep grid train") and metadata.command in shown
