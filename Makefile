@@ -11,8 +11,13 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
-$(STAMP): $(BIN)/python pyproject.toml
-	$(BIN)/python -m pip install --quiet "torch==2.13.0"
+# The extensions are rebuilt when a C source changes, as when the project's settings do.
+EXT_SOURCES := $(wildcard csweep_mj/*/*.c)
+# TORCH_INDEX=https://download.pytorch.org/whl/cpu takes torch's CPU build (no CUDA download).
+TORCH_INDEX ?=
+
+$(STAMP): $(BIN)/python pyproject.toml $(EXT_SOURCES)
+	$(BIN)/python -m pip install --quiet "torch==2.13.0" $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
 	$(BIN)/python -m pip install --quiet -e ".[test,ray]"
 	touch $(STAMP)
 
