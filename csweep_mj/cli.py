@@ -567,13 +567,14 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_costmap(args: argparse.Namespace) -> int:
-    from csweep_mj.sim.costmap import CostmapRasterizer, write_costmap
+    from csweep_mj.sim.costmap import CostmapConfig, CostmapRasterizer, write_costmap
 
     _check_new_output(args.out, ".npy", args.force)
     if args.png is not None:
         _check_new_output(args.png, ".png", args.force)
     scene = _load_scene(args)
-    costmap = CostmapRasterizer(scene.model, scene.data).rasterize(scene.data)
+    config = CostmapConfig(resolution_m=args.resolution_m)
+    costmap = CostmapRasterizer(scene.model, scene.data, config).rasterize(scene.data)
     write_costmap(costmap, args.out, args.png)
     height, width = costmap.shape
     blocked = int(costmap.grid.sum())
@@ -825,6 +826,33 @@ def _runs_progress() -> Callable[[int, int], None]:
         print(f"run {done}/{total} done", file=sys.stderr, flush=True)
 
     return report
+
+
+def _cmd_import_map(args: argparse.Namespace) -> int:
+    """A ROS map_server map (YAML + image) as a house scene (``sim/ros_map.py``)."""
+    from csweep_mj.sim.ros_map import read_ros_map, scene_xml
+    from csweep_mj.sim.scene import load_scene
+
+    _check_new_output(args.out, ".xml", args.force)
+    ros_map = read_ros_map(args.map)
+    text = scene_xml(ros_map, args.out, args.wall_height_m, args.unknown_free, args.cubicle)
+    trial = args.out.with_name(f".{args.out.stem}.{os.getpid()}.tmp.xml")  # beside it: the
+    try:  # cubicle's relative path holds, and a scene that does not load is never written
+        trial.write_text(text)
+        try:
+            scene = load_scene(trial)
+        except ValueError as exc:
+            raise UsageError(str(exc).replace(trial.name, args.out.name)) from None
+        os.replace(trial, args.out)
+    finally:
+        trial.unlink(missing_ok=True)
+    height, width = ros_map.occupancy.shape
+    print(
+        f"{args.out}: {width} x {height} cells of {ros_map.resolution_m:g} m, "
+        f"{scene.model.ngeom} geoms; costmap: csweep costmap --scene {args.out} "
+        f"--resolution-m {ros_map.resolution_m:g} --out costmap.npy"
+    )
+    return 0
 
 
 # -- recordings -------------------------------------------------------------------------------
@@ -1144,8 +1172,24 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scene_args(cost)
     cost.add_argument("--out", type=Path, required=True, help="output .npy (uint8, 1 = obstacle)")
     cost.add_argument("--png", type=Path, default=None, help="also write a picture (north up)")
+    cost.add_argument(
+        "--resolution-m", type=_positive_float, default=0.1, help="cell size in m (0.1)"
+    )
     _add_force_arg(cost)
     cost.set_defaults(func=_cmd_costmap)
+
+    imp = commands.add_parser("import-map", help="a ROS map_server map as a house scene (MJCF)")
+    imp.add_argument("map", type=Path, help="the map's YAML file (its image beside it)")
+    imp.add_argument("--out", type=Path, required=True, help="the scene to write (.xml)")
+    imp.add_argument(
+        "--wall-height-m", type=_positive_float, default=1.0, help="obstacle height (1 m)"
+    )
+    imp.add_argument("--cubicle", type=_pose, default=None, help="X,Y,YAW (m, m, degrees)")
+    imp.add_argument(
+        "--unknown-free", action="store_true", help="unknown cells are free (default: blocked)"
+    )
+    _add_force_arg(imp)
+    imp.set_defaults(func=_cmd_import_map)
 
     render = commands.add_parser("render", help="draw a recording top-down (PNG, optional MP4)")
     render.add_argument("recording", type=Path, help="an MCAP recording")

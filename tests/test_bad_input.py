@@ -53,6 +53,8 @@ def folder(tmp_path, monkeypatch):
     text = TINY_ROOM.read_text()
     Path("huge.xml").write_text(text.replace('size="3 3 0.05"', 'size="150 150 0.05"'))
     Path("in_wall.xml").write_text(text.replace('pos="2.2 2.2 0.05"', 'pos="2.9 0 0.05"'))
+    Path("no_image.yaml").write_text("image: missing.pgm\nresolution: 0.1\norigin: [0, 0, 0]\n")
+    Path("rotated.yaml").write_text("image: missing.pgm\nresolution: 0.1\norigin: [0, 0, 0.5]\n")
     return tmp_path
 
 
@@ -107,6 +109,11 @@ CASES = {
     "furniture folder holds results": (["house", "furniture", "--scene", HOUSE, "--poses",
                                         "0,0,0", "--duration-s", "5", "--out-dir", "results"],
                                        "holds earlier results"),
+    "a map without its image": (["import-map", "no_image.yaml", "--out", "s.xml"],
+                                "cannot read its image"),
+    "a rotated map": (["import-map", "rotated.yaml", "--out", "s.xml"], "rotated origin"),
+    "a scene over an earlier one": (["import-map", "no_image.yaml", "--out", "in_wall.xml"],
+                                    "exists: pass --force"),
     # recordings and the rest
     "render png exists": (["render", "old.mcap", "--out", "old.png"], "exists: pass --force"),
     "render size too large": (["render", "old.mcap", "--out", "r.png", "--size", "99999"],
