@@ -48,7 +48,7 @@ def test_the_installed_package_uses_its_own_copy_of_the_assets(installed):
     assert in_checkout == "False" and str(venv) in assets and not assets.startswith(str(ROOT))
 
 
-def test_grid_eval_and_the_demo_run_from_any_folder(installed):
+def test_grid_eval_house_eval_and_the_demo_run_from_any_folder(installed):
     venv, elsewhere = installed
     csweep = str(venv / "bin" / "csweep")
     grid = subprocess.run([csweep, "grid", "eval", "--agent", "adt-greedy", "--events",
@@ -56,6 +56,10 @@ def test_grid_eval_and_the_demo_run_from_any_folder(installed):
                            "--json"], capture_output=True, text=True, check=False, cwd=elsewhere)
     assert grid.returncode == 0, grid.stderr
     assert json.loads(grid.stdout)["map"] == "house20.txt"
+    house = subprocess.run([csweep, "house", "eval", "--agent", "coverage", "--duration-s", "30",
+                            "--json"], capture_output=True, text=True, check=False, cwd=elsewhere)
+    assert house.returncode == 0, house.stderr
+    assert json.loads(house.stdout)["scene"] == "house_default.xml"
     demo = subprocess.run([csweep, "demo", "--house-s", "20", "--workers", "1"],
                           capture_output=True, text=True, check=False, cwd=elsewhere)
     assert demo.returncode == 0, demo.stderr

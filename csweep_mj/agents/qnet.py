@@ -75,7 +75,13 @@ import torch
 import torch.nn.functional as F  # noqa: N812 (the conventional name)
 from torch import Tensor, nn
 
-from csweep_mj.agents import _qnet_kernels
+from csweep_mj.extensions import NO_EXT_VARIABLE, compiled
+
+_qnet_kernels: Any = compiled("csweep_mj.agents._qnet_kernels")
+"""The compiled im2col kernels (``_qnet_kernels.c``), or None where they are not built or
+``CSWEEP_NO_EXT=1``: then every network runs the conv backend (torch's convolutions), whose
+Q-values and gradients agree with im2col's to float rounding, and ``masked_argmax`` runs in torch
+(the same rule)."""
 
 Backend = Literal["im2col", "conv"]
 BACKENDS: tuple[str, ...] = ("im2col", "conv")
@@ -412,6 +418,11 @@ class QNet(nn.Module):
         super().__init__()
         if backend is not None and backend not in BACKENDS:
             raise QNetError(f"unknown backend {backend!r} (choose {', '.join(BACKENDS)})")
+        if backend == "im2col" and _qnet_kernels is None:
+            raise QNetError(
+                "the im2col backend needs the compiled kernels, which are not built here (or "
+                f"{NO_EXT_VARIABLE}=1): use the conv backend"
+            )
         if len(seeds) < 1:
             raise QNetError("a network needs at least one member")
         self.grid_shape = (int(grid_shape[0]), int(grid_shape[1]))
@@ -423,7 +434,9 @@ class QNet(nn.Module):
         self.channels_last = channels_last
         self.threads = threads
         self.params = nn.Parameter(torch.stack([self.layout.initial(int(s)) for s in seeds]))
-        self._plan = _Im2colPlan(self.config, self.geo, self.layout)
+        self._plan = (  # the compiled engine, where it is built (only im2col uses it)
+            _Im2colPlan(self.config, self.geo, self.layout) if _qnet_kernels is not None else None
+        )
 
     @property
     def members(self) -> int:
@@ -440,7 +453,8 @@ class QNet(nn.Module):
         if self.backend is not None:
             return self.backend
         small = self.n_cells <= IM2COL_MAX_CELLS
-        return "im2col" if device.type == "cpu" and small else "conv"
+        built = _qnet_kernels is not None
+        return "im2col" if device.type == "cpu" and small and built else "conv"
 
     def forward(
         self,
@@ -1120,7 +1134,8 @@ def masked_argmax(q: Tensor, free: Tensor) -> Tensor:
     if free.shape[-1] != q.shape[-1]:
         raise QNetError(f"mask of {free.shape[-1]} cells for Q-values of {q.shape[-1]} cells")
     mask = free.expand_as(q)
-    if q.device.type == "cpu" and q.dtype == torch.float32 and free.device.type == "cpu":
+    on_cpu = q.device.type == "cpu" and free.device.type == "cpu"
+    if on_cpu and q.dtype == torch.float32 and _qnet_kernels is not None:
         values, mask = q.contiguous(), mask.contiguous()
         best = torch.empty(q.shape[:-1], dtype=torch.int64)
         cells = q.shape[-1]

@@ -16,9 +16,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from csweep_mj.agents import _replay_kernels
 from csweep_mj.agents.errors import RLearningError
 from csweep_mj.core.world import OBSTACLE_CHANNEL, ROBOT_CHANNEL
+from csweep_mj.extensions import compiled
+
+_replay_kernels = compiled("csweep_mj.agents._replay_kernels")
+"""The compiled decoder (``_replay_kernels.c``), or None: numpy decodes the same values."""
 
 REPLAY_DTYPES: dict[str, type] = {"float32": np.float32, "float16": np.float16}
 
@@ -374,17 +377,25 @@ class ReplayBuffer:
         if not out.flags.c_contiguous:
             raise RLearningError("observations decode into a C-contiguous array only")
         slots = np.ascontiguousarray(slots, dtype=np.int64)
-        _replay_kernels.decode(
-            out,
-            self.channels,
-            self.grid_shape[0] * self.grid_shape[1],
-            self._static_obstacles,
-            self._static_id,
-            self._robot,
-            self._dynamic,
-            int(self._dynamic.dtype == np.float16),
-            slots,
-        )
+        cells = self.grid_shape[0] * self.grid_shape[1]
+        if _replay_kernels is not None:
+            _replay_kernels.decode(
+                out,
+                self.channels,
+                cells,
+                self._static_obstacles,
+                self._static_id,
+                self._robot,
+                self._dynamic,
+                int(self._dynamic.dtype == np.float16),
+                slots,
+            )
+        else:  # the same values: float16 widens exactly
+            flat = out.reshape(n, self.channels, cells)
+            flat[:, 0] = self._static_obstacles[static]
+            flat[:, 1] = 0.0
+            flat[np.arange(n), 1, self._robot[slots]] = 1.0
+            flat[:, 2:] = self._dynamic[slots].reshape(n, self.channels - 2, cells)
         self._take(self._static_free, static, free_out)
 
     @staticmethod

@@ -181,6 +181,21 @@ class PathGraphTooLargeError(ValueError):
     """A map with more free cells than the all-pairs path table can hold in memory."""
 
 
+def check_path_graph_size(n: int) -> None:
+    """Refuses a path graph of ``n`` nodes whose all-pairs table would not fit (before any of
+    it is built).
+
+    Raises:
+        PathGraphTooLargeError: more than ``MAX_FREE_CELLS`` nodes.
+    """
+    if n * n * ALL_PAIRS_BYTES_PER_PAIR > MAX_ALL_PAIRS_BYTES:
+        raise PathGraphTooLargeError(
+            f"{n:,} free cells: the all-pairs path table would take "
+            f"{n * n * ALL_PAIRS_BYTES_PER_PAIR / 2**30:.1f} GiB; at most {MAX_FREE_CELLS:,} "
+            "free cells are supported (use coarser cells or a smaller map)"
+        )
+
+
 class ShortestPaths:
     """All-pairs shortest paths over a graph whose nodes are grid cells, computed once.
 
@@ -195,13 +210,7 @@ class ShortestPaths:
 
     def __init__(self, graph: csr_matrix, node_cells: np.ndarray, wait_s: float = 1.0) -> None:
         self._free = np.asarray(node_cells, dtype=np.int64)
-        n = self._free.size
-        if n * n * ALL_PAIRS_BYTES_PER_PAIR > MAX_ALL_PAIRS_BYTES:
-            raise PathGraphTooLargeError(
-                f"{n:,} free cells: the all-pairs path table would take "
-                f"{n * n * ALL_PAIRS_BYTES_PER_PAIR / 2**30:.1f} GiB; at most {MAX_FREE_CELLS:,} "
-                "free cells are supported (use coarser cells or a smaller map)"
-            )
+        check_path_graph_size(self._free.size)
         self._dense = {int(cell): i for i, cell in enumerate(self._free.tolist())}
         self._wait_s = float(wait_s)
         dist, pred = shortest_path(graph, method="D", return_predecessors=True)

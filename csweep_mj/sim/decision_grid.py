@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from scipy.sparse import csr_matrix
 
-from csweep_mj.core.grid_map import GridPathTable, ShortestPaths
+from csweep_mj.core.grid_map import GridPathTable, ShortestPaths, check_path_graph_size
 from csweep_mj.core.world import Agent
 from csweep_mj.sim.house_env import HouseWorld
 from csweep_mj.sim.planner import line_of_sight
@@ -59,6 +59,7 @@ class CoarseWorld:
         reachable = np.flatnonzero(world.goal_mask())
         is_node = np.isin(self._centre, reachable)
         self.free_cells = np.flatnonzero(is_node)
+        check_path_graph_size(self.free_cells.size)  # before the graph's edges are checked
         self._block_of_centre = np.full(height * width, -1, dtype=np.int64)
         self._block_of_centre[self._centre] = np.arange(self._centre.size)
         inflated = world.inflated_costmap()

@@ -4,7 +4,8 @@ The graph: one node per free cell of an ``(H, W)`` bool grid (True = blocked); t
 joined, orthogonal moves cost 1 cell and diagonal moves sqrt(2) cells. **Corner rule:** a diagonal
 move is allowed only when both orthogonal cells it passes between are free, so no path clips the
 corner of a blocked cell. The search itself is compiled (``_astar.c``: binary-heap open set,
-octile heuristic, integer move counts so costs are exact; see there).
+octile heuristic, integer move counts so costs are exact; see there), with a pure Python twin
+(``astar_reference``) that gives the same paths where the extension is not built.
 
 Coordinates: cells are ``(row, col)``; on the costmap row 0 is the minimum y and col 0 the minimum
 x, and a cell's centre is ``x = ox + (col + 0.5) * res``, ``y = oy + (row + 0.5) * res``.
@@ -19,7 +20,11 @@ import cv2
 import numpy as np
 import scipy.sparse
 
-from csweep_mj.sim import _astar
+from csweep_mj.extensions import compiled
+from csweep_mj.sim import astar_reference
+
+_astar = compiled("csweep_mj.sim._astar") or astar_reference
+"""The compiled search (``_astar.c``), or its pure Python twin where it is not built."""
 
 _MOVES = ((-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1))
 """The 8 moves as (d_row, d_col): 4 orthogonal, then 4 diagonal."""
