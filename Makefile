@@ -24,9 +24,15 @@ $(STAMP): $(BIN)/python pyproject.toml $(EXT_SOURCES)
 demo: $(STAMP)
 	$(BIN)/csweep demo
 
+# The fast tests again on the pure Python and torch paths (CSWEEP_NO_EXT=1: as where the
+# extensions cannot be built); the whole suite passes that way too, in about twice the time.
+NO_EXT_TESTS := tests/test_no_extensions.py tests/test_planner.py tests/test_gridworld.py \
+	tests/test_agents.py tests/test_qnet.py tests/test_dm_env.py
+
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
+	CSWEEP_NO_EXT=1 $(BIN)/python -m pytest $(NO_EXT_TESTS)
 
 bench: $(STAMP)
 	$(BIN)/csweep bench

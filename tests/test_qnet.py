@@ -278,6 +278,7 @@ torch.save((q.detach(), grad, best, *td_pass, *moments, net.params.detach()), sy
 """
 
 
+@pytest.mark.kernels
 def test_portable_c_kernels_give_the_same_bits_as_the_avx2_ones(tmp_path):
     # CSWEEP_QNET_PORTABLE=1 keeps the plain C loops (what a CPU without AVX2 runs); both add the
     # same fused multiply-adds in the same order. On a CPU without AVX2 both runs are plain.
@@ -326,6 +327,7 @@ def test_td_gradient_gives_the_values_errors_and_gradient_of_autograd(backend):
     torch.testing.assert_close(grad, want_grad, rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.kernels
 def test_td_gradient_is_the_same_on_any_number_of_threads():
     obs, actions, targets = _td_batch(QNet((20, 20), 3, seeds=(0, 1, 2)), 40, 3)
     results = [
@@ -339,6 +341,7 @@ def test_td_gradient_is_the_same_on_any_number_of_threads():
             assert torch.equal(got, want)
 
 
+@pytest.mark.kernels
 @pytest.mark.parametrize(("grid", "config"), [((20, 20), None), ((13, 9), SMALL)])
 def test_td_pass_gradient_is_the_backward_pass_of_its_loss_bit_for_bit(grid, config):
     # The TD pass adds, in its last layer, only the products that reach each action's cell; the
@@ -353,6 +356,7 @@ def test_td_pass_gradient_is_the_backward_pass_of_its_loss_bit_for_bit(grid, con
     assert torch.equal(grad, want)
 
 
+@pytest.mark.kernels
 def test_max_pool_sends_the_gradient_to_the_first_of_tied_cells_as_torch():
     # conv1's weights zero: every pre-activation of a channel is its bias, so every pooling
     # window is a tie, and conv1's weight gradient shows which cell each window chose.
@@ -377,6 +381,7 @@ def test_max_pool_sends_the_gradient_to_the_first_of_tied_cells_as_torch():
     [(8, (20, 20), 2), (3, (13, 9), 2), (1, (20, 20), 1)],
     ids=["one-task-per-member", "tasks-summed-after", "one-thread"],
 )
+@pytest.mark.kernels
 def test_the_td_pass_takes_torch_adams_step_bit_for_bit(members, grid, threads):
     # K * P is 0, 3 and 1 mod 8: torch's kernel takes the last ones one by one (and rounds
     # them otherwise), and targets of many sizes make the two ways' roundings differ.
@@ -481,6 +486,7 @@ def _pass_in_a_child(net, obs, want, out):
     out.put(torch.equal(net(obs), want))
 
 
+@pytest.mark.kernels
 def test_a_forked_child_runs_passes_on_threads_of_its_own():
     # The compiled passes keep their threads from pass to pass; a child forked after a pass has
     # none of them and must start its own, not wait for the parent's.
@@ -524,6 +530,7 @@ def test_passes_of_two_networks_on_two_python_threads_give_their_own_values():
     assert results == [[True] * 20, [True] * 20]
 
 
+@pytest.mark.kernels
 def test_a_pass_of_the_network_is_refused_while_its_own_pass_runs():
     net = QNet((20, 20), 3, backend="im2col")
     batch = _td_batch(net, 4, 2)
@@ -531,6 +538,7 @@ def test_a_pass_of_the_network_is_refused_while_its_own_pass_runs():
         net.td_gradient(*batch, meanwhile=lambda: net(batch[0]))
 
 
+@pytest.mark.kernels
 def test_td_gradient_finishes_its_pass_when_meanwhile_fails():
     net = QNet((20, 20), 3, backend="im2col", threads=2)
     batch = _td_batch(net, 32, 2)

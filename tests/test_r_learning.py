@@ -531,6 +531,7 @@ def test_the_trainer_trains_in_any_world_its_factory_makes(tmp_path):
     assert policy.metadata.world_details == json.loads(json.dumps(details))
 
 
+@pytest.mark.kernels
 def test_training_gives_the_same_weights_for_any_thread_count(tmp_path):
     config = _tiny_config(tmp_path, eval_interval_steps=100, learning_starts=50, max_steps=200)
     one = train(config, tmp_path / "one.pt")
