@@ -44,21 +44,24 @@ def _median_fresh(run: Callable[[str], object], repeats: int) -> float:
     return statistics.median(_fresh_s(run) for _ in range(repeats))
 
 
+def _overhead_row(executor: str, executor_s: float, direct_s: float) -> BenchRow:
+    """What ``executor`` adds to a task: its time through the executor less the task's own."""
+    return BenchRow(
+        name=f"sweep.task_overhead_s.{executor}",
+        value=executor_s - direct_s,
+        unit="s per task",
+        reference=direct_s,
+        reference_name="the task itself (run_task in this process)",
+        higher_is_better=False,
+    )
+
+
 def rows(quick: bool) -> list[BenchRow]:
     """The sweep rows of ``csweep bench``."""
     repeats = 1 if quick else 3
     direct_s = _median_fresh(lambda d: run_task(TASK, d), repeats)
     local_s = _median_fresh(lambda d: run_sweep(Sweep(d, (TASK,)), "local", workers=1), repeats)
-    out = [
-        BenchRow(
-            name="sweep.task_overhead_s.local",
-            value=local_s - direct_s,
-            unit="s per task",
-            reference=direct_s,
-            reference_name="the task itself (run_task in this process)",
-            higher_is_better=False,
-        )
-    ]
+    out = [_overhead_row("local", local_s, direct_s)]
     try:
         import ray
     except ImportError:
@@ -77,14 +80,7 @@ def rows(quick: bool) -> list[BenchRow]:
         ray.shutdown()
     start_s -= ray_s  # the start and the cold worker, less what the task itself took
     out += [
-        BenchRow(
-            name="sweep.task_overhead_s.ray",
-            value=ray_s - direct_s,
-            unit="s per task",
-            reference=direct_s,
-            reference_name="the task itself (run_task in this process)",
-            higher_is_better=False,
-        ),
+        _overhead_row("ray", ray_s, direct_s),
         BenchRow(
             name="sweep.ray_start_s",
             value=start_s,
