@@ -464,6 +464,11 @@ def test_training_on_a_tiny_map_learns_to_go_to_its_one_periodic_event(tmp_path,
         "pytest",
     )
     assert meta.eval_dps == result.best_dps
+    assert meta.finished and meta.history == {
+        "evaluations": [[e.step, e.dps, e.rho] for e in result.evaluations],
+        "steps": result.steps,
+        "stopped_early": result.stopped_early,
+    }
 
 
 def test_a_killed_run_resumes_and_ends_bit_for_bit_like_an_unbroken_run(tmp_path):

@@ -24,7 +24,7 @@ import io
 import json
 import os
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -116,6 +116,10 @@ class PolicyMetadata:
         finished: whether its training ended (False while a training may still replace it;
             written last, after the training's resume state, so that a killed training's
             policy is never taken for a finished one). Files without the field are finished.
+        history: the whole training, written with ``finished``: ``evaluations`` (``[step,
+            dps, rho]`` of every greedy evaluation, for the evaluation curve and rho against the
+            true DPS), ``steps`` done and ``stopped_early`` (the stopping rule, not the cap,
+            ended it); None before, and in files trained before it was recorded.
     """
 
     world: WorldIdentity
@@ -128,6 +132,7 @@ class PolicyMetadata:
     command: str
     world_details: dict[str, Any] = field(default_factory=dict)
     finished: bool = True
+    history: dict[str, Any] | None = None
 
     def to_json(self) -> str:
         """The metadata as one JSON object."""
@@ -271,15 +276,33 @@ def save_policy(path: str | Path, params: Tensor, metadata: PolicyMetadata) -> N
     atomic_torch_save(record, path)
 
 
-def mark_policy_finished(path: str | Path) -> None:
-    """Rewrites the policy file at ``path`` (atomically) with ``finished`` set; idempotent.
+def mark_policy_finished(
+    path: str | Path,
+    evaluations: Sequence[tuple[int, float, float]],
+    steps: int,
+    stopped_early: bool,
+) -> None:
+    """Rewrites the policy file at ``path`` (atomically) as finished, with its training's
+    history; idempotent.
+
+    Args:
+        path: the policy file.
+        evaluations: ``(step, dps, rho)`` of every evaluation of the training, in order.
+        steps: training steps done.
+        stopped_early: whether the stopping rule (not the step cap) ended the training.
 
     Raises:
         CheckpointError: ``path`` is not a readable policy file.
     """
     policy = load_policy(path)
     if not policy.metadata.finished:
-        save_policy(path, policy.params, replace(policy.metadata, finished=True))
+        history = {
+            "evaluations": [[int(s), float(d), float(r)] for s, d, r in evaluations],
+            "steps": int(steps),
+            "stopped_early": bool(stopped_early),
+        }
+        metadata = replace(policy.metadata, finished=True, history=history)
+        save_policy(path, policy.params, metadata)
 
 
 def load_policy(path: str | Path) -> Policy:

@@ -213,7 +213,12 @@ class OfflineTrainer:
                 self._save_resume(finished)
                 last = self._report(last, evaluated=True)
             if self.policy_path.exists():  # after the last resume state: "finished" comes last
-                mark_policy_finished(self.policy_path)
+                mark_policy_finished(
+                    self.policy_path,
+                    [(e.step, e.dps, e.rho) for e in self.evaluations],
+                    self.step,
+                    self.evals_since_best >= cfg.patience,
+                )
         finally:
             torch.set_num_threads(previous_threads)
         return TrainResult(

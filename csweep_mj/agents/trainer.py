@@ -578,7 +578,8 @@ class GroupTrainer:
                 self._drop_finished()
             for inst in self.instances:  # after the last resume state: "finished" comes last
                 if inst.policy_path.exists():
-                    mark_policy_finished(inst.policy_path)
+                    history = [(e.step, e.dps, e.rho) for e in inst.evaluations]
+                    mark_policy_finished(inst.policy_path, history, inst.steps, inst.stopped_early)
             self.resume_path.unlink(missing_ok=True)
         return [inst.result(self.resumed_from_step) for inst in self.instances]
 

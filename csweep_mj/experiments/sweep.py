@@ -218,6 +218,7 @@ def run_task(task: SweepTask, directory: str) -> dict[str, Any]:
                 "best_step": meta.training_steps,
                 "eval_dps": meta.eval_dps,
                 "rho": meta.rho,
+                "history": meta.history,  # the evaluation curve with rho, steps, the stop
             }
         )
     result = {
