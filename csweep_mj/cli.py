@@ -623,6 +623,14 @@ def _check_new_output(path: Path, suffix: str, force: bool) -> None:
         raise UsageError(f"{path} exists: pass --force to replace it")
 
 
+def _check_output_dir(path: Path) -> None:
+    """Refuses an output folder before any work: a file in its place, or a missing parent."""
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"{path} is not a folder")
+    if not path.parent.is_dir():
+        raise UsageError(f"{path}: folder {path.parent} does not exist")
+
+
 def _check_policy_output(out: Path, force: bool) -> None:
     """A training's ``--out``: a resume state beside it resumes the training; an unfinished
     policy with none (a training killed before its first resume state) trains again; a finished
@@ -777,10 +785,7 @@ def _cmd_house_furniture(args: argparse.Namespace) -> int:
     choose_gl_backend()  # before mujoco is imported: figure4.png is rendered offscreen
     from csweep_mj.experiments.furniture import FurnitureGrid, run_grid, write_outputs
 
-    if args.out_dir.exists() and not args.out_dir.is_dir():
-        raise UsageError(f"{args.out_dir} is not a folder")
-    if not args.out_dir.parent.is_dir():
-        raise UsageError(f"{args.out_dir}: folder {args.out_dir.parent} does not exist")
+    _check_output_dir(args.out_dir)
     if args.out_dir.is_dir() and any(args.out_dir.iterdir()) and not args.force:
         raise UsageError(f"{args.out_dir} holds earlier results: pass --force to replace them")
     agents = [a for a in args.agents.split(",") if a]
@@ -949,10 +954,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
     if args.dir is None:
         raise UsageError("sweep needs --dir SWEEP_DIR (or: csweep sweep report SWEEP_DIR)")
-    if args.dir.exists() and not args.dir.is_dir():
-        raise UsageError(f"{args.dir} is not a folder")
-    if not args.dir.parent.is_dir():
-        raise UsageError(f"{args.dir}: folder {args.dir.parent} does not exist")
+    _check_output_dir(args.dir)
     if any(b < 1 for b in args.bounds):
         raise UsageError("--bounds must be at least 1")
     template = SweepTask(
@@ -1002,10 +1004,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 def _cmd_sweep_report(args: argparse.Namespace) -> int:
     from csweep_mj.experiments.sweep_report import write_report
 
-    if args.out.exists() and not args.out.is_dir():
-        raise UsageError(f"{args.out} is not a folder")
-    if not args.out.parent.is_dir():
-        raise UsageError(f"{args.out}: folder {args.out.parent} does not exist")
+    _check_output_dir(args.out)
     names = ("paper_grid.json", "paper_grid.md", "figure3_dps.png", "figure3_adt.png")
     existing = [n for n in names if (args.out / n).exists()]
     if existing and not args.force:
