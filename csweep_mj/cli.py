@@ -340,7 +340,12 @@ def _cmd_grid_train(args: argparse.Namespace) -> int:
         }
         configs.append(
             RLearningConfig(
-                world=world, reward=args.reward, seed=args.seed, device=args.device, **overrides
+                world=world,
+                reward=args.reward,
+                rho_rule=args.rho_rule,
+                seed=args.seed,
+                device=args.device,
+                **overrides,
             )
         )
         outs.append(_policy_path(args.out, args, instance))
@@ -1237,6 +1242,12 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--seed", type=_non_negative_int, default=0, help="training seed")
     tr.add_argument("--out", required=True, help="policy file ({instance} for several)")
     tr.add_argument("--reward", choices=["telescoping", "smdp-rate"], default="telescoping")
+    tr.add_argument(
+        "--rho-rule",
+        choices=["auto", "td-error", "observed"],
+        default="auto",
+        help="what moves rho: auto (the reward's own), td-error (the paper's), observed",
+    )
     tr.add_argument("--max-steps", type=_positive_int, default=None, help="training-step cap")
     tr.add_argument("--eval-interval", type=_positive_int, default=None, help="steps per eval")
     tr.add_argument("--patience", type=_positive_int, default=None, help="evals w/o progress")

@@ -84,26 +84,54 @@ def test_smdp_rate_target_charges_rho_per_second():
 
 def test_rho_moves_by_the_mean_td_error_of_near_greedy_entries():
     td, near = t64([[0.2, -0.4, 0.1]]), torch.tensor([[True, False, True]])
-    rho, used = rho_update("telescoping", t64([0.05]), td, near, DETECTIONS, DURATIONS, 1e-4)
-    torch.testing.assert_close(rho, t64([0.05 + 1e-4 * (0.2 + 0.1) / 2]))
-    assert used.tolist() == [2]
+    for rule in ("auto", "td-error"):
+        rho, used = rho_update(
+            "telescoping", rule, t64([0.05]), td, near, REWARDS, DETECTIONS, DURATIONS, 1e-4
+        )
+        torch.testing.assert_close(rho, t64([0.05 + 1e-4 * (0.2 + 0.1) / 2]))
+        assert used.tolist() == [2]
+
+
+def test_observed_rule_moves_rho_towards_the_near_greedy_mean_reward_without_q():
+    near = torch.tensor([[True, False, True]])
+    rhos = [
+        rho_update(
+            "telescoping", "observed", t64([0.05]), td, near, REWARDS, DETECTIONS, DURATIONS, 0.1
+        )[0]
+        for td in (t64([[0.2, -0.4, 0.1]]), t64([[-9.0, 9.0, -9.0]]))
+    ]
+    torch.testing.assert_close(rhos[0], t64([0.05 + 0.1 * ((0.1 + 0.3) / 2 - 0.05)]))
+    torch.testing.assert_close(rhos[0], rhos[1])  # the TD errors play no part
 
 
 def test_smdp_rate_rho_moves_towards_the_near_greedy_detection_rate():
     td, near = t64([[0.2, -0.4, 0.1]]), torch.tensor([[True, False, True]])
-    rho, _ = rho_update("smdp-rate", t64([0.05]), td, near, DETECTIONS, DURATIONS, 0.1)
-    torch.testing.assert_close(rho, t64([0.05 + 0.1 * ((1 + 2) / (4 + 5) - 0.05)]))
+    for rule in ("auto", "observed"):
+        rho, _ = rho_update(
+            "smdp-rate", rule, t64([0.05]), td, near, REWARDS, DETECTIONS, DURATIONS, 0.1
+        )
+        torch.testing.assert_close(rho, t64([0.05 + 0.1 * ((1 + 2) / (4 + 5) - 0.05)]))
 
 
-@pytest.mark.parametrize("mode", ["telescoping", "smdp-rate"])
-def test_rho_is_unchanged_when_no_entry_is_near_greedy(mode):
+def test_smdp_rate_with_the_td_error_rule_or_an_unknown_rule_is_refused():
+    with pytest.raises(RLearningError, match="observed rate"):
+        RLearningConfig(reward="smdp-rate", rho_rule="td-error")
+    with pytest.raises(RLearningError, match="unknown rho rule"):
+        RLearningConfig(rho_rule="median")
+
+
+@pytest.mark.parametrize(
+    ("mode", "rule"),
+    [("telescoping", "td-error"), ("telescoping", "observed"), ("smdp-rate", "observed")],
+)
+def test_rho_is_unchanged_when_no_entry_is_near_greedy(mode, rule):
     none = torch.zeros(2, 3, dtype=torch.bool)
     near = torch.tensor([[False, True, False], [False, False, False]])
     td = t64([[1, 2, 3], [4, 5, 6]])
-    d, tau = t64([[1, 1, 1], [1, 1, 1]]), t64([[2, 2, 2], [2, 2, 2]])
-    rho, used = rho_update(mode, t64([0.3, 0.7]), td, none, d, tau, 0.5)
+    r, d, tau = t64([[1, 1, 1], [1, 1, 1]]), t64([[1, 1, 1], [1, 1, 1]]), t64([[2, 2, 2]] * 2)
+    rho, used = rho_update(mode, rule, t64([0.3, 0.7]), td, none, r, d, tau, 0.5)
     torch.testing.assert_close(rho, t64([0.3, 0.7]))
-    rho, used = rho_update(mode, t64([0.3, 0.7]), td, near, d, tau, 0.5)
+    rho, used = rho_update(mode, rule, t64([0.3, 0.7]), td, near, r, d, tau, 0.5)
     assert rho[1] == 0.7 and rho[0] != 0.3 and used.tolist() == [1, 0]
 
 

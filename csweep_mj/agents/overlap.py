@@ -179,7 +179,15 @@ def r_learning_step(
     # Lines 11-14.
     greedy = near_greedy(q, batch.actions, batch.free, config.delta)
     new_rho, _ = rho_update(
-        config.reward, rho, td, greedy, batch.detections, batch.durations_s, config.rho_step
+        config.reward,
+        config.rho_rule,
+        rho,
+        td,
+        greedy,
+        batch.rewards,
+        batch.detections,
+        batch.durations_s,
+        config.rho_step,
     )
     # Line 15.
     sync_target(net, target_params, step, config.target_sync_steps)

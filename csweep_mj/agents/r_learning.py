@@ -39,6 +39,16 @@ Reward modes (``RLearningConfig.reward``):
   duration in seconds; rho then estimates detections per second directly, and lines 12-14
   become the classical SMDP rule ``rho += alpha * (sum d_j / sum tau_j - rho)`` over the same
   near-greedy entries (see ``rho_update``).
+
+Rho rules (``RLearningConfig.rho_rule``), what lines 11-12 average:
+
+* ``td-error`` (Algorithm 1, the telescoping reward's default): the TD errors ``Delta_j``.
+* ``observed`` (smdp-rate's rule, and beyond the paper for the telescoping reward): the
+  observed outcomes alone, ``Delta = mean_G r_j - rho``, so rho tracks the mean reward of the
+  near-greedy transitions (by the telescoping identity, their DPS) with no ``Q`` term. Line 12's
+  filter selects the entries whose ``Q(s_j, a_j)`` is highest, so their TD errors are biased
+  negative; under ``td-error`` that bias pulls rho below the true average reward, and with
+  it every target's ``-rho`` raises the common level of ``Q`` (``eval/rho_drift.md``).
 """
 
 from __future__ import annotations
@@ -55,6 +65,7 @@ from csweep_mj.agents.replay import TensorBatch
 
 RewardMode = Literal["telescoping", "smdp-rate"]
 REWARD_MODES: tuple[str, ...] = ("telescoping", "smdp-rate")
+RHO_RULES: tuple[str, ...] = ("auto", "td-error", "observed")
 
 
 class UpdateSettings(Protocol):
@@ -68,6 +79,11 @@ class UpdateSettings(Protocol):
     @property
     def delta(self) -> float:
         """Line 12's closeness to greedy, in Q units."""
+        ...
+
+    @property
+    def rho_rule(self) -> str:
+        """What lines 11-12 average, one of ``RHO_RULES`` (see ``resolve_rho_rule``)."""
         ...
 
     @property
@@ -148,30 +164,51 @@ def near_greedy(q: Tensor, actions: Tensor, free: Tensor, delta: float) -> Tenso
     return (q_taken - masked_max(q, free)).abs() < delta
 
 
+def resolve_rho_rule(reward_mode: str, rho_rule: str) -> str:
+    """The rho rule a reward mode runs: ``auto`` is ``td-error`` for telescoping (Algorithm 1)
+    and ``observed`` for smdp-rate, whose rule is always the observed rate.
+
+    Raises:
+        RLearningError: an unknown rule, or ``td-error`` with smdp-rate.
+    """
+    if rho_rule not in RHO_RULES:
+        raise RLearningError(f"unknown rho rule {rho_rule!r} (choose {', '.join(RHO_RULES)})")
+    if reward_mode == "smdp-rate":
+        if rho_rule == "td-error":
+            raise RLearningError("the smdp-rate reward's rho follows the observed rate only")
+        return "observed"
+    return "td-error" if rho_rule == "auto" else rho_rule
+
+
 def rho_update(
     reward_mode: str,
+    rho_rule: str,
     rho: Tensor,
     td_errors: Tensor,
     near_greedy: Tensor,
+    rewards: Tensor,
     detections: Tensor,
     durations_s: Tensor,
     rho_step: float,
 ) -> tuple[Tensor, Tensor]:
     """Lines 12-14: move rho by the average error of the near-greedy entries ``G``.
 
-    telescoping (Algorithm 1): ``Delta = mean_{j in G} Delta_j``, the mean TD error.
-    smdp-rate: ``Delta = sum_G (d_j - rho * tau_j) / sum_G tau_j = sum_G d_j / sum_G tau_j -
+    telescoping, ``td-error`` (Algorithm 1): ``Delta = mean_{j in G} Delta_j``, the mean TD
+    error. telescoping, ``observed``: ``Delta = mean_G r_j - rho``. smdp-rate (always
+    ``observed``): ``Delta = sum_G (d_j - rho * tau_j) / sum_G tau_j = sum_G d_j / sum_G tau_j -
     rho``, the classical SMDP rule that moves rho towards the detection rate of the
     near-greedy transitions (the TD error without its ``Q`` terms, whose maximisation bias
     at greedy actions would drag rho down).
 
-    In both, ``rho += rho_step * Delta`` where ``G`` is not empty; rho is unchanged elsewhere.
+    In all, ``rho += rho_step * Delta`` where ``G`` is not empty; rho is unchanged elsewhere.
 
     Args:
         reward_mode: "telescoping" or "smdp-rate".
+        rho_rule: one of ``RHO_RULES`` (``resolve_rho_rule``).
         rho: (K,) current estimates.
         td_errors: (K, B) ``Delta_j``.
         near_greedy: (K, B) bool, ``|Q(s_j, a_j) - max_a Q(s_j, a)| < delta``.
+        rewards: (K, B) telescoping rewards ``r_j``.
         detections: (K, B) detections ``d_j``.
         durations_s: (K, B) step durations ``tau_j``.
         rho_step: the step size alpha.
@@ -179,11 +216,15 @@ def rho_update(
     Returns:
         ``(new rho (K,), entries used (K,) int64)``.
     """
+    rule = resolve_rho_rule(reward_mode, rho_rule)
     weight = near_greedy.to(td_errors.dtype)
     used = near_greedy.sum(dim=1)
     if reward_mode == "telescoping":
-        total = (td_errors * weight).sum(dim=1)
         denominator = weight.sum(dim=1)
+        observed = rule == "observed"
+        total = ((rewards if observed else td_errors) * weight).sum(dim=1)
+        if observed:
+            total = total - rho * denominator
     elif reward_mode == "smdp-rate":
         denominator = (durations_s * weight).sum(dim=1)
         total = (detections * weight).sum(dim=1) - rho * denominator
@@ -267,9 +308,11 @@ def r_learning_update(
     # Lines 12-14: Delta over those entries and, if it is well-defined, rho += alpha * Delta.
     new_rho, _ = rho_update(
         config.reward,
+        config.rho_rule,
         rho,
         td_errors,
         greedy,
+        batch.rewards,
         batch.detections,
         batch.durations_s,
         config.rho_step,

@@ -56,7 +56,7 @@ from csweep_mj.agents.errors import RLearningError
 from csweep_mj.agents.overlap import overlapped_steps
 from csweep_mj.agents.progress import Progress, ProgressStats
 from csweep_mj.agents.qnet import BACKENDS, QNet, masked_argmax
-from csweep_mj.agents.r_learning import REWARD_MODES, r_learning_update
+from csweep_mj.agents.r_learning import REWARD_MODES, r_learning_update, resolve_rho_rule
 from csweep_mj.agents.replay import REPLAY_DTYPES, ReplayBatch, ReplayBuffer, TensorBatch
 from csweep_mj.agents.resume import (
     InstanceState,
@@ -96,6 +96,10 @@ class RLearningConfig:
         delta: line 12's closeness to greedy ``|Q(s,a) - max Q(s,.)| < delta``, in Q units;
             0.01 is a tenth of a typical per-decision reward (DPS 0.05-0.2), so rho averages
             nearly greedy transitions only.
+        rho_rule: what lines 11-12 average: "auto" (the reward mode's own: Algorithm 1's TD
+            errors for telescoping, the observed rate for smdp-rate), "td-error" or "observed"
+            (beyond the paper for telescoping: rho tracks the near-greedy mean reward; see
+            ``r_learning``).
         rho_step: line 14's step size alpha (the paper's 0.0001).
         target_sync_steps: tau, steps between ``theta^- = theta`` (line 15); 1,000 updates is
             DQN's order and short against the 20,000-step evaluation period.
@@ -134,6 +138,7 @@ class RLearningConfig:
     buffer_size: int = 50_000
     learning_starts: int = 1_000
     delta: float = 0.01
+    rho_rule: str = "auto"
     rho_step: float = 1e-4
     target_sync_steps: int = 1_000
     epsilon_start: float = 1.0
@@ -156,6 +161,7 @@ class RLearningConfig:
             raise RLearningError(
                 f"unknown reward mode {self.reward!r} (choose {', '.join(REWARD_MODES)})"
             )
+        resolve_rho_rule(self.reward, self.rho_rule)
         if self.backend not in ("auto", *BACKENDS):
             raise RLearningError(
                 f"unknown network backend {self.backend!r} (choose auto, {', '.join(BACKENDS)})"
