@@ -22,7 +22,7 @@ decision, events that last S seconds, the person channel, the smdp-rate reward."
 @pytest.mark.parametrize("policy", sorted((POLICIES_DIR / "grid").glob("*.pt")), ids=str)
 def test_every_shipped_policy_has_a_card_and_says_what_it_was_trained_for(policy):
     card = policy.with_suffix(".md").read_text()
-    assert "csweep grid train" in card and "csweep grid compare" in card
+    assert "csweep grid compare" in card
     name = POLICY_NAME.fullmatch(policy.stem)
     assert name is not None, f"{policy.name} does not follow POLICY_NAME"
     metadata = load_policy(policy).metadata
@@ -35,16 +35,24 @@ def test_every_shipped_policy_has_a_card_and_says_what_it_was_trained_for(policy
     decision = "_decision" in name["variant"]
     assert details.get("person_step", "second") == ("decision" if decision else "second")
     assert metadata.reward_mode == ("smdp-rate" if name["smdp"] else "telescoping")
-    # The card shows the command that trained the weights (shell line breaks and quotes aside).
+    # The card shows the command that trained the weights (shell line breaks and quotes aside):
+    # `csweep grid train ...`, or the sweep whose task (``<events>_b<bound>_<reward>``) it was.
     shown = " ".join(card.replace("\\\n", " ").replace(".venv/bin/", "").replace("'", "").split())
-    assert metadata.command.startswith("csweep grid train") and metadata.command in shown
+    task = re.fullmatch(r"csweep sweep \(task (?P<task>[a-z0-9_-]+)\)", metadata.command)
+    if task is None:
+        assert metadata.command.startswith("csweep grid train") and metadata.command in shown
+    else:
+        bound = name["bound"]
+        assert task["task"] == f"{name['events']}_b{bound}_{metadata.reward_mode}"
+        sweep = f"csweep sweep --events {name['events']} --bounds {bound} --instances"
+        assert sweep in shown and f"--reward {metadata.reward_mode}" in shown
 
 
 @pytest.mark.parametrize("events", SHIPPED)
 def test_shipped_policy_has_a_card_and_beats_adt_greedy_on_dps(events):
     policy = POLICIES_DIR / "grid" / f"{events}_b1_i0.pt"
     card = policy.with_suffix(".md").read_text()
-    assert "csweep grid train" in card and "csweep grid compare" in card
+    assert "csweep sweep" in card and "csweep grid compare" in card
 
     def measure(name, path=None):
         world = make_gridworld(events, 1, 0)
