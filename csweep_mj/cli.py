@@ -665,6 +665,16 @@ def _check_policy_output(out: Path, force: bool) -> None:
         print(f"{out}: unfinished and no resume state beside it: training again", file=sys.stderr)
 
 
+def _add_rho_rule_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--rho-rule",
+        choices=["auto", "td-error", "observed"],
+        default="auto",
+        help="what moves rho: auto (the reward's own), td-error (the paper's), observed "
+        "(beyond the paper; eval/rho_drift.md)",
+    )
+
+
 def _add_force_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="replace output files that exist")
 
@@ -757,6 +767,7 @@ def _cmd_house_train(args: argparse.Namespace) -> int:
     config = RLearningConfig(
         world=spec,
         reward=args.reward,
+        rho_rule=args.rho_rule,
         seed=args.seed,
         device=args.device,
         replay_dtype="float16",
@@ -1242,12 +1253,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--seed", type=_non_negative_int, default=0, help="training seed")
     tr.add_argument("--out", required=True, help="policy file ({instance} for several)")
     tr.add_argument("--reward", choices=["telescoping", "smdp-rate"], default="telescoping")
-    tr.add_argument(
-        "--rho-rule",
-        choices=["auto", "td-error", "observed"],
-        default="auto",
-        help="what moves rho: auto (the reward's own), td-error (the paper's), observed",
-    )
+    _add_rho_rule_arg(tr)
     tr.add_argument("--max-steps", type=_positive_int, default=None, help="training-step cap")
     tr.add_argument("--eval-interval", type=_positive_int, default=None, help="steps per eval")
     tr.add_argument("--patience", type=_positive_int, default=None, help="evals w/o progress")
@@ -1279,6 +1285,7 @@ def build_parser() -> argparse.ArgumentParser:
     htr.add_argument("--scene", type=Path, default=None, help="scene (default: the data's)")
     htr.add_argument("--out", type=Path, required=True, help="policy file (.pt)")
     htr.add_argument("--reward", choices=["telescoping", "smdp-rate"], default="telescoping")
+    _add_rho_rule_arg(htr)
     htr.add_argument(
         "--relabel-every-s",
         type=_non_negative_float,

@@ -75,6 +75,10 @@ CASES = {
     "a policy with NaN weights": ([*DPS_MAX, "nan.pt"], "NaN or infinite"),
     "impossible layers": ([*DPS_MAX, "fc.pt"], "fc_units=-5"),
     "trace not jsonl": ([*EVAL, "--trace", "t.txt"], "must end in .jsonl"),
+    "smdp-rate with the td-error rho rule": (
+        [*TRAIN, "p.pt", "--reward", "smdp-rate", "--rho-rule", "td-error"],
+        "follows the observed rate",
+    ),
     "trace exists": ([*EVAL, "--trace", "old.jsonl"], "exists: pass --force"),
     "compare table exists": (
         ["grid", "compare", "--agent", "coverage", *GRID, "--markdown", "old.md"],
