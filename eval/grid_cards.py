@@ -15,15 +15,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import statistics
 import sys
 from pathlib import Path
 from typing import Any
 
-from rho_rules import summary  # eval/ is the script's folder, first on sys.path
+from rho_rules import history_summary  # eval/ is the script's folder, first on sys.path
 
-from csweep_mj.agents.checkpoint import CheckpointError, load_policy
+from csweep_mj.agents.checkpoint import CheckpointError, atomic_write, load_policy
 
 BASELINES = ("adt-greedy", "adt-greedy-total")
 
@@ -91,7 +90,7 @@ def card(
     world = meta.world
     evaluations = history["evaluations"]
     last_rho = evaluations[-1][2]
-    collapses = summary(str(task_dir / f"i{instance}.pt"))
+    collapses = history_summary(history)
     instances = ",".join(str(i) for i in task["instances"])
     seeds = ",".join(str(s) for s in task["seeds"])
     lines = [
@@ -206,16 +205,11 @@ def main(argv: list[str] | None = None) -> int:
     for instance, name in zip(task["instances"], names, strict=True):
         shipped = args.out / f"{name}.pt"
         text = card(args.task_dir, task, result, instance, shipped, args.wall_min)
-        for source, target, write in (
-            (args.task_dir / f"i{instance}.pt", shipped, None),
-            (None, args.out / f"{name}.md", text),
+        for target, data in (
+            (shipped, (args.task_dir / f"i{instance}.pt").read_bytes()),
+            (args.out / f"{name}.md", text.encode()),
         ):
-            partial = target.with_name(f".{target.name}.partial")
-            if write is None:
-                shutil.copyfile(source, partial)
-            else:
-                partial.write_text(write)
-            partial.replace(target)
+            atomic_write(target, lambda handle, data=data: handle.write(data))
     return 0
 
 

@@ -25,10 +25,15 @@ COLLAPSE_SHARE = 0.5
 
 
 def summary(path: str) -> dict[str, float]:
-    """Best DPS, its step, collapses, last DPS and last rho of one policy's history."""
+    """``history_summary`` of one policy file's training history."""
     history = load_policy(path).metadata.history
     if history is None:
         raise CheckpointError(f"{path} has no training history (unfinished, or trained before)")
+    return history_summary(history)
+
+
+def history_summary(history: dict) -> dict[str, float]:
+    """Best DPS, its step, collapses, last DPS and last rho of a training history."""
     evaluations = history["evaluations"]
     best, best_step, collapses = -1.0, 0, 0
     for step, dps, _ in evaluations:

@@ -45,10 +45,11 @@ Rho rules (``RLearningConfig.rho_rule``), what lines 11-12 average:
 * ``td-error`` (Algorithm 1, the telescoping reward's default): the TD errors ``Delta_j``.
 * ``observed`` (smdp-rate's rule, and beyond the paper for the telescoping reward): the
   observed outcomes alone, ``Delta = mean_G r_j - rho``, so rho tracks the mean reward of the
-  near-greedy transitions (by the telescoping identity, their DPS) with no ``Q`` term. Line 12's
-  filter selects the entries whose ``Q(s_j, a_j)`` is highest, so their TD errors are biased
-  negative; under ``td-error`` that bias pulls rho below the true average reward, and with
-  it every target's ``-rho`` raises the common level of ``Q`` (``eval/rho_drift.md``).
+  near-greedy transitions (by the telescoping identity, their DPS) with no ``Q`` term. Under
+  ``td-error`` the network fits each sync period's targets within a few updates, so the TD
+  errors measure that fit and average about 0 (a little below on line 12's entries) whatever
+  rho's error; rho stays below the mean reward and drifts down, and the gap raises the common
+  level of ``Q`` every period (measured in ``eval/rho_drift.md``).
 """
 
 from __future__ import annotations
@@ -221,10 +222,10 @@ def rho_update(
     used = near_greedy.sum(dim=1)
     if reward_mode == "telescoping":
         denominator = weight.sum(dim=1)
-        observed = rule == "observed"
-        total = ((rewards if observed else td_errors) * weight).sum(dim=1)
-        if observed:
-            total = total - rho * denominator
+        if rule == "observed":
+            total = (rewards * weight).sum(dim=1) - rho * denominator
+        else:
+            total = (td_errors * weight).sum(dim=1)
     elif reward_mode == "smdp-rate":
         denominator = (durations_s * weight).sum(dim=1)
         total = (detections * weight).sum(dim=1) - rho * denominator
