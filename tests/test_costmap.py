@@ -671,20 +671,47 @@ def test_unseen_house_marks_walls_as_obstacles_and_rooms_as_free():
     assert blocked_m2 < sum((a + 0.2) * (b + 0.2) for a, b in sizes_m)
 
 
-def test_inflated_layer_matches_brute_force_distances():
+def test_inflated_layer_matches_brute_force_square_gaps():
     rng = np.random.default_rng(3)
     grid = (rng.random((40, 55)) < 0.02).astype(np.uint8)
     grid.flags.writeable = False
-    costmap = Costmap(grid, (0.0, 0.0), 0.1, 0.3, 0.0)
+    costmap = Costmap(grid, (0.0, 0.0), 0.1, 0.25, 0.0)
     rows, cols = np.nonzero(grid)
     rr, cc = np.mgrid[0:40, 0:55]
-    squared = ((rr[..., None] - rows) ** 2 + (cc[..., None] - cols) ** 2).min(axis=2)
-    for radius_m in (0.0, 0.1, 0.2, math.sqrt(5) * 0.1, 0.3, 0.55):
-        expected = squared <= (radius_m / 0.1) ** 2 + 1e-9
+    # Gap between two unit squares: each axis offset less one cell, clamped at zero.
+    gap_rows = np.maximum(np.abs(rr[..., None] - rows) - 1, 0)
+    gap_cols = np.maximum(np.abs(cc[..., None] - cols) - 1, 0)
+    squared = (gap_rows**2 + gap_cols**2).min(axis=2)
+    obstacles = grid == 1
+    for radius_m in (0.0, 0.1, 0.2, math.sqrt(5) * 0.1, 0.25, 0.55):
+        expected = obstacles | (squared < (radius_m / 0.1) ** 2 - 1e-9)
         np.testing.assert_array_equal(costmap.inflated(radius_m), expected, err_msg=str(radius_m))
-    np.testing.assert_array_equal(costmap.inflated(), squared <= 9)
+    np.testing.assert_array_equal(costmap.inflated(), obstacles | (squared < 6.25))
     with pytest.raises(CostmapError):
         costmap.inflated(-1.0)
+
+
+def test_free_cells_keep_a_robot_sized_disc_clear_of_every_obstacle_point():
+    # A one-cell post: sample every free cell's square and the post's square densely.
+    grid = np.zeros((13, 13), np.uint8)
+    grid[6, 6] = 1
+    grid.flags.writeable = False
+    for resolution_m in (0.1, 0.25):
+        costmap = Costmap(grid, (0.0, 0.0), resolution_m, 0.25, 0.0)
+        inflated = costmap.inflated()
+        offsets = (np.linspace(0.0, 1.0, 9) * resolution_m)[:, None]
+        post = np.stack(np.meshgrid(offsets + 6 * resolution_m, offsets + 6 * resolution_m))
+        post = post.reshape(2, -1).T
+        for row, col in zip(*np.nonzero(~inflated), strict=True):
+            cell = np.stack(
+                np.meshgrid(offsets + col * resolution_m, offsets + row * resolution_m)
+            ).reshape(2, -1).T
+            gaps = np.linalg.norm(cell[:, None, :] - post[None, :, :], axis=2)
+            assert gaps.min() >= 0.25 - 1e-9, (resolution_m, row, col)
+        # And the layer is no wider than it must be: each axis neighbour one gap cell further out
+        # is free.
+        reach = math.ceil(0.25 / resolution_m) + 1
+        assert not inflated[6, 6 + reach] and inflated[6, 6 + reach - 1]
 
 
 def test_world_and_cell_coordinates_round_trip():

@@ -219,3 +219,59 @@ def test_dps_max_acts_in_the_house_with_the_papers_300_by_300_network(tmp_path):
     assert m.sim_time_s == 30 and m.decisions >= 1
     moved = house(SCENES_DIR / "house_cubicle_b.xml")  # the same house, the cubicle elsewhere
     make_house_agent("dps-max", moved, seed=0, policy=path)  # fits: the cubicle may move
+
+
+class _PlanLog:
+    """Keeps the plans a house run hands its observer."""
+
+    def __init__(self):
+        self.plans = []
+
+    def on_reset(self, world):
+        pass
+
+    def on_tick(self, t_s, pose):
+        pass
+
+    def on_decision(self, t_s, goal_cell, goal_xy_m, plan_xy_m):
+        self.plans.append(plan_xy_m)
+
+    def on_detection(self, t_s, source, occurred_s):
+        pass
+
+    def on_step(self, world, info):
+        pass
+
+
+def test_a_robot_in_the_inflated_margin_first_drives_to_the_nearest_free_cell():
+    import mujoco
+
+    from csweep_mj.sim.scene import set_cubicle_pose
+
+    scene = load_scene(SCENES_DIR / "empty_room_cubicle.xml")
+    set_cubicle_pose(scene, (3.0, -0.5, -90.0))
+    world = HouseWorld(scene)
+    grid, inflated = world.costmap.grid.astype(bool), world.inflated_costmap()
+    res = world.costmap.resolution_m
+    obstacle_rows, obstacle_cols = np.nonzero(grid)
+    margin = np.argwhere(inflated & ~grid)
+    # Margin cells whose centre a resting robot (radius 0.25 m) can stand on: its centre is more
+    # than 0.26 m from every obstacle cell's square.
+    gap_rows = np.maximum(np.abs(margin[:, :1] - obstacle_rows) - 0.5, 0)
+    gap_cols = np.maximum(np.abs(margin[:, 1:] - obstacle_cols) - 0.5, 0)
+    standable = margin[np.hypot(gap_rows, gap_cols).min(axis=1) * res > 0.26]
+    assert len(standable) > 10
+    goal = world.cell_of(-5.0, -5.0)
+    for row, col in standable[:: len(standable) // 6][:6]:
+        log = _PlanLog()
+        world.observer = log
+        world.reset(seed=0, options={"start_xy_m": (-5.0, 5.0)})
+        x_m, y_m = world.costmap.cell_to_world(int(row), int(col))
+        world.scene.robot.place(world.scene.data, x_m, y_m, 0.0)
+        mujoco.mj_forward(world.scene.model, world.scene.data)
+        start = world._planning_cell()
+        *_, info = world.step(goal)
+        plan = log.plans[-1]
+        assert tuple(plan[0]) == pytest.approx((x_m, y_m), abs=1e-3)
+        assert tuple(plan[1]) == world.costmap.cell_to_world(*divmod(start, world.grid_shape[1]))
+        assert info["status"] == "arrived" and info["collisions"] == 0, (row, col, info["status"])

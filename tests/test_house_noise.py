@@ -77,10 +77,11 @@ def test_noise_off_draws_nothing_and_gives_the_run_from_before_the_noise():
     measure = evaluate(world, make_house_agent("coverage", world, seed=0), seed=0, steps_s=300)
     assert world.np_random.bit_generator.seed_seq.n_children_spawned == 0
     # `csweep house eval --agent coverage --scene assets/scenes/empty_room_cubicle.xml
-    # --duration-s 300 --seed 0 --json` at commit 942f5f3, before the noise existed.
-    assert (measure.decisions, measure.detections, measure.events_total) == (23, 4, 6)
-    assert measure.adt == 86.16666666666667
-    assert world.distance_m == 144.92350269643043
+    # --duration-s 300 --seed 0 --json` at commit 942f5f3, before the noise existed, with
+    # `Costmap.inflated` and `HouseWorld._plan` (and the default radius) replaced by today's.
+    assert (measure.decisions, measure.detections, measure.events_total) == (24, 7, 9)
+    assert measure.adt == 54.77777777777778
+    assert world.distance_m == 139.90513119170168
     assert (world.failures, world.collisions) == (0, 0)
 
 

@@ -79,8 +79,8 @@ class CostmapConfig:
     """Bottom of the robot's height band, above the floor; geoms wholly below it are ignored."""
     band_top_m: float = 0.45
     """Top of the robot's height band, above the floor; geoms wholly above it are ignored."""
-    inflation_radius_m: float = 0.3
-    """Default radius of the inflated layer (robot radius 0.25 m plus a 0.05 m margin)."""
+    inflation_radius_m: float = 0.25
+    """Default radius of the inflated layer: the robot's radius (see :meth:`Costmap.inflated`)."""
     robot_body: str = "robot"
     """Name of the robot's root body; its whole subtree is left out."""
     cylinder_sides: int = 32
@@ -156,14 +156,27 @@ class Costmap:
         )
 
     def inflated(self, radius_m: float | None = None) -> np.ndarray:
-        """Cells within ``radius_m`` of an obstacle cell, centre to centre (Euclidean, exact).
+        """Cells some point of which lies closer than ``radius_m`` to an obstacle cell.
+
+        Distances are between the cells' squares, not their centres: a free cell is one whose
+        every point lies at least ``radius_m`` from every obstacle cell. Obstacle cells cover
+        every footprint (the blocked-cell rule), so a disc of that radius centred anywhere in a
+        free cell touches no obstacle, at any cell size. (A centre-to-centre rule, ROS
+        costmap_2d's, leaves a cell diagonal to an obstacle free with a clearance of half a
+        diagonal less: at 0.25 m cells, 0.18 m against a 0.25 m robot, which then grazes wall
+        ends.)
+
+        The gap between two squares is the centre distance with each axis offset shortened by
+        one cell (clamped at 0), which is the centre distance to the nearest cell of the
+        obstacles grown by one cell all round (8-neighbours); so the layer is an exact Euclidean
+        distance transform of that grown grid.
 
         Args:
             radius_m: inflation radius; None uses ``inflation_radius_m``.
 
         Returns:
-            (H, W) bool: True for obstacle cells and for cells whose centre lies within
-            ``radius_m`` of an obstacle cell's centre.
+            (H, W) bool: True for obstacle cells and for cells whose square lies closer than
+            ``radius_m`` to an obstacle cell's square.
         """
         radius_m = self.inflation_radius_m if radius_m is None else radius_m
         if not radius_m >= 0:
@@ -171,12 +184,16 @@ class Costmap:
         obstacles = self.grid == OBSTACLE_VALUE
         if not obstacles.any():
             return obstacles
-        free_u8 = (~obstacles).astype(np.uint8)
-        dist_cells = cv2.distanceTransform(free_u8, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-        # Squared centre distances are integers; rounding removes the float32 error exactly.
-        dist2_cells = np.rint(dist_cells.astype(np.float64) ** 2)
+        grown = cv2.dilate(
+            obstacles.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0
+        ).astype(bool)
+        dist_cells = cv2.distanceTransform(
+            (~grown).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE
+        )
+        # Squared gaps are integers; rounding removes the float32 error exactly.
+        gap2_cells = np.rint(dist_cells.astype(np.float64) ** 2)
         radius_cells = radius_m / self.resolution_m
-        return dist2_cells <= radius_cells * radius_cells * (1 + 1e-12)
+        return obstacles | (gap2_cells < radius_cells * radius_cells * (1 - 1e-12))
 
     def save_npy(self, path: str | Path) -> None:
         """Write the (H, W) uint8 grid (1 = obstacle, 0 = free, row 0 at minimum y) as .npy.

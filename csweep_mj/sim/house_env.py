@@ -508,7 +508,13 @@ class HouseWorld(SweepEnv):
     # -- driving ------------------------------------------------------------------------------
 
     def _plan(self, start: int, goal: int) -> np.ndarray:
-        """(m, 2) smoothed waypoints in metres from the robot to ``goal``."""
+        """(m, 2) smoothed waypoints in metres from the robot to ``goal``.
+
+        The path runs from the planning cell ``start``. When that is the robot's own cell, the
+        robot's position replaces its centre; when the robot stands in the inflated margin, it
+        first drives to the centre of ``start`` (the nearest free cell): a straight line from the
+        margin to the path's next waypoint was never checked and can cut through the obstacle.
+        """
         width = self.grid_shape[1]
         path = astar(self._inflated, divmod(start, width), divmod(goal, width))
         cells = smooth_path(self._inflated, path.cells)
@@ -516,8 +522,10 @@ class HouseWorld(SweepEnv):
         ox, oy = self.costmap.origin_xy_m
         xy = np.column_stack([ox + (cells[:, 1] + 0.5) * res, oy + (cells[:, 0] + 0.5) * res])
         x_m, y_m, _ = self.robot_xy_yaw()
-        xy[0] = (x_m, y_m)
-        return xy
+        if self.cell_of(x_m, y_m) == start:
+            xy[0] = (x_m, y_m)
+            return xy
+        return np.vstack([(x_m, y_m), xy])
 
     def _drive(self, start: int, goal: int, detected: list[int]) -> str:
         try:
