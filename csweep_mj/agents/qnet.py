@@ -33,7 +33,7 @@ tensor and evaluates all K in one call (K instances trained at once, or a networ
 network on the same inputs): every layer is a batched matrix product or a grouped convolution
 over the members. Two backends compute the same function from the same parameters:
 
-* ``"im2col"`` (CPU, grids up to 64x64 cells): the whole forward and backward pass is compiled
+* ``"im2col"`` (CPU, grids up to 300x300 cells): the whole forward and backward pass is compiled
   (``_qnet_kernels.c``), one call each. Activations are channels-last maps; a convolution
   multiplies its patches by its ``(k*k*C_in, C_out)`` weight (the first layer reads them
   straight from the zero-padded observation, the others gather them), a transposed convolution
@@ -52,7 +52,7 @@ over the members. Two backends compute the same function from the same parameter
   A pass starts on its threads but the calling one, which runs ``meanwhile`` (other work, such
   as stepping the worlds) and then joins them. ``csweep bench`` measures it against torch's
   convolutions.
-* ``"conv"`` (CUDA, and large grids on a CPU): grouped ``conv2d``, ``max_pool2d`` and
+* ``"conv"`` (CUDA, and grids beyond 300x300 on a CPU): grouped ``conv2d``, ``max_pool2d`` and
   ``conv_transpose2d`` in channels-last memory; the last, one-channel transposed convolution is
   a product and ``F.fold`` (torch's ``conv_transpose2d`` is several times slower there).
 
@@ -200,9 +200,12 @@ GRID20_CONFIG = QNetConfig(
 PRESETS: dict[str, QNetConfig] = {"paper": PAPER_CONFIG, "grid20": GRID20_CONFIG}
 PAPER_MIN_SIDE_CELLS = 100
 """Smallest grid side for which ``preset_for_grid`` picks the paper's layers."""
-IM2COL_MAX_CELLS = 64 * 64
-"""Largest grid the im2col backend is chosen for on a CPU (its gathers grow with the map; at
-300x300 the conv backend's first layer is several times faster)."""
+IM2COL_MAX_CELLS = 300 * 300
+"""Largest grid the im2col backend is chosen for on a CPU: the largest measured. Updates per
+second at batch 32 on the shipped policies' route data, best of 1 or 2 threads, im2col against
+conv: 75 against 47 at 62x62, 24 against 14 at 120x120, 2.8 against 2.4 at 300x300 (the
+house at 0.1 m, four cubicle poses). ``csweep bench --only house.train`` measures the 120x120
+pair."""
 
 
 def preset_for_grid(grid_shape: tuple[int, int]) -> str:
@@ -394,8 +397,8 @@ class QNet(nn.Module):
         config: the layers, a preset name, or None for ``preset_for_grid(grid_shape)``.
         seeds: one initialisation seed per member (``len(seeds)`` members).
         backend: ``"im2col"``, ``"conv"``, or None: im2col for grids of at most
-            ``IM2COL_MAX_CELLS`` cells on a CPU, conv otherwise (decided at each call from the
-            input's device).
+            ``IM2COL_MAX_CELLS`` cells on a CPU where the kernels are built, conv otherwise
+            (decided at each call from the input's device).
         channels_last: with the conv backend, run the convolutions in channels-last memory
             (faster on a CPU, ``csweep bench`` measures it).
         threads: CPU threads of the im2col backend's compiled passes (None: torch's

@@ -6,7 +6,9 @@
 * Updates (``csweep house train``): Deep R-learning updates per second at batch 32 on the grids
   the shipped policies use (the empty room at 0.25 m, 62 x 62 cells; the house at 0.25 m,
   120 x 120), against the paper's network on the house's full 300 x 300 costmap (0.1 m), at its
-  best thread count (1 or 2) measured in the same run.
+  best backend and thread count (1 or 2) measured in the same run.
+* Backend: the compiled im2col backend that a CPU now takes at 120 x 120, against torch's
+  convolutions (the conv backend) at their best thread count on the same grid and data.
 """
 
 from __future__ import annotations
@@ -55,11 +57,13 @@ def _collect(tmp: Path, scene: str, house: HouseConfig, sim_s: float, name: str)
     return out
 
 
-def _updates_per_s(tmp: Path, data_path: Path, threads: int, updates: int, repeats: int) -> float:
+def _updates_per_s(
+    tmp: Path, data_path: Path, threads: int, updates: int, repeats: int, backend: str = "auto"
+) -> float:
     """Median updates per second of ``OfflineTrainer.update`` on ``data_path``'s transitions."""
     data = read_data(data_path)
     spec = HouseWorldSpec(scene=data.meta["scene"], house=data.house_config)
-    config = RLearningConfig(world=spec, threads=threads, replay_dtype="float16")
+    config = RLearningConfig(world=spec, threads=threads, replay_dtype="float16", backend=backend)
     trainer = OfflineTrainer(
         config,
         replay_from_data(data, 2.0, "float16"),
@@ -100,10 +104,17 @@ def rows(quick: bool) -> list[BenchRow]:
         collect_rtf = sim_s / (time.perf_counter() - start)
         house = _collect(tmp, "house_default.xml", SHIPPED_HOUSE, 120.0, "house")
         full = _collect(tmp, "house_default.xml", HouseConfig(), 60.0, "full")
-        reference = max(_updates_per_s(tmp, full, t, max(3, updates // 8), 3) for t in (1, 2))
+        reference = max(
+            _updates_per_s(tmp, full, t, max(3, updates // 8), 3, backend)
+            for t in (1, 2)
+            for backend in ("im2col", "conv")
+        )
         room_rate = _updates_per_s(tmp, room, 2, updates, repeats)
         house_rate = _updates_per_s(tmp, house, 2, updates, repeats)
-    reference_name = "the paper's network on the house's full 300x300 costmap, best of 1-2 threads"
+        house_conv = max(_updates_per_s(tmp, house, t, updates, repeats, "conv") for t in (1, 2))
+    reference_name = (
+        "the paper's network on the house's full 300x300 costmap, best of 2 backends x 1-2 threads"
+    )
     return [
         BenchRow(
             name="house.collect.realtime_factor.empty_room_0.25m_noisy",
@@ -128,5 +139,12 @@ def rows(quick: bool) -> list[BenchRow]:
             reference=reference,
             reference_name=reference_name,
             target=UPDATES_PER_S_TARGET,
+        ),
+        BenchRow(
+            name="house.train.updates_per_s.house_120x120_backend",
+            value=house_rate,
+            unit="updates/s",
+            reference=house_conv,
+            reference_name="the conv backend (torch's convolutions), same grid, 1-2 threads",
         ),
     ]
