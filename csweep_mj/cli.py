@@ -761,6 +761,7 @@ def _cmd_house_train(args: argparse.Namespace) -> int:
             ("threads", args.threads),
             ("learning_rate", args.learning_rate),
             ("target_sync_steps", args.target_sync_steps),
+            ("rho_step", args.rho_step),
         )
         if value is not None
     }
@@ -1305,6 +1306,12 @@ def build_parser() -> argparse.ArgumentParser:
     htr.add_argument("--learning-rate", type=_positive_float, default=None, help="Adam step")
     htr.add_argument(
         "--target-sync-steps", type=_positive_int, default=None, help="updates per target sync"
+    )
+    htr.add_argument(
+        "--rho-step",
+        type=_positive_float,
+        default=None,
+        help="rho's step size (default: the paper's 0.0001; beyond the paper when set)",
     )
     htr.add_argument("--seed", type=_non_negative_int, default=0, help="training seed")
     htr.add_argument("--threads", type=_positive_int, default=None, help="CPU threads")

@@ -110,6 +110,8 @@ CASES = {
                              "--out", "old.npz"], "exists: pass --force"),
     "house train over a finished policy": (["house", "train", "--data", "old.npz", "--out",
                                             "finished.pt"], "finished policy"),
+    "house train with a zero rho step": (["house", "train", "--data", "old.npz", "--out",
+                                          "new.pt", "--rho-step", "0"], "must be positive"),
     "furniture folder holds results": (["house", "furniture", "--scene", HOUSE, "--poses",
                                         "0,0,0", "--duration-s", "5", "--out-dir", "results"],
                                        "holds earlier results"),
