@@ -762,6 +762,7 @@ def _cmd_house_train(args: argparse.Namespace) -> int:
             ("learning_rate", args.learning_rate),
             ("target_sync_steps", args.target_sync_steps),
             ("rho_step", args.rho_step),
+            ("epsilon_end", args.online_epsilon),
         )
         if value is not None
     }
@@ -1298,6 +1299,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=_non_negative_int,
         default=0,
         help="then drive epsilon-greedily under physics for this many steps (0: off)",
+    )
+    htr.add_argument(
+        "--online-epsilon",
+        type=_unit_fraction,
+        default=None,
+        help="exploration probability of the online steps (default 0.1, DQN's)",
     )
     htr.add_argument("--max-steps", type=_positive_int, default=None, help="update cap")
     htr.add_argument("--eval-interval", type=_positive_int, default=None, help="updates per eval")

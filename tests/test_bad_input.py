@@ -112,6 +112,8 @@ CASES = {
                                             "finished.pt"], "finished policy"),
     "house train with a zero rho step": (["house", "train", "--data", "old.npz", "--out",
                                           "new.pt", "--rho-step", "0"], "must be positive"),
+    "house train with an epsilon above 1": (["house", "train", "--data", "old.npz", "--out",
+                                             "new.pt", "--online-epsilon", "2"], "in [0, 1]"),
     "furniture folder holds results": (["house", "furniture", "--scene", HOUSE, "--poses",
                                         "0,0,0", "--duration-s", "5", "--out-dir", "results"],
                                        "holds earlier results"),
