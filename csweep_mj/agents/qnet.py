@@ -202,10 +202,10 @@ PAPER_MIN_SIDE_CELLS = 100
 """Smallest grid side for which ``preset_for_grid`` picks the paper's layers."""
 IM2COL_MAX_CELLS = 300 * 300
 """Largest grid the im2col backend is chosen for on a CPU: the largest measured. Updates per
-second at batch 32 on the shipped policies' route data, best of 1 or 2 threads, im2col against
-conv: 75 against 47 at 62x62, 24 against 14 at 120x120, 2.8 against 2.4 at 300x300 (the
-house at 0.1 m, four cubicle poses). ``csweep bench --only house.train`` measures the 120x120
-pair."""
+second at batch 32 on route data, best of 1 or 2 threads, im2col against conv
+(``eval/qnet_backends.py``, 2026-12-20): 91 against 49 at 62x62 and 22 against 17 at 120x120
+(the shipped empty-room and house data, 12 cubicle poses), 3.4 against 2.5 at 300x300 (the
+house at 0.1 m, 4 poses)."""
 
 
 def preset_for_grid(grid_shape: tuple[int, int]) -> str:

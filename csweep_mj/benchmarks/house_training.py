@@ -57,7 +57,7 @@ def _collect(tmp: Path, scene: str, house: HouseConfig, sim_s: float, name: str)
     return out
 
 
-def _updates_per_s(
+def updates_per_s(
     tmp: Path, data_path: Path, threads: int, updates: int, repeats: int, backend: str = "auto"
 ) -> float:
     """Median updates per second of ``OfflineTrainer.update`` on ``data_path``'s transitions."""
@@ -105,13 +105,13 @@ def rows(quick: bool) -> list[BenchRow]:
         house = _collect(tmp, "house_default.xml", SHIPPED_HOUSE, 120.0, "house")
         full = _collect(tmp, "house_default.xml", HouseConfig(), 60.0, "full")
         reference = max(
-            _updates_per_s(tmp, full, t, max(3, updates // 8), 3, backend)
+            updates_per_s(tmp, full, t, max(3, updates // 8), 3, backend)
             for t in (1, 2)
             for backend in ("im2col", "conv")
         )
-        room_rate = _updates_per_s(tmp, room, 2, updates, repeats)
-        house_rate = _updates_per_s(tmp, house, 2, updates, repeats)
-        house_conv = max(_updates_per_s(tmp, house, t, updates, repeats, "conv") for t in (1, 2))
+        room_rate = updates_per_s(tmp, room, 2, updates, repeats)
+        house_rate = updates_per_s(tmp, house, 2, updates, repeats)
+        house_conv = max(updates_per_s(tmp, house, t, updates, repeats, "conv") for t in (1, 2))
     reference_name = (
         "the paper's network on the house's full 300x300 costmap, best of 2 backends x 1-2 threads"
     )
