@@ -108,6 +108,15 @@ def test_paper_layers_on_the_300x300_costmap_match_the_paper_and_torch():
     assert q.shape == (1, 1, 90000)
 
 
+@pytest.mark.kernels
+def test_a_cpu_takes_the_compiled_backend_up_to_the_largest_measured_grid():
+    cpu = torch.device("cpu")
+    assert QNet((120, 120), 3).backend_for(cpu) == "im2col"  # the house at 0.25 m
+    assert QNet((300, 300), 3).backend_for(cpu) == "im2col"  # the house at 0.1 m
+    assert QNet((301, 300), 3).backend_for(cpu) == "conv"
+    assert QNet((120, 120), 3, backend="conv").backend_for(cpu) == "conv"
+
+
 @settings(max_examples=25, deadline=None)
 @given(
     height=st.integers(8, 24),
