@@ -31,6 +31,9 @@ def main() -> int:
     parser.add_argument("--updates", type=int, default=20, help="updates per timed repeat")
     parser.add_argument("--repeats", type=int, default=5, help="timed repeats (median)")
     args = parser.parse_args()
+    for name in ("updates", "repeats"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name} must be at least 1")
     for path in args.data:
         try:
             resolution_m = read_data(path).house_config.costmap.resolution_m
