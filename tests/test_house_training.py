@@ -52,6 +52,7 @@ def test_shipped_routes_load_and_lie_on_their_floors() -> None:
     for path, scene in (
         ("empty_room_lawnmower.json", "empty_room_cubicle.xml"),
         ("house_open_room_lawnmower.json", "house_default.xml"),
+        ("house_open_room_stops.json", "house_default.xml"),
     ):
         route = load_route(ROUTES_DIR / path)
         extent = load_scene(SCENES_DIR / scene).floor_extent_m
@@ -66,6 +67,32 @@ def test_a_route_file_of_another_format_is_refused(tmp_path: Path) -> None:
     bad.write_text('{"format": "csweep_mj.route", "version": 1, "waypoints_m": [[0, 0]]}')
     with pytest.raises(RouteError, match="at least two"):
         load_route(bad)
+    for pause in ("-1", "1.5", "true", '"6"'):
+        bad.write_text('{"format": "csweep_mj.route", "version": 1, '
+                       f'"waypoints_m": [[0, 0], [1, 1]], "pause_s": {pause}}}')
+        with pytest.raises(RouteError, match="pause_s"):
+            load_route(bad)
+
+
+def test_a_route_with_pauses_stops_after_each_drive_with_one_second_waits(tmp_path: Path) -> None:
+    """Every drive of the data is followed by ``pause_s`` decisions that choose the robot's own
+    cell and last one second each (unless a pause is cut short in a wall's margin)."""
+    paused = tmp_path / "paused.json"
+    text = TINY_ROUTE.read_text()
+    paused.write_text(text.replace('"waypoints_m"', '"pause_s": 3, "waypoints_m"'))
+    out = tmp_path / "paused.npz"
+    collect(load_scene(TINY_ROOM), load_route(paused), [], duration_s=200, seed=0, out=out)
+    a = read_data(out).arrays
+    actions, robot = a["decision_action"], a["decision_robot_cell"]
+    t_s = a["decision_t_s"]
+    waits = np.flatnonzero(actions[1:] == robot[:-1]) + 1  # the goal was the cell it stood on
+    drives = np.flatnonzero((actions[1:] >= 0) & (actions[1:] != robot[:-1])) + 1
+    assert waits.size >= 2 * drives.size  # most pauses run their full three seconds
+    inside = waits[waits < actions.size - 1]  # the time limit may cut the run's last decision
+    np.testing.assert_allclose(t_s[inside] - t_s[inside - 1], 1.0)
+    assert np.all(robot[waits] == robot[waits - 1])  # a wait does not move the robot's cell
+    runs = np.diff(np.flatnonzero(np.diff(np.r_[0, np.isin(np.arange(actions.size), waits), 0])))
+    assert runs[::2].max() == 3  # no pause is longer than the route's
 
 
 def test_collection_is_deterministic_for_a_seed(tiny_data: Path, tmp_path: Path) -> None:

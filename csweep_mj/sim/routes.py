@@ -10,14 +10,19 @@ Route file (JSON, ``assets/routes/*.json``; see ``assets/routes/README.md``)::
       "format": "csweep_mj.route",
       "version": 1,
       "description": "free text",
-      "waypoints_m": [[x, y], [x, y], ...]
+      "waypoints_m": [[x, y], [x, y], ...],
+      "pause_s": 0
     }
 
 ``waypoints_m`` are world coordinates in metres, at least two, all finite. The route is a closed
-loop: after the last waypoint the robot drives to the first again. ``RouteAgent`` drives it as an
-agent of the shared interface: each decision is the next waypoint's costmap cell. A waypoint that
-is not a valid goal at the moment (the cubicle stands on it, or it is too close to a wall) is
-skipped, as a person steering around furniture would skip it.
+loop: after the last waypoint the robot drives to the first again. ``pause_s`` (optional, a
+whole number of seconds, default 0) is how long the robot stops after each drive, as a person
+driving it stops to look around. ``RouteAgent`` drives it as an agent of the shared interface:
+each decision is the next waypoint's costmap cell, and each second of a pause is one decision of
+its own, the robot's own cell (the house world's one-second wait). A waypoint that is not a valid
+goal at the moment (the cubicle stands on it, or it is too close to a wall) is skipped, as a
+person steering around furniture would skip it; a pause where the robot's cell is not a valid
+goal (it stopped in a wall's margin) is cut short.
 """
 
 from __future__ import annotations
@@ -46,11 +51,13 @@ class Route:
         path: the file it was read from.
         description: its free-text description.
         waypoints_m: (n, 2) float64 world x, y of the waypoints, in driving order.
+        pause_s: seconds (one-second waits) the robot stops after each drive.
     """
 
     path: Path
     description: str
     waypoints_m: np.ndarray
+    pause_s: int = 0
 
 
 def load_route(path: str | Path) -> Route:
@@ -80,7 +87,15 @@ def load_route(path: str | Path) -> Route:
         raise RouteError(f"{path}: waypoints_m must hold at least two [x, y] pairs")
     if not np.all(np.isfinite(waypoints)):
         raise RouteError(f"{path}: every waypoint must be finite")
-    return Route(path=path, description=str(raw.get("description", "")), waypoints_m=waypoints)
+    pause_s = raw.get("pause_s", 0)
+    if isinstance(pause_s, bool) or not isinstance(pause_s, int) or pause_s < 0:
+        raise RouteError(f"{path}: pause_s must be a whole number of seconds >= 0, got {pause_s!r}")
+    return Route(
+        path=path,
+        description=str(raw.get("description", "")),
+        waypoints_m=waypoints,
+        pause_s=pause_s,
+    )
 
 
 def route_length_m(route: Route) -> float:
@@ -90,7 +105,8 @@ def route_length_m(route: Route) -> float:
 
 
 class RouteAgent:
-    """Drives a route in a house world: each decision is the next waypoint that is a valid goal.
+    """Drives a route in a house world: each decision is the next waypoint that is a valid goal,
+    or, for ``route.pause_s`` decisions after each drive, the robot's own cell (a wait).
 
     Args:
         world: the house world (it must offer ``cell_of``).
@@ -104,6 +120,7 @@ class RouteAgent:
         self._world = world
         self._route = route
         self._next = start_index % len(route.waypoints_m)
+        self._pause_left = 0
 
     @property
     def next_index(self) -> int:
@@ -114,18 +131,24 @@ class RouteAgent:
         """Nothing to forget: the route goes on where it was."""
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> int:
-        """The cell of the next waypoint that is a valid goal now.
+        """The robot's own cell while a pause lasts, else the cell of the next waypoint that is
+        a valid goal now.
 
         Raises:
             RouteError: no waypoint of the route is a valid goal.
         """
         mask = info["action_mask"]
+        here = info["robot_cell"]
+        if self._pause_left > 0 and mask[here]:
+            self._pause_left -= 1
+            return int(here)
+        self._pause_left = self._route.pause_s
         n = len(self._route.waypoints_m)
         for _ in range(n):
             x_m, y_m = self._route.waypoints_m[self._next]
             self._next = (self._next + 1) % n
             cell = self._world.cell_of(float(x_m), float(y_m))
-            if mask[cell] and cell != info["robot_cell"]:
+            if mask[cell] and cell != here:
                 return int(cell)
         raise RouteError(f"no waypoint of route {self._route.path} is a reachable goal")
 
