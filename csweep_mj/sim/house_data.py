@@ -34,7 +34,8 @@ Data file (``numpy.savez_compressed``, written atomically), arrays:
 
 ``load_transitions`` turns a file into SMDP transitions ``(s, a, r, d, tau, s')``:
 
-* the real ones: decision ``n`` to ``n + 1`` of each segment, ``a`` the goal driven to;
+* the real ones: decision ``n`` to ``n + 1`` of each segment, ``a`` the goal driven to (the
+  robot's own cell for a one-second wait, a route's ``pause_s``);
 * with ``relabel_every_s > 0`` (beyond the paper, which trains on the route's own decisions), also
   each ``relabel_every_s``-th sighting along a drive, relabelled as if its cell had been the goal:
   ``s`` the drive's start, ``a`` the sighted cell, ``s'`` the state at that second, ``d`` the
