@@ -91,8 +91,10 @@ def test_a_route_with_pauses_stops_after_each_drive_with_one_second_waits(tmp_pa
     inside = waits[waits < actions.size - 1]  # the time limit may cut the run's last decision
     np.testing.assert_allclose(t_s[inside] - t_s[inside - 1], 1.0)
     assert np.all(robot[waits] == robot[waits - 1])  # a wait does not move the robot's cell
-    runs = np.diff(np.flatnonzero(np.diff(np.r_[0, np.isin(np.arange(actions.size), waits), 0])))
-    assert runs[::2].max() == 3  # no pause is longer than the route's
+    is_wait = np.zeros(actions.size, dtype=np.int8)
+    is_wait[waits] = 1
+    edges = np.flatnonzero(np.diff(np.r_[0, is_wait, 0]))  # where each run of waits starts, ends
+    assert (edges[1::2] - edges[::2]).max() == 3  # no pause is longer than the route's
 
 
 def test_collection_is_deterministic_for_a_seed(tiny_data: Path, tmp_path: Path) -> None:

@@ -204,7 +204,7 @@ IM2COL_MAX_CELLS = 300 * 300
 """Largest grid the im2col backend is chosen for on a CPU: the largest measured. Updates per
 second at batch 32 on route data, best of 1 or 2 threads, im2col against conv
 (``eval/qnet_backends.py``, 2026-12-20): 91 against 49 at 62x62 and 22 against 17 at 120x120
-(the shipped empty-room and house data, 12 cubicle poses), 3.4 against 2.5 at 300x300 (the
+(the empty-room and house data shipped that day, 12 cubicle poses), 3.4 against 2.5 at 300x300 (the
 house at 0.1 m, 4 poses)."""
 
 
