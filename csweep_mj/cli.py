@@ -439,23 +439,35 @@ def _add_house_config_args(p: argparse.ArgumentParser) -> None:
         metavar="P",
         help="chance per drive of stopping midway (0: never)",
     )
+    p.add_argument(
+        "--furniture-channel",
+        action="store_true",
+        help="beyond the paper: a 4th observation channel marking the cubicle's cells "
+        "(default: on where the --policy has it)",
+    )
 
 
 def _house_config(args: argparse.Namespace) -> Any:
     """The ``HouseConfig`` of ``_add_house_config_args``'s flags; the cell size defaults to the
     policy's (``args.policy``, when the command has one) so that a policy fits its world."""
     from csweep_mj.sim.costmap import CostmapConfig
-    from csweep_mj.sim.house_env import HouseConfig
+    from csweep_mj.sim.house_env import FURNITURE_CHANNEL, HouseConfig
 
     resolution_m = args.resolution_m
+    furniture_channel = args.furniture_channel
     policy = getattr(args, "policy", None)
-    if resolution_m is None and policy is not None:
+    if policy is not None and (resolution_m is None or not furniture_channel):
         from csweep_mj.agents.checkpoint import load_policy
 
-        resolution_m = load_policy(policy).metadata.world.resolution_m
+        trained_in = load_policy(policy).metadata.world
+        resolution_m = resolution_m or trained_in.resolution_m
+        furniture_channel = furniture_channel or trained_in.channels == FURNITURE_CHANNEL + 1
     costmap = CostmapConfig(resolution_m=resolution_m or CostmapConfig().resolution_m)
     return HouseConfig(
-        wheel_speed_noise=args.wheel_noise, stop_midway_prob=args.stop_prob, costmap=costmap
+        wheel_speed_noise=args.wheel_noise,
+        stop_midway_prob=args.stop_prob,
+        furniture_channel=furniture_channel,
+        costmap=costmap,
     )
 
 

@@ -13,15 +13,16 @@ from kill_after import KillAfter
 
 from csweep_mj.agents.checkpoint import CheckpointMismatchError, check_fits, load_policy
 from csweep_mj.agents.trainer import RLearningConfig
-from csweep_mj.core.world import UNCERTAINTY_CHANNEL, telescoping_reward
+from csweep_mj.core.world import OBSTACLE_CHANNEL, UNCERTAINTY_CHANNEL, telescoping_reward
 from csweep_mj.paths import SCENES_DIR
+from csweep_mj.sim.costmap import CostmapConfig
 from csweep_mj.sim.house_data import (
     HouseDataError,
     collect,
     load_transitions,
     read_data,
 )
-from csweep_mj.sim.house_env import HouseWorld
+from csweep_mj.sim.house_env import FURNITURE_CHANNEL, HouseConfig, HouseWorld
 from csweep_mj.sim.house_training import HouseWorldSpec, train_house
 from csweep_mj.sim.routes import RouteError, load_route
 from csweep_mj.sim.scene import load_scene
@@ -108,18 +109,32 @@ def test_collection_is_deterministic_for_a_seed(tiny_data: Path, tmp_path: Path)
             assert np.array_equal(first[name], second[name], equal_nan=floats), name
 
 
-def test_states_rebuilt_from_sightings_equal_the_worlds_observations(tmp_path: Path) -> None:
-    """Drive the route by hand, keep every observation, and compare with the data's states."""
-    scene = load_scene(TINY_ROOM)
+@pytest.mark.parametrize("furniture", [False, True], ids=["paper-state", "furniture-channel"])
+def test_states_rebuilt_from_sightings_equal_the_worlds_observations(
+    tmp_path: Path, furniture: bool
+) -> None:
+    """Drive the route by hand, keep every observation, and compare with the data's states
+    (with ``furniture_channel``, in the empty room with its cubicle moved)."""
+    if furniture:
+        scene_path = SCENES_DIR / "empty_room_cubicle.xml"
+        route_path = ROUTES_DIR / "empty_room_lawnmower.json"
+        poses = [(-3.0, 3.0, 0.0)]
+        house = HouseConfig(furniture_channel=True, costmap=CostmapConfig(resolution_m=0.5))
+    else:
+        scene_path, route_path, poses, house = TINY_ROOM, TINY_ROUTE, [], HouseConfig()
     out = tmp_path / "one.npz"
-    collect(scene, load_route(TINY_ROUTE), [], duration_s=200, seed=3, out=out)
+    collect(load_scene(scene_path), load_route(route_path), poses, duration_s=200, seed=3,
+            out=out, config=house)
     data = read_data(out)
     transitions = load_transitions(data)
+    assert transitions.channels == (4 if furniture else 3)
     # Rebuild the same run independently: the same route in a fresh world, same seed.
-    world = HouseWorld(load_scene(TINY_ROOM), event_instance=3)
+    world = HouseWorld(load_scene(scene_path), house, event_instance=3)
     from csweep_mj.sim.house_data import _start_segment
 
-    agent, obs, info = _start_segment(world, load_route(TINY_ROUTE), 3, 0, 200)
+    for pose in poses:
+        world.move_cubicle(pose)
+    agent, obs, info = _start_segment(world, load_route(route_path), 3, 0, 200)
     observations = [obs]
     truncated = False
     while not truncated:
@@ -129,10 +144,57 @@ def test_states_rebuilt_from_sightings_equal_the_worlds_observations(tmp_path: P
     for k, expected in enumerate(observations):
         rebuilt = transitions.observation(k).reshape(expected.shape)
         np.testing.assert_array_equal(rebuilt[:2], expected[:2])
+        np.testing.assert_array_equal(rebuilt[3:], expected[3:])
         # float16 storage rounds the uncertainty channel to 2^-11 relative
         np.testing.assert_allclose(
             rebuilt[UNCERTAINTY_CHANNEL], expected[UNCERTAINTY_CHANNEL], rtol=2**-10, atol=1e-6
         )
+
+
+def test_the_furniture_channel_marks_the_cubicles_cells_wherever_it_stands() -> None:
+    room = str(SCENES_DIR / "empty_room_cubicle.xml")
+    house = HouseConfig(furniture_channel=True, costmap=CostmapConfig(resolution_m=0.25))
+    plain, _ = HouseWorldSpec(room, house=replace(house, furniture_channel=False)).make().reset()
+    assert plain.shape[0] == 3  # the paper's state unless asked
+    grids = []
+    for pose in ((-3.0, 3.0, 0.0), (3.0, -3.0, math.pi / 2)):
+        world = HouseWorldSpec(room, cubicle=pose, house=house).make()
+        obs, _ = world.reset(seed=0)
+        costmap, cubicle = obs[OBSTACLE_CHANNEL], obs[FURNITURE_CHANNEL]
+        assert cubicle.sum() > 0 and np.all(costmap >= cubicle)  # blocked cells only
+        rows, cols = np.nonzero(cubicle)  # their bounding box is centred on the cubicle's pose
+        centre = world.costmap.cell_to_world((rows.min() + rows.max()) // 2,
+                                             (cols.min() + cols.max()) // 2)
+        assert math.dist(centre, pose[:2]) < 0.4
+        grids.append((costmap, cubicle))
+    (costmap_a, cubicle_a), (costmap_b, cubicle_b) = grids
+    assert not np.array_equal(cubicle_a, cubicle_b)
+    # the costmap less the cubicle's cells is the empty room, the same at both poses
+    np.testing.assert_array_equal(costmap_a - cubicle_a, costmap_b - cubicle_b)
+
+
+def test_a_policy_with_the_furniture_channel_runs_with_it_and_not_without(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from csweep_mj.cli import main
+
+    room = SCENES_DIR / "empty_room_cubicle.xml"
+    house = HouseConfig(furniture_channel=True, costmap=CostmapConfig(resolution_m=0.5))
+    data_path = tmp_path / "f.npz"
+    collect(load_scene(room), load_route(ROUTES_DIR / "empty_room_lawnmower.json"),
+            [(-3.0, 3.0, 0.0)], duration_s=120, seed=0, out=data_path, config=house)
+    spec = HouseWorldSpec(scene=str(room), house=house)
+    config = RLearningConfig(world=spec, max_steps=50, eval_interval_steps=50, eval_duration_s=20,
+                             learning_starts=32, threads=1)
+    policy = tmp_path / "f.pt"
+    train_house(read_data(data_path), config, policy)
+    with pytest.raises(CheckpointMismatchError, match="3 observation channels, trained with 4"):
+        check_fits(load_policy(policy).metadata, replace(spec, house=replace(
+            house, furniture_channel=False)).make())
+    # the command line turns the channel on for such a policy without being told
+    assert main(["house", "eval", "--scene", str(room), "--agent", "dps-max", "--policy",
+                 str(policy), "--cubicle=3,-3,90", "--duration-s", "20", "--json"]) == 0
+    assert '"dps"' in capsys.readouterr().out
 
 
 def test_transitions_carry_the_telescoping_reward_and_the_steps_outcomes(tiny_data: Path) -> None:
@@ -243,9 +305,6 @@ def test_a_policy_from_another_scene_is_refused_and_a_moved_cubicle_is_not(
 def test_data_keeps_its_house_settings_and_training_builds_its_worlds_with_them(
     tmp_path: Path,
 ) -> None:
-    from csweep_mj.sim.costmap import CostmapConfig
-    from csweep_mj.sim.house_env import HouseConfig
-
     house = HouseConfig(
         costmap=CostmapConfig(resolution_m=0.2), wheel_speed_noise=0.1, stop_midway_prob=0.2
     )

@@ -301,6 +301,7 @@ class CostmapRasterizer:
         model: mujoco.MjModel,
         data: mujoco.MjData,
         config: CostmapConfig | None = None,
+        only_geoms: np.ndarray | None = None,
     ) -> None:
         """Prepare the rasteriser.
 
@@ -308,6 +309,8 @@ class CostmapRasterizer:
             model: the compiled model.
             data: its data after ``mj_forward`` (or ``mj_kinematics``), giving the floor's pose.
             config: tunables; None uses the defaults.
+            only_geoms: rasterise these geoms alone (e.g. the cubicle's), in the frame that all
+                blocking geoms give; None: every blocking geom.
 
         Raises:
             CostmapError: no floor and no blocking geom, an unsupported geom type in the band, or
@@ -332,6 +335,9 @@ class CostmapRasterizer:
             x_max, y_max = points.max(axis=0)
             extent = (float(x_min), float(x_max), float(y_min), float(y_max))
         self._extent = extent
+        if only_geoms is not None:
+            kept = np.intersect1d(candidates, np.asarray(only_geoms, dtype=np.int64))
+            self._groups, self._unsupported = _shape_groups(model, kept, self._config)
         resolution_m = self._config.resolution_m
         self._shape = (
             _cell_count(extent[3] - extent[2], resolution_m),

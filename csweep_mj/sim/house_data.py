@@ -19,6 +19,8 @@ Data file (``numpy.savez_compressed``, written atomically), arrays:
   shape, channels, alpha), costmap resolution and origin, detection radius, route file, cubicle
   poses, seed, durations, the house options and the command line.
 * ``obstacles`` (G, H, W) uint8: the distinct costmap grids (one per cubicle pose).
+* ``furniture`` (G, H, W) uint8, only where the house had ``furniture_channel`` on (beyond the
+  paper): the cubicle's cells beside each obstacle grid, the observation's fourth channel.
 * ``masks`` (M, ceil(H*W/8)) uint8: the distinct action masks, ``numpy.packbits``.
 * Segments (R,): ``segment_obstacles`` int32 (index into ``obstacles``), ``segment_cubicle``
   (R, 3) float64 (x_m, y_m, yaw_rad).
@@ -68,6 +70,7 @@ from csweep_mj.core.world import (
     telescoping_reward,
 )
 from csweep_mj.sim.house_env import (
+    FURNITURE_CHANNEL,
     HouseConfig,
     HouseError,
     HouseWorld,
@@ -150,6 +153,7 @@ class _Log:
 
     def __init__(self) -> None:
         self.obstacles: list[np.ndarray] = []
+        self.furniture: list[np.ndarray] = []
         self.masks: list[np.ndarray] = []
         self._mask_ids: dict[bytes, int] = {}
         self.segment_obstacles: list[int] = []
@@ -160,12 +164,21 @@ class _Log:
         self.sights: dict[str, list[Any]] = {"segment": [], "cell": [], "t_s": []}
         self.detections: dict[str, list[Any]] = {"segment": [], "t_s": []}
 
-    def begin_segment(self, grid: np.ndarray, cubicle: tuple[float, float, float]) -> int:
+    def begin_segment(
+        self, grid: np.ndarray, furniture: np.ndarray | None, cubicle: tuple[float, float, float]
+    ) -> int:
         key = grid.astype(np.uint8)
-        same = [i for i, known in enumerate(self.obstacles) if np.array_equal(known, key)]
+        same = [
+            i
+            for i, known in enumerate(self.obstacles)
+            if np.array_equal(known, key)
+            and (furniture is None or np.array_equal(self.furniture[i], furniture))
+        ]
         if not same:
             same = [len(self.obstacles)]
             self.obstacles.append(key)
+            if furniture is not None:
+                self.furniture.append(furniture.astype(np.uint8))
         self.segment_obstacles.append(same[0])
         self.segment_cubicle.append(cubicle)
         return len(self.segment_obstacles) - 1
@@ -197,7 +210,9 @@ class _Log:
 
     def arrays(self, meta: dict[str, Any]) -> dict[str, np.ndarray]:
         d, s, e = self.decisions, self.sights, self.detections
+        furniture = {"furniture": np.stack(self.furniture)} if self.furniture else {}
         return {
+            **furniture,
             "format": np.array(DATA_FORMAT),
             "version": np.array(DATA_VERSION),
             "meta": np.array(json.dumps(meta, sort_keys=True)),
@@ -285,7 +300,9 @@ def collect(
             _move_cubicle(world, pose)
         length_s = min(move_every_s, duration_s - done_s)
         agent, obs, info = _start_segment(world, route, seed, segment, length_s)
-        index = log.begin_segment(world.costmap.grid, (math.nan,) * 3 if pose is None else pose)
+        index = log.begin_segment(
+            world.costmap.grid, world.furniture_grid, (math.nan,) * 3 if pose is None else pose
+        )
         detections.times_s.clear()
         log.add(index, 0, -1, info)
         truncated, n = False, 0
@@ -475,6 +492,10 @@ def _check_consistent(data: HouseData) -> None:
         problems.append("an unknown action mask")
     if not np.all((a["segment_obstacles"] >= 0) & (a["segment_obstacles"] < len(a["obstacles"]))):
         problems.append("an unknown obstacle grid")
+    if "furniture" in a and a["furniture"].shape != a["obstacles"].shape:
+        problems.append("furniture grids that do not match the obstacle grids")
+    if ("furniture" in a) != (data.meta.get("world", {}).get("channels") == 4):
+        problems.append("a furniture channel that the metadata's channel count does not name")
     segments = len(a["segment_obstacles"])
     for name in ("decision_segment", "sight_segment", "detection_segment"):
         if not np.all((a[name] >= 0) & (a[name] < segments)):
@@ -489,6 +510,8 @@ class Transitions:
 
     Attributes:
         obstacles: (G, H*W) float32 distinct obstacle grids.
+        furniture: (G, H*W) float32 the cubicle's cells beside each (the furniture channel), or
+            None when the data has no such channel.
         masks: (M, H*W) bool distinct action masks.
         state_obstacles: (N,) int32 each state's obstacle grid.
         state_mask: (N,) int32 each state's action mask.
@@ -503,6 +526,7 @@ class Transitions:
     """
 
     obstacles: np.ndarray
+    furniture: np.ndarray | None
     masks: np.ndarray
     state_obstacles: np.ndarray
     state_mask: np.ndarray
@@ -516,13 +540,28 @@ class Transitions:
     duration_s: np.ndarray
     relabelled: np.ndarray
 
+    @property
+    def channels(self) -> int:
+        """Observation channels: 3, or 4 with the furniture channel."""
+        return 3 if self.furniture is None else FURNITURE_CHANNEL + 1
+
+    def dynamic(self) -> np.ndarray:
+        """(N, C - 2, H*W) each state's channels after the robot's (a replay buffer's part)."""
+        unc = self.state_uncertainty[:, None, :]
+        if self.furniture is None:
+            return unc
+        furniture = self.furniture[self.state_obstacles].astype(unc.dtype)[:, None, :]
+        return np.concatenate([unc, furniture], axis=1)
+
     def observation(self, state: int) -> np.ndarray:
-        """The (3, H, W) float32 observation of state ``state``."""
+        """The (C, H, W) float32 observation of state ``state``."""
         n_cells = self.obstacles.shape[1]
-        obs = np.zeros((3, n_cells), np.float32)
+        obs = np.zeros((self.channels, n_cells), np.float32)
         obs[OBSTACLE_CHANNEL] = self.obstacles[self.state_obstacles[state]]
         obs[ROBOT_CHANNEL, self.state_robot[state]] = 1.0
         obs[UNCERTAINTY_CHANNEL] = self.state_uncertainty[state]
+        if self.furniture is not None:
+            obs[FURNITURE_CHANNEL] = self.furniture[self.state_obstacles[state]]
         return obs
 
 
@@ -609,8 +648,12 @@ def load_transitions(
                     False,
                 )
             prev_state = state
+    furniture = a.get("furniture")
     return Transitions(
         obstacles=a["obstacles"].reshape(len(a["obstacles"]), n_cells).astype(np.float32),
+        furniture=None
+        if furniture is None
+        else furniture.reshape(len(furniture), n_cells).astype(np.float32),
         masks=masks,
         state_obstacles=np.array(states["obstacles"], np.int32),
         state_mask=np.array(states["mask"], np.int32),

@@ -31,6 +31,9 @@ from csweep_mj.sim.scene import (
     static_geom_at,
 )
 
+FURNITURE_CHANNEL = 3
+"""The observation channel of the cubicle's cells (``HouseConfig.furniture_channel``)."""
+
 
 class RunObserver(Protocol):
     """What a recording needs to hear from a house run (all times in simulated seconds)."""
@@ -115,6 +118,9 @@ class HouseConfig:
             its path (status ``"stopped"``, counted in ``failures``).
         bound: most pending events per source (the paper's realistic setting: 1).
         drawn_events: event kind drawn per seed on free cells when the scene declares no source.
+        furniture_channel: beyond the paper, a fourth observation channel (``FURNITURE_CHANNEL``)
+            marking the movable cubicle's cells, 1 where it blocks, as a semantic map that tells
+            furniture from walls would (the paper's state has the costmap only).
         costmap: costmap settings (resolution, height band, inflation).
         pursuit: controller settings (the wheel geometry is replaced by the robot's own).
     """
@@ -131,6 +137,7 @@ class HouseConfig:
     stop_midway_prob: float = 0.0
     bound: int | None = 1
     drawn_events: str = "periodic"
+    furniture_channel: bool = False
     costmap: CostmapConfig = field(default_factory=CostmapConfig)
     pursuit: PursuitConfig = field(default_factory=PursuitConfig)
 
@@ -184,7 +191,8 @@ class HouseWorld(SweepEnv):
     ## Observation
     ``Box(0, 1, (3, H, W), float32)``: the costmap (the cubicle where it is now), the robot's
     cell, and ``exp(-alpha * t_d)`` with ``t_d`` the seconds since each cell was last within
-    ``detection_radius_m`` of the robot (0 for never).
+    ``detection_radius_m`` of the robot (0 for never). With ``furniture_channel`` (beyond the
+    paper) a fourth channel: the cubicle's own blocked cells.
 
     ## Reward
     The telescoping reward of the paper's Proposition (as in the gridworld), with
@@ -222,8 +230,14 @@ class HouseWorld(SweepEnv):
             raise HouseError("the control period must divide one second into whole ticks")
         self._rasterizer = CostmapRasterizer(model, scene.data, self.config.costmap)
         self._event_instance = event_instance
+        self._furniture_rasterizer = (
+            CostmapRasterizer(model, scene.data, self.config.costmap, scene.cubicle_geom_ids)
+            if self.config.furniture_channel
+            else None
+        )
         height, width = self._rasterizer.shape
-        self.observation_space = spaces.Box(0.0, 1.0, (3, height, width), np.float32)
+        channels = 3 if self._furniture_rasterizer is None else FURNITURE_CHANNEL + 1
+        self.observation_space = spaces.Box(0.0, 1.0, (channels, height, width), np.float32)
         self.action_space = spaces.Discrete(height * width)
         self._disk = sight_disk(self.config.detection_radius_m / self.config.costmap.resolution_m)
         self._ticks = 0
@@ -251,6 +265,9 @@ class HouseWorld(SweepEnv):
         free = (~self._inflated).astype(np.uint8)
         _, self._components = cv2.connectedComponents(free, connectivity=4)
         self._set_obstacles(self.costmap.grid)
+        if self._furniture_rasterizer is not None:
+            furniture = self._furniture_rasterizer.rasterize(self.scene.data).grid
+            self._obs_template[FURNITURE_CHANNEL] = furniture
 
     world_kind = "house"
     """What a policy file names as the kind of world it was trained in."""
@@ -295,6 +312,14 @@ class HouseWorld(SweepEnv):
             digest.update(np.ascontiguousarray(np.round(array, 6)).tobytes())
         digest.update(repr((self.costmap.shape, self.costmap.origin_xy_m)).encode())
         return digest.hexdigest()
+
+    @property
+    def furniture_grid(self) -> np.ndarray | None:
+        """(H, W) uint8 the cubicle's blocked cells (1), the ``furniture_channel``; None when the
+        observation has no such channel."""
+        if self._furniture_rasterizer is None:
+            return None
+        return self._obs_template[FURNITURE_CHANNEL].astype(np.uint8)
 
     @property
     def free_cells(self) -> np.ndarray:

@@ -78,7 +78,7 @@ def replay_from_data(
         static_free=t.masks[pairs[:, 1]],
         static_id=static_id.reshape(-1),
         robot=t.state_robot,
-        dynamic=t.state_uncertainty[:, None, :],
+        dynamic=t.dynamic(),
         obs_id=t.obs_id,
         next_id=t.next_id,
         action=t.action,
