@@ -448,10 +448,11 @@ def _add_house_config_args(p: argparse.ArgumentParser) -> None:
 
 
 def _house_config(args: argparse.Namespace) -> Any:
-    """The ``HouseConfig`` of ``_add_house_config_args``'s flags; the cell size defaults to the
-    policy's (``args.policy``, when the command has one) so that a policy fits its world."""
+    """The ``HouseConfig`` of ``_add_house_config_args``'s flags; the cell size and the
+    furniture channel default to the policy's (``args.policy``, when the command has one) so
+    that a policy fits its world."""
     from csweep_mj.sim.costmap import CostmapConfig
-    from csweep_mj.sim.house_env import FURNITURE_CHANNEL, HouseConfig
+    from csweep_mj.sim.house_env import FURNITURE_CHANNEL, HouseConfig, HouseWorld
 
     resolution_m = args.resolution_m
     furniture_channel = args.furniture_channel
@@ -461,7 +462,10 @@ def _house_config(args: argparse.Namespace) -> Any:
 
         trained_in = load_policy(policy).metadata.world
         resolution_m = resolution_m or trained_in.resolution_m
-        furniture_channel = furniture_channel or trained_in.channels == FURNITURE_CHANNEL + 1
+        furniture_channel = furniture_channel or (
+            trained_in.world_kind == HouseWorld.world_kind
+            and trained_in.channels == FURNITURE_CHANNEL + 1
+        )
     costmap = CostmapConfig(resolution_m=resolution_m or CostmapConfig().resolution_m)
     return HouseConfig(
         wheel_speed_noise=args.wheel_noise,
