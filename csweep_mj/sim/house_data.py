@@ -494,7 +494,8 @@ def _check_consistent(data: HouseData) -> None:
         problems.append("an unknown obstacle grid")
     if "furniture" in a and a["furniture"].shape != a["obstacles"].shape:
         problems.append("furniture grids that do not match the obstacle grids")
-    if ("furniture" in a) != (data.meta.get("world", {}).get("channels") == 4):
+    channels = data.meta.get("world", {}).get("channels")
+    if ("furniture" in a) != (channels == FURNITURE_CHANNEL + 1):
         problems.append("a furniture channel that the metadata's channel count does not name")
     segments = len(a["segment_obstacles"])
     for name in ("decision_segment", "sight_segment", "detection_segment"):
