@@ -799,6 +799,7 @@ def _cmd_house_train(args: argparse.Namespace) -> int:
             args.out,
             relabel_every_s=args.relabel_every_s,
             online_steps=args.online_steps,
+            conservative_weight=args.conservative_weight,
             command=" ".join(["csweep", *sys.argv[1:]]),
             progress=progress,
         )
@@ -1335,6 +1336,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive_float,
         default=None,
         help="rho's step size (default: the paper's 0.0001; beyond the paper when set)",
+    )
+    htr.add_argument(
+        "--conservative-weight",
+        type=_non_negative_float,
+        default=0.0,
+        help="weight of CQL's penalty on unchosen cells (beyond the paper; 0: off)",
     )
     htr.add_argument("--seed", type=_non_negative_int, default=0, help="training seed")
     htr.add_argument("--threads", type=_positive_int, default=None, help="CPU threads")

@@ -369,6 +369,26 @@ def test_online_continuation_drives_stores_and_resumes_bit_for_bit(
         train_house(data, config, tmp_path / "broken.pt", online_steps=200)
 
 
+def test_a_conservative_training_records_its_weight_and_resumes_only_with_it(
+    tiny_data: Path, tmp_path: Path
+) -> None:
+    from csweep_mj.agents.errors import RLearningError
+
+    data = read_data(tiny_data)
+    config = RLearningConfig(
+        world=HouseWorldSpec(scene=str(TINY_ROOM)), max_steps=50, eval_interval_steps=50,
+        eval_duration_s=20, learning_starts=32, threads=1,
+    )
+    out = tmp_path / "cql.pt"
+    train_house(data, config, out, conservative_weight=1.0)
+    assert load_policy(out).metadata.world_details["conservative_weight"] == 1.0
+    plain = tmp_path / "plain.pt"
+    train_house(data, config, plain)
+    assert not torch.equal(load_policy(out).params, load_policy(plain).params)
+    with pytest.raises(RLearningError, match="another training command"):
+        train_house(data, config, out, conservative_weight=0.0)
+
+
 def test_collect_records_every_segment_on_one_clock(tmp_path: Path) -> None:
     import subprocess
     import sys

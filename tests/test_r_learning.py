@@ -191,6 +191,54 @@ def test_update_takes_one_adam_step_on_the_squared_td_error_and_syncs_every_tau(
 
 
 @pytest.mark.parametrize("backend", ["im2col", "conv"])
+def test_the_conservative_penalty_joins_line_10s_loss_and_lowers_cells_the_data_never_chose(
+    backend,
+):
+    config = RLearningConfig(reward="smdp-rate", learning_rate=1e-3, target_sync_steps=50)
+    weight = 2.0
+    net = QNet((8, 8), 3, SMALL_NET, seeds=(0, 1), backend=backend)
+    target = net.params.detach().clone()
+    optimizer = torch.optim.Adam([net.params], lr=config.learning_rate)
+    batch = _random_batch(net, 6, seed=1)
+    batch.next_free[..., 5] = True
+    rho = torch.tensor([0.02, -0.01])
+    before = net.params.detach().clone()
+
+    # The independent computation: autograd through CQL(H)'s loss on a twin of the weights.
+    twin = QNet((8, 8), 3, SMALL_NET, seeds=(0, 1))
+    q_all = twin(batch.obs)
+    q_taken = q_all.gather(2, batch.actions[..., None])[..., 0]
+    with torch.no_grad():
+        best_next = masked_argmax(twin(batch.next_obs), batch.next_free)
+        q_max = twin(batch.next_obs, target).gather(2, best_next[..., None])[..., 0]
+    y = batch.detections - rho[:, None] * batch.durations_s + q_max
+    spread = torch.logsumexp(torch.where(batch.free, q_all, -math.inf), dim=2)
+    loss = (y - q_taken).square().mean(dim=1) + weight * (spread - q_taken).mean(dim=1)
+    (grad,) = torch.autograd.grad(loss.sum(), twin.params)
+
+    r_learning_update(net, target, optimizer, batch, rho, 1, config, conservative_weight=weight)
+    step = config.learning_rate * grad / (grad.abs() + 1e-8)
+    torch.testing.assert_close(net.params.detach(), before - step, rtol=0, atol=1e-6)
+
+    # Trained on the batch alone, the penalised network rates the cells the batch never chose
+    # lower against the chosen ones than the unpenalised one does.
+    def gap_after_training(w: float) -> float:
+        trained = QNet((8, 8), 3, SMALL_NET, seeds=(0, 1), backend=backend)
+        target = trained.params.detach().clone()
+        adam = torch.optim.Adam([trained.params], lr=config.learning_rate)
+        for t in range(1, 201):
+            r_learning_update(trained, target, adam, batch, rho, t, config, conservative_weight=w)
+        with torch.no_grad():
+            q = trained(batch.obs)
+        unchosen = batch.free.clone()
+        unchosen.scatter_(2, batch.actions[..., None], False)
+        best_unchosen = torch.where(unchosen, q, -math.inf).max(dim=2).values
+        return float((best_unchosen - q.gather(2, batch.actions[..., None])[..., 0]).mean())
+
+    assert gap_after_training(weight) < gap_after_training(0.0) - 0.1
+
+
+@pytest.mark.parametrize("backend", ["im2col", "conv"])
 def test_an_update_whose_pass_steps_adam_gives_torchs_parameters_bit_for_bit(backend):
     config = RLearningConfig(learning_rate=1e-3, target_sync_steps=2)
     nets = [QNet((8, 8), 3, SMALL_NET, seeds=(0, 1), backend=backend) for _ in range(2)]

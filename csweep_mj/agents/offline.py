@@ -17,6 +17,11 @@ cubicle poses in turn), each new transition stored beside the data. Evaluations,
 weights and the resume file go on as before; the resume file then also holds the transitions
 driven so far (not the data's).
 
+Conservative penalty (``conservative_weight``, beyond the paper): every update adds CQL's
+penalty to line 10's loss (``r_learning.conservative_gradient``), so the network does not rate
+the cells the data never chose above those it did. Off-policy Q-learning from fixed data
+bootstraps from its own overestimates of such cells, and its greedy policy then drives to them.
+
 Resume: the whole training state (weights, target weights, Adam's moments, rho, the random
 stream, the evaluation history) is written atomically to ``<policy>.resume`` after every
 evaluation, with the data's SHA-256; the same command started again continues from there and
@@ -82,6 +87,8 @@ class OfflineTrainer:
         online_worlds: the worlds driven in the online phase (needed when ``online_steps``).
         online_steps: steps of the online phase (0: none); ``buffer`` needs room for them
             (``ReplayBuffer.from_arrays``'s spare transitions and states).
+        conservative_weight: the weight of CQL's penalty in every update (0: none, the paper's
+            update).
     """
 
     def __init__(
@@ -97,6 +104,7 @@ class OfflineTrainer:
         progress: Progress | None = None,
         online_worlds: Sequence[Any] = (),
         online_steps: int = 0,
+        conservative_weight: float = 0.0,
     ) -> None:
         if len(buffer) == 0:
             raise RLearningError("the data holds no transition to learn from")
@@ -104,6 +112,8 @@ class OfflineTrainer:
             raise RLearningError("online steps must be >= 0 and need worlds to drive in")
         if not eval_worlds:
             raise RLearningError("offline training needs at least one evaluation world")
+        if not conservative_weight >= 0:
+            raise RLearningError(f"the conservative weight must be >= 0, got {conservative_weight}")
         self.config = config
         self.buffer = buffer
         self.eval_worlds = list(eval_worlds)
@@ -142,6 +152,7 @@ class OfflineTrainer:
         self.resumed_from_step: int | None = None
         self.online_worlds = list(online_worlds)
         self.online_steps = online_steps
+        self.conservative_weight = conservative_weight
         self.online_from_step: int | None = None
         """The step the online phase started at (None: still offline)."""
         self.explore_rng = np.random.default_rng([config.seed, _EXPLORE_STREAM])
@@ -157,7 +168,14 @@ class OfflineTrainer:
         batch = TensorBatch.from_arrays(self._arrays, self.device)
         self.step += 1
         result = r_learning_update(
-            self.net, self.target, self.optimizer, batch, self.rho, self.step, self.config
+            self.net,
+            self.target,
+            self.optimizer,
+            batch,
+            self.rho,
+            self.step,
+            self.config,
+            conservative_weight=self.conservative_weight,
         )
         self.rho = result.rho
 
@@ -265,6 +283,7 @@ class OfflineTrainer:
             "data_sha256": self.data_sha256,
             "data": self.data_details,
             "transitions": len(self.buffer),
+            "conservative_weight": self.conservative_weight,
         }
         return policy_metadata(
             self.config, self.identity, self.net, self.step, dps, rho, self.command, details
@@ -289,7 +308,11 @@ class OfflineTrainer:
     # -- resume after a kill ----------------------------------------------------------------------
 
     def _config_json(self) -> str:
-        settings = {**asdict(self.config), "online_steps": self.online_steps}
+        settings = {
+            **asdict(self.config),
+            "online_steps": self.online_steps,
+            "conservative_weight": self.conservative_weight,
+        }
         return json.dumps(settings, sort_keys=True, default=str)
 
     def _save_resume(self, finished: bool) -> None:

@@ -40,6 +40,13 @@ Reward modes (``RLearningConfig.reward``):
   become the classical SMDP rule ``rho += alpha * (sum d_j / sum tau_j - rho)`` over the same
   near-greedy entries (see ``rho_update``).
 
+A conservative penalty (``conservative_weight``, beyond the paper, for training from fixed data):
+line 10's loss gains CQL's term (Kumar et al. 2020, CQL(H)), ``w * mean_j (log sum_a exp Q(s_j,
+a) - Q(s_j, a_j))`` over the free cells ``a`` of ``s_j`` (``conservative_gradient``). It pushes
+down the values of cells the data never chose, whose overestimates line 8's max would otherwise
+pick and bootstrap from, and pushes up the data's own actions. At ``w = 0`` (the default) the
+update is Algorithm 1's, bit for bit.
+
 Rho rules (``RLearningConfig.rho_rule``), what lines 11-12 average:
 
 * ``td-error`` (Algorithm 1, the telescoping reward's default): the TD errors ``Delta_j``.
@@ -236,6 +243,32 @@ def rho_update(
     return torch.where(defined, rho + rho_step * mean, rho), used
 
 
+def conservative_gradient(
+    net: QNet, obs: Tensor, actions: Tensor, free: Tensor, weight: float
+) -> Tensor:
+    """The gradient of CQL's penalty ``w * mean_j (logsumexp_{a free} Q(s_j, a) - Q(s_j, a_j))``.
+
+    Beyond the paper (see the module docstring): summed over the members, as line 10's loss.
+
+    Args:
+        net: the online network (K members).
+        obs: (K, B, C, H, W) states ``s_j``.
+        actions: (K, B) int64 actions ``a_j``.
+        free: (K, B, H*W) bool cells that were valid actions in ``s_j``.
+        weight: the penalty's weight ``w``.
+
+    Returns:
+        The (K, P) gradient with respect to ``net.params``.
+    """
+    with torch.enable_grad():
+        q = net(obs)
+        spread = torch.logsumexp(q.masked_fill(~free, -torch.inf), dim=-1)
+        taken = q.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+        penalty = weight * (spread - taken).mean(dim=1).sum()
+        (grad,) = torch.autograd.grad(penalty, net.params)
+    return grad
+
+
 def sync_target(net: QNet, target_params: Tensor, step: int, target_sync_steps: int) -> None:
     """Line 15: ``theta^- = theta`` when ``step`` is a multiple of tau (``target_sync_steps``)."""
     if step % target_sync_steps == 0:
@@ -268,6 +301,7 @@ def r_learning_update(
     rho: Tensor,
     step: int,
     config: UpdateSettings,
+    conservative_weight: float = 0.0,
 ) -> UpdateResult:
     """Lines 8-15 of Algorithm 1 on line 7's batch, for every member at once.
 
@@ -280,6 +314,8 @@ def r_learning_update(
         rho: (K,) current average-reward estimates (not modified).
         step: the training step t (1-based) this update belongs to.
         config: reward mode, delta, rho step size and tau.
+        conservative_weight: the weight of CQL's penalty in line 10's loss (beyond the paper;
+            0: none, Algorithm 1's update).
 
     Returns:
         Loss, new rho, TD errors and the near-greedy entries.
@@ -301,6 +337,10 @@ def r_learning_update(
     # Line 10: a gradient descent step on (y_j - Q(s_j, a_j; theta))^2, the batch's mean, summed
     # over the members.
     q, td_errors, grad = net.td_gradient(batch.obs, batch.actions, targets)
+    if conservative_weight > 0:  # beyond the paper: CQL's penalty joins line 10's loss
+        grad = grad + conservative_gradient(
+            net, batch.obs, batch.actions, batch.free, conservative_weight
+        )
     net.params.grad = grad
     optimizer.step()
     # Line 11: Delta_j = y_j - Q(s_j, a_j; theta), line 10's TD errors (theta before its step).

@@ -97,6 +97,7 @@ def train_house(
     *,
     relabel_every_s: float = 0.0,
     online_steps: int = 0,
+    conservative_weight: float = 0.0,
     command: str = "",
     progress: Progress | None = None,
 ) -> TrainResult:
@@ -113,6 +114,8 @@ def train_house(
         policy_path: the policy file to write.
         relabel_every_s: relabel a sighting of a drive every this many seconds (0: none).
         online_steps: steps of online continuation after the offline phase (0: none).
+        conservative_weight: the weight of CQL's penalty (beyond the paper; 0: none, see
+            ``csweep_mj.agents.offline``).
         command: the exact command line.
         progress: where progress goes, or None.
     """
@@ -145,4 +148,5 @@ def train_house(
         progress=progress,
         online_worlds=online_worlds,
         online_steps=online_steps,
+        conservative_weight=conservative_weight,
     ).run()
