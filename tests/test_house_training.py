@@ -49,6 +49,14 @@ def tiny_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+def _short_training() -> RLearningConfig:
+    """50 updates in the tiny room and one short evaluation: training's plumbing, not learning."""
+    return RLearningConfig(
+        world=HouseWorldSpec(scene=str(TINY_ROOM)), max_steps=50, eval_interval_steps=50,
+        eval_duration_s=20, learning_starts=32, threads=1,
+    )
+
+
 def test_shipped_routes_load_and_lie_on_their_floors() -> None:
     for path, scene in (
         ("empty_room_lawnmower.json", "empty_room_cubicle.xml"),
@@ -184,8 +192,7 @@ def test_a_policy_with_the_furniture_channel_runs_with_it_and_not_without(
     collect(load_scene(room), load_route(ROUTES_DIR / "empty_room_lawnmower.json"),
             [(-3.0, 3.0, 0.0)], duration_s=120, seed=0, out=data_path, config=house)
     spec = HouseWorldSpec(scene=str(room), house=house)
-    config = RLearningConfig(world=spec, max_steps=50, eval_interval_steps=50, eval_duration_s=20,
-                             learning_starts=32, threads=1)
+    config = replace(_short_training(), world=spec)
     policy = tmp_path / "f.pt"
     train_house(read_data(data_path), config, policy)
     with pytest.raises(CheckpointMismatchError, match="3 observation channels, trained with 4"):
@@ -278,10 +285,7 @@ def test_a_policy_from_another_scene_is_refused_and_a_moved_cubicle_is_not(
     tiny_data: Path, tmp_path: Path
 ) -> None:
     data = read_data(tiny_data)
-    config = RLearningConfig(
-        world=HouseWorldSpec(scene=str(TINY_ROOM)), max_steps=50, eval_interval_steps=50,
-        eval_duration_s=20, learning_starts=32, threads=1,
-    )
+    config = _short_training()
     out = tmp_path / "p.pt"
     train_house(data, config, out)
     metadata = load_policy(out).metadata
@@ -316,8 +320,7 @@ def test_data_keeps_its_house_settings_and_training_builds_its_worlds_with_them(
     assert data.grid_shape == (30, 30)
     assert summary.failures > 0  # drives stopped midway, as the settings asked
     spec = HouseWorldSpec(scene=str(TINY_ROOM), house=data.house_config)
-    config = RLearningConfig(world=spec, max_steps=50, eval_interval_steps=50, eval_duration_s=20,
-                             learning_starts=32, threads=1)
+    config = replace(_short_training(), world=spec)
     train_house(data, config, tmp_path / "noisy.pt")
     check_fits(load_policy(tmp_path / "noisy.pt").metadata, spec.make())
 
@@ -339,10 +342,7 @@ def test_online_continuation_drives_stores_and_resumes_bit_for_bit(
     tiny_data: Path, tmp_path: Path
 ) -> None:
     data = read_data(tiny_data)
-    config = RLearningConfig(
-        world=HouseWorldSpec(scene=str(TINY_ROOM)), max_steps=50, eval_interval_steps=50,
-        eval_duration_s=20, learning_starts=32, decisions_per_reset=25, threads=1,
-    )
+    config = replace(_short_training(), decisions_per_reset=25)
     whole = train_house(data, config, tmp_path / "whole.pt", online_steps=100)
     # the offline phase stops at max_steps (50), the online phase runs 100 steps more
     assert whole.steps == 150 and [e.step for e in whole.evaluations] == [50, 100, 150]
@@ -375,10 +375,7 @@ def test_a_conservative_training_records_its_weight_and_resumes_only_with_it(
     from csweep_mj.agents.errors import RLearningError
 
     data = read_data(tiny_data)
-    config = RLearningConfig(
-        world=HouseWorldSpec(scene=str(TINY_ROOM)), max_steps=50, eval_interval_steps=50,
-        eval_duration_s=20, learning_starts=32, threads=1,
-    )
+    config = _short_training()
     out = tmp_path / "cql.pt"
     train_house(data, config, out, conservative_weight=1.0)
     assert load_policy(out).metadata.world_details["conservative_weight"] == 1.0

@@ -152,6 +152,20 @@ def _random_batch(net: QNet, batch_size: int, seed: int) -> TensorBatch:
     )
 
 
+def _independent_targets(
+    twin: QNet, target: torch.Tensor, batch: TensorBatch, rho: torch.Tensor, mode: str
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Lines 8-9 by hand: ``(Q(s, .), Q(s, a), y)``, the first two with gradient."""
+    q_all = twin(batch.obs)
+    q_taken = q_all.gather(2, batch.actions[..., None])[..., 0]
+    with torch.no_grad():
+        best_next = masked_argmax(twin(batch.next_obs), batch.next_free)
+        q_max = twin(batch.next_obs, target).gather(2, best_next[..., None])[..., 0]
+    gain = batch.rewards if mode == "telescoping" else batch.detections
+    cost = rho[:, None] if mode == "telescoping" else rho[:, None] * batch.durations_s
+    return q_all, q_taken, gain - cost + q_max
+
+
 @pytest.mark.parametrize("backend", ["im2col", "conv"])
 @pytest.mark.parametrize("mode", ["telescoping", "smdp-rate"])
 def test_update_takes_one_adam_step_on_the_squared_td_error_and_syncs_every_tau(mode, backend):
@@ -166,14 +180,7 @@ def test_update_takes_one_adam_step_on_the_squared_td_error_and_syncs_every_tau(
 
     # The independent computation, from a copy of the weights before the step.
     twin = QNet((8, 8), 3, SMALL_NET, seeds=(0, 1))
-    q_all = twin(batch.obs)
-    q_taken = q_all.gather(2, batch.actions[..., None])[..., 0]
-    with torch.no_grad():
-        best_next = masked_argmax(twin(batch.next_obs), batch.next_free)
-        q_max = twin(batch.next_obs, target).gather(2, best_next[..., None])[..., 0]
-    gain = batch.rewards if mode == "telescoping" else batch.detections
-    cost = rho[:, None] if mode == "telescoping" else rho[:, None] * batch.durations_s
-    y = gain - cost + q_max
+    q_all, q_taken, y = _independent_targets(twin, target, batch, rho, mode)
     want_td = y - q_taken
     (grad,) = torch.autograd.grad(want_td.square().mean(dim=1).sum(), twin.params)
 
@@ -206,12 +213,7 @@ def test_the_conservative_penalty_joins_line_10s_loss_and_lowers_cells_the_data_
 
     # The independent computation: autograd through CQL(H)'s loss on a twin of the weights.
     twin = QNet((8, 8), 3, SMALL_NET, seeds=(0, 1))
-    q_all = twin(batch.obs)
-    q_taken = q_all.gather(2, batch.actions[..., None])[..., 0]
-    with torch.no_grad():
-        best_next = masked_argmax(twin(batch.next_obs), batch.next_free)
-        q_max = twin(batch.next_obs, target).gather(2, best_next[..., None])[..., 0]
-    y = batch.detections - rho[:, None] * batch.durations_s + q_max
+    q_all, q_taken, y = _independent_targets(twin, target, batch, rho, "smdp-rate")
     spread = torch.logsumexp(torch.where(batch.free, q_all, -math.inf), dim=2)
     loss = (y - q_taken).square().mean(dim=1) + weight * (spread - q_taken).mean(dim=1)
     (grad,) = torch.autograd.grad(loss.sum(), twin.params)
