@@ -157,7 +157,11 @@ def figure(rows: list[dict[str, Any]], metric: str, path: Path) -> None:
 
     from matplotlib import pyplot as plt
 
-    series = sorted({(r["events"], r["reward"]) for r in rows})
+    # The paper's reward first, so its series keep their colours when other rewards join.
+    series = sorted(
+        {(r["events"], r["reward"]) for r in rows},
+        key=lambda s: (s[1] != "telescoping", s[1], s[0]),
+    )
     bounds = sorted({r["bound"] for r in rows})
     width = 0.8 / max(1, len(series))
     fig, ax = plt.subplots(figsize=(7, 4), dpi=120)
