@@ -226,10 +226,12 @@ def test_the_conservative_penalty_joins_line_10s_loss_and_lowers_cells_the_data_
     # lower against the chosen ones than the unpenalised one does.
     def gap_after_training(w: float) -> float:
         trained = QNet((8, 8), 3, SMALL_NET, seeds=(0, 1), backend=backend)
-        target = trained.params.detach().clone()
+        its_target = trained.params.detach().clone()
         adam = torch.optim.Adam([trained.params], lr=config.learning_rate)
         for t in range(1, 201):
-            r_learning_update(trained, target, adam, batch, rho, t, config, conservative_weight=w)
+            r_learning_update(
+                trained, its_target, adam, batch, rho, t, config, conservative_weight=w
+            )
         with torch.no_grad():
             q = trained(batch.obs)
         unchosen = batch.free.clone()
