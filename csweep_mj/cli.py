@@ -684,10 +684,11 @@ def _check_policy_output(out: Path, force: bool) -> None:
 def _add_rho_rule_arg(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--rho-rule",
-        choices=["auto", "td-error", "observed"],
+        choices=["auto", "td-error", "observed", "differential"],
         default="auto",
         help="what moves rho: auto (the reward's own), td-error (the paper's), observed "
-        "(beyond the paper; eval/rho_drift.md)",
+        "(beyond the paper; eval/rho_drift.md), differential (beyond the paper: every "
+        "entry's TD error, Differential Q-learning's rule for off-policy data)",
     )
 
 

@@ -113,6 +113,20 @@ def test_smdp_rate_rho_moves_towards_the_near_greedy_detection_rate():
         torch.testing.assert_close(rho, t64([0.05 + 0.1 * ((1 + 2) / (4 + 5) - 0.05)]))
 
 
+def test_differential_rule_moves_rho_by_the_td_errors_of_every_entry():
+    td, near = t64([[0.2, -0.4, 0.1]]), torch.tensor([[False, False, True]])
+    rho, used = rho_update(
+        "telescoping", "differential", t64([0.05]), td, near, REWARDS, DETECTIONS, DURATIONS, 0.1
+    )
+    torch.testing.assert_close(rho, t64([0.05 + 0.1 * (0.2 - 0.4 + 0.1) / 3]))
+    assert used.tolist() == [3]
+    rho, _ = rho_update(
+        "smdp-rate", "differential", t64([0.05]), td, near, REWARDS, DETECTIONS, DURATIONS, 0.1
+    )
+    torch.testing.assert_close(rho, t64([0.05 + 0.1 * (0.2 - 0.4 + 0.1) / (4 + 2 + 5)]))
+    assert RLearningConfig(reward="smdp-rate", rho_rule="differential").rho_rule == "differential"
+
+
 def test_smdp_rate_with_the_td_error_rule_or_an_unknown_rule_is_refused():
     with pytest.raises(RLearningError, match="observed rate"):
         RLearningConfig(reward="smdp-rate", rho_rule="td-error")

@@ -57,6 +57,14 @@ Rho rules (``RLearningConfig.rho_rule``), what lines 11-12 average:
   errors measure that fit and average about 0 (a little below on line 12's entries) whatever
   rho's error; rho stays below the mean reward and drifts down, and the gap raises the common
   level of ``Q`` every period (measured in ``eval/rho_drift.md``).
+* ``differential`` (beyond the paper, for training from fixed data, either reward): Differential
+  Q-learning's rule (Wan, Naik and Sutton 2021), the TD errors of *every* entry of the batch,
+  not only line 12's near-greedy ones: ``Delta = mean_j Delta_j`` (smdp-rate: ``sum_j Delta_j /
+  sum_j tau_j``, an error per second). Off-policy data (a route) holds few near-greedy entries,
+  so the other rules barely move rho and the common level of ``Q`` climbs by the gap between
+  the greedy policy's rate and rho every sync period. Every entry's TD error carries that
+  climb, so rho rises until the level stops climbing, the fixed point of Differential
+  Q-learning, whose tabular form converges off-policy.
 """
 
 from __future__ import annotations
@@ -73,7 +81,7 @@ from csweep_mj.agents.replay import TensorBatch
 
 RewardMode = Literal["telescoping", "smdp-rate"]
 REWARD_MODES: tuple[str, ...] = ("telescoping", "smdp-rate")
-RHO_RULES: tuple[str, ...] = ("auto", "td-error", "observed")
+RHO_RULES: tuple[str, ...] = ("auto", "td-error", "observed", "differential")
 
 
 class UpdateSettings(Protocol):
@@ -183,8 +191,11 @@ def resolve_rho_rule(reward_mode: str, rho_rule: str) -> str:
         raise RLearningError(f"unknown rho rule {rho_rule!r} (choose {', '.join(RHO_RULES)})")
     if reward_mode == "smdp-rate":
         if rho_rule == "td-error":
-            raise RLearningError("the smdp-rate reward's rho follows the observed rate only")
-        return "observed"
+            raise RLearningError(
+                "the smdp-rate reward's rho follows the observed rate (or, beyond the paper, "
+                "the differential rule)"
+            )
+        return "differential" if rho_rule == "differential" else "observed"
     return "td-error" if rho_rule == "auto" else rho_rule
 
 
@@ -200,6 +211,9 @@ def rho_update(
     rho_step: float,
 ) -> tuple[Tensor, Tensor]:
     """Lines 12-14: move rho by the average error of the near-greedy entries ``G``.
+
+    The ``differential`` rule (beyond the paper) takes ``G`` to be the whole batch and averages
+    its TD errors (smdp-rate: ``sum_j Delta_j / sum_j tau_j``).
 
     telescoping, ``td-error`` (Algorithm 1): ``Delta = mean_{j in G} Delta_j``, the mean TD
     error. telescoping, ``observed``: ``Delta = mean_G r_j - rho``. smdp-rate (always
@@ -225,9 +239,14 @@ def rho_update(
         ``(new rho (K,), entries used (K,) int64)``.
     """
     rule = resolve_rho_rule(reward_mode, rho_rule)
-    weight = near_greedy.to(td_errors.dtype)
-    used = near_greedy.sum(dim=1)
-    if reward_mode == "telescoping":
+    entries = torch.ones_like(near_greedy) if rule == "differential" else near_greedy
+    weight = entries.to(td_errors.dtype)
+    used = entries.sum(dim=1)
+    if rule == "differential":
+        scale = durations_s if reward_mode == "smdp-rate" else torch.ones_like(td_errors)
+        denominator = (scale * weight).sum(dim=1)
+        total = (td_errors * weight).sum(dim=1)
+    elif reward_mode == "telescoping":
         denominator = weight.sum(dim=1)
         if rule == "observed":
             total = (rewards * weight).sum(dim=1) - rho * denominator

@@ -99,7 +99,8 @@ class RLearningConfig:
         rho_rule: what lines 11-12 average: "auto" (the reward mode's own: Algorithm 1's TD
             errors for telescoping, the observed rate for smdp-rate), "td-error" or "observed"
             (beyond the paper for telescoping: rho tracks the near-greedy mean reward; see
-            ``r_learning``).
+            ``r_learning``), or "differential" (beyond the paper, either reward: every entry's
+            TD error, Differential Q-learning's rule for off-policy data).
         rho_step: line 14's step size alpha (the paper's 0.0001).
         target_sync_steps: tau, steps between ``theta^- = theta`` (line 15); 1,000 updates is
             DQN's order and short against the 20,000-step evaluation period.
