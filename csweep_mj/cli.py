@@ -801,6 +801,7 @@ def _cmd_house_train(args: argparse.Namespace) -> int:
             relabel_every_s=args.relabel_every_s,
             online_steps=args.online_steps,
             conservative_weight=args.conservative_weight,
+            online_explore=args.online_explore,
             command=" ".join(["csweep", *sys.argv[1:]]),
             progress=progress,
         )
@@ -1323,6 +1324,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=_unit_fraction,
         default=None,
         help="exploration probability of the online steps (default 0.1, DQN's)",
+    )
+    htr.add_argument(
+        "--online-explore",
+        choices=["free", "data"],
+        default="free",
+        help="where the online steps' random goals and starts come from: any free cell (the "
+        "paper's) or the cells the data chose (beyond the paper)",
     )
     htr.add_argument("--max-steps", type=_positive_int, default=None, help="update cap")
     htr.add_argument("--eval-interval", type=_positive_int, default=None, help="updates per eval")

@@ -23,7 +23,7 @@ from csweep_mj.sim.house_data import (
     read_data,
 )
 from csweep_mj.sim.house_env import FURNITURE_CHANNEL, HouseConfig, HouseWorld
-from csweep_mj.sim.house_training import HouseWorldSpec, train_house
+from csweep_mj.sim.house_training import HouseWorldSpec, replay_from_data, train_house
 from csweep_mj.sim.routes import RouteError, load_route
 from csweep_mj.sim.scene import load_scene
 
@@ -410,3 +410,21 @@ def test_collect_records_every_segment_on_one_clock(tmp_path: Path) -> None:
     # the recorded goals are the data's decisions
     decisions = read_data(data).arrays["decision_action"]
     assert len(recording.goal_t_s) == int(np.count_nonzero(decisions >= 0))
+
+
+def test_online_exploration_among_the_data_cells_draws_goals_and_starts_there_only(
+    tiny_data: Path, tmp_path: Path
+) -> None:
+    data = read_data(tiny_data)
+    chosen = replay_from_data(data).action_cells()
+    config = replace(_short_training(), decisions_per_reset=25, epsilon_end=1.0)  # all random
+    outside = {}
+    for explore in ("free", "data"):
+        out = tmp_path / f"{explore}.pt"
+        train_house(data, config, out, online_steps=100, online_explore=explore)
+        driven = torch.load(out.with_name(out.name + ".resume"), weights_only=True)["online_data"]
+        starts = driven["robot"][:: 25 + 1].numpy()  # each segment's start, then its 25 steps
+        cells = np.concatenate([driven["action"].numpy(), starts])
+        outside[explore] = int(np.count_nonzero(~chosen[cells]))
+        assert load_policy(out).metadata.world_details["data"]["online_explore"] == explore
+    assert outside["data"] == 0 and outside["free"] > 0

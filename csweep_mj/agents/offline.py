@@ -17,6 +17,12 @@ cubicle poses in turn), each new transition stored beside the data. Evaluations,
 weights and the resume file go on as before; the resume file then also holds the transitions
 driven so far (not the data's).
 
+Exploration among the data's cells (``online_explore="data"``, beyond the paper): the online
+phase's random actions, and its resets' starts, are drawn from the cells the data's transitions
+chose (where the person drove the robot) instead of every free cell (``"free"``, Algorithm 1's
+epsilon-greedy). In a house whose route covers one room, a uniform free cell lies in another
+room three times in four.
+
 Conservative penalty (``conservative_weight``, beyond the paper): every update adds CQL's
 penalty to line 10's loss (``r_learning.conservative_gradient``), so the network does not rate
 the cells the data never chose above those it did. Off-policy Q-learning from fixed data
@@ -58,6 +64,8 @@ from csweep_mj.agents.resume import read_resume_file
 from csweep_mj.agents.trainer import Evaluation, RLearningConfig, TrainResult, policy_metadata
 from csweep_mj.core.evaluation import evaluate
 
+ONLINE_EXPLORE: tuple[str, ...] = ("free", "data")
+"""Where the online phase's random actions come from (``OfflineTrainer``'s ``online_explore``)."""
 OFFLINE_RESUME_FORMAT = "csweep_mj.offline-r-learning-resume"
 OFFLINE_RESUME_VERSION = 2
 _DRAW_STREAM, _EVAL_STREAM, _EXPLORE_STREAM, _START_STREAM = 0x0FF1, 0xE7A, 0xE4B, 0x57A
@@ -89,6 +97,9 @@ class OfflineTrainer:
             (``ReplayBuffer.from_arrays``'s spare transitions and states).
         conservative_weight: the weight of CQL's penalty in every update (0: none, the paper's
             update).
+        online_explore: where the online phase's random actions and starts are drawn from, one
+            of ``ONLINE_EXPLORE``: "free" (every free cell, Algorithm 1's) or "data" (the cells
+            the data's transitions chose; beyond the paper).
     """
 
     def __init__(
@@ -105,6 +116,7 @@ class OfflineTrainer:
         online_worlds: Sequence[Any] = (),
         online_steps: int = 0,
         conservative_weight: float = 0.0,
+        online_explore: str = "free",
     ) -> None:
         if len(buffer) == 0:
             raise RLearningError("the data holds no transition to learn from")
@@ -114,6 +126,9 @@ class OfflineTrainer:
             raise RLearningError("offline training needs at least one evaluation world")
         if not conservative_weight >= 0:
             raise RLearningError(f"the conservative weight must be >= 0, got {conservative_weight}")
+        if online_explore not in ONLINE_EXPLORE:
+            choices = ", ".join(ONLINE_EXPLORE)
+            raise RLearningError(f"unknown online exploration {online_explore!r} ({choices})")
         self.config = config
         self.buffer = buffer
         self.eval_worlds = list(eval_worlds)
@@ -153,6 +168,9 @@ class OfflineTrainer:
         self.online_worlds = list(online_worlds)
         self.online_steps = online_steps
         self.conservative_weight = conservative_weight
+        self.online_explore = online_explore
+        self.explore_cells = buffer.action_cells() if online_explore == "data" else None
+        """(H*W,) bool cells random online actions and starts are drawn from (None: any free)."""
         self.online_from_step: int | None = None
         """The step the online phase started at (None: still offline)."""
         self.explore_rng = np.random.default_rng([config.seed, _EXPLORE_STREAM])
@@ -188,13 +206,18 @@ class OfflineTrainer:
         if done % cfg.decisions_per_reset == 0:
             segment = done // cfg.decisions_per_reset
             world = self.online_worlds[segment % len(self.online_worlds)]
-            obs, info = world.reset(seed=_start_seed(cfg.seed, segment))
+            seed = _start_seed(cfg.seed, segment)
+            obs, info = world.reset(seed=seed)
+            if self.explore_cells is not None:  # again, from one of the data's cells
+                start = self._explorable(info["action_mask"])
+                options = {"start_cell": int(start[self.explore_rng.integers(start.size)])}
+                obs, info = world.reset(seed=seed, options=options)
             self.buffer.begin(obs, info["action_mask"])
             self._online = (world, obs, info)
         assert self._online is not None
         world, obs, info = self._online
         if self.explore_rng.random() < cfg.epsilon_end:
-            valid = np.flatnonzero(info["action_mask"])
+            valid = self._explorable(info["action_mask"])
             action = int(valid[self.explore_rng.integers(valid.size)])
         else:
             action = DpsMaxAgent(self.net, self.net.params.detach()).act(obs, info)
@@ -204,6 +227,13 @@ class OfflineTrainer:
         )
         self._online = (world, obs, info)
         self.update()
+
+    def _explorable(self, free: np.ndarray) -> np.ndarray:
+        """The cells a random online action is drawn from: the free cells, or those of them the
+        data chose (``online_explore="data"``; all free cells where none of those is free)."""
+        if self.explore_cells is not None and (free & self.explore_cells).any():
+            free = free & self.explore_cells
+        return np.flatnonzero(free)
 
     def run(self) -> TrainResult:
         """Trains to the stopping rule (resuming a killed run first); returns how it ended."""
@@ -284,6 +314,7 @@ class OfflineTrainer:
             "data": self.data_details,
             "transitions": len(self.buffer),
             "conservative_weight": self.conservative_weight,
+            "online_explore": self.online_explore,
         }
         return policy_metadata(
             self.config, self.identity, self.net, self.step, dps, rho, self.command, details
@@ -312,6 +343,7 @@ class OfflineTrainer:
             **asdict(self.config),
             "online_steps": self.online_steps,
             "conservative_weight": self.conservative_weight,
+            "online_explore": self.online_explore,
         }
         return json.dumps(settings, sort_keys=True, default=str)
 

@@ -290,6 +290,11 @@ class ReplayBuffer:
         self._n_obs, self._n_transitions = n_obs + added_obs, n_transitions + added
         self._current = current
 
+    def action_cells(self) -> np.ndarray:
+        """(H*W,) bool: the cells that some transition that can be drawn took as its action."""
+        taken = self._action[np.arange(self._tail, self._n_transitions) % self.capacity]
+        return np.bincount(taken, minlength=self.grid_shape[0] * self.grid_shape[1]) > 0
+
     def __len__(self) -> int:
         """Transitions that can be drawn."""
         return self._n_transitions - self._tail

@@ -98,6 +98,7 @@ def train_house(
     relabel_every_s: float = 0.0,
     online_steps: int = 0,
     conservative_weight: float = 0.0,
+    online_explore: str = "free",
     command: str = "",
     progress: Progress | None = None,
 ) -> TrainResult:
@@ -116,6 +117,8 @@ def train_house(
         online_steps: steps of online continuation after the offline phase (0: none).
         conservative_weight: the weight of CQL's penalty (beyond the paper; 0: none, see
             ``csweep_mj.agents.offline``).
+        online_explore: "free" (random online actions and starts among every free cell,
+            Algorithm 1's) or "data" (among the cells the data chose; beyond the paper).
         command: the exact command line.
         progress: where progress goes, or None.
     """
@@ -135,6 +138,7 @@ def train_house(
         "duration_s": data.meta["duration_s"],
         "relabel_every_s": relabel_every_s,
         "online_steps": online_steps,
+        "online_explore": online_explore,
         "decisions": int(np.count_nonzero(data.arrays["decision_action"] >= 0)),
     }
     return OfflineTrainer(
@@ -149,4 +153,5 @@ def train_house(
         online_worlds=online_worlds,
         online_steps=online_steps,
         conservative_weight=conservative_weight,
+        online_explore=online_explore,
     ).run()
