@@ -342,10 +342,13 @@ def test_online_continuation_drives_stores_and_resumes_bit_for_bit(
     tiny_data: Path, tmp_path: Path
 ) -> None:
     data = read_data(tiny_data)
-    config = replace(_short_training(), decisions_per_reset=25)
+    config = replace(_short_training(), decisions_per_reset=25, patience=1)
     whole = train_house(data, config, tmp_path / "whole.pt", online_steps=100)
     # the offline phase stops at max_steps (50), the online phase runs 100 steps more
     assert whole.steps == 150 and [e.step for e in whole.evaluations] == [50, 100, 150]
+    # the online phase ran all its steps, though its evaluations beat no earlier one
+    assert max(e.dps for e in whole.evaluations[1:]) <= whole.evaluations[0].dps
+    assert not whole.stopped_early
     offline = train_house(data, config, tmp_path / "offline.pt")
     assert offline.steps == 50
     state = torch.load(tmp_path / "whole.pt.resume", weights_only=True)

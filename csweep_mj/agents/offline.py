@@ -265,7 +265,7 @@ class OfflineTrainer:
                     self.policy_path,
                     [(e.step, e.dps, e.rho) for e in self.evaluations],
                     self.step,
-                    self.evals_since_best >= cfg.patience,
+                    self._stopped_early(),
                 )
         finally:
             torch.set_num_threads(previous_threads)
@@ -275,9 +275,13 @@ class OfflineTrainer:
             best_step=self.best_step,
             steps=self.step,
             evaluations=tuple(self.evaluations),
-            stopped_early=self.evals_since_best >= cfg.patience,
+            stopped_early=self._stopped_early(),
             resumed_from_step=self.resumed_from_step,
         )
+
+    def _stopped_early(self) -> bool:
+        """Whether the patience rule ended training (an online phase runs all its steps)."""
+        return self.online_from_step is None and self.evals_since_best >= self.config.patience
 
     def _finished(self) -> bool:
         if self.online_from_step is not None:
