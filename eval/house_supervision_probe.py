@@ -33,16 +33,14 @@ import torch
 
 from csweep_mj.agents.qnet import QNet
 from csweep_mj.sim.house_data import HouseDataError, load_transitions, read_data
-
-DESK_SOURCE_IN_CUBICLE_M = (0.0, 0.85)
-"""The desk source's site in the cubicle's frame (`assets/scenes/house_default.xml`)."""
+from csweep_mj.sim.scene import event_sources, load_scene
 
 
-def desk_xy_m(pose: np.ndarray) -> tuple[float, float]:
-    """World x, y of the desk's source for a cubicle pose (x_m, y_m, yaw_rad)."""
-    x, y, yaw = (float(v) for v in pose[:3])
-    dx, dy = DESK_SOURCE_IN_CUBICLE_M
-    return x + math.cos(yaw) * dx - math.sin(yaw) * dy, y + math.sin(yaw) * dx + math.cos(yaw) * dy
+def desk_xy_m(scene_path: str, pose: np.ndarray) -> tuple[float, float]:
+    """World x, y of the cubicle's event source with the cubicle at ``pose`` (x_m, y_m, yaw_rad)."""
+    scene = load_scene(scene_path, cubicle_pose=tuple(float(v) for v in pose[:3]))
+    (source,) = (s for s in event_sources(scene) if s.on_cubicle)
+    return source.position_m[0], source.position_m[1]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -76,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"house_supervision_probe: --holdout must be below {len(grids)}", file=sys.stderr)
         return 2
     pose = {g: a["segment_cubicle"][np.flatnonzero(a["segment_obstacles"] == g)[0]] for g in grids}
-    desk = {g: desk_xy_m(pose[g]) for g in grids}
+    desk = {g: desk_xy_m(data.meta["scene"], pose[g]) for g in grids}
     target = {
         g: ((xs - desk[g][0]) ** 2 + (ys - desk[g][1]) ** 2 < args.radius_m**2).astype(np.float32)
         for g in grids
@@ -100,9 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     optimizer = torch.optim.Adam([net.params], lr=5e-4)
 
     def observations(states: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(np.stack([t.observation(int(s)) for s in states]))[None].reshape(
-            1, len(states), t.channels, height, width
-        )
+        obs = np.stack([t.observation(int(s)) for s in states])  # (B, C, H*W)
+        return torch.from_numpy(obs).reshape(1, len(states), t.channels, height, width)
 
     for _ in range(args.steps):
         if args.mode == "dense":

@@ -209,16 +209,14 @@ class OfflineTrainer:
             seed = _start_seed(cfg.seed, segment)
             obs, info = world.reset(seed=seed)
             if self.explore_cells is not None:  # again, from one of the data's cells
-                start = self._explorable(info["action_mask"])
-                options = {"start_cell": int(start[self.explore_rng.integers(start.size)])}
+                options = {"start_cell": self._random_cell(info["action_mask"])}
                 obs, info = world.reset(seed=seed, options=options)
             self.buffer.begin(obs, info["action_mask"])
             self._online = (world, obs, info)
         assert self._online is not None
         world, obs, info = self._online
         if self.explore_rng.random() < cfg.epsilon_end:
-            valid = self._explorable(info["action_mask"])
-            action = int(valid[self.explore_rng.integers(valid.size)])
+            action = self._random_cell(info["action_mask"])
         else:
             action = DpsMaxAgent(self.net, self.net.params.detach()).act(obs, info)
         obs, reward, _, _, info = world.step(action)
@@ -228,12 +226,14 @@ class OfflineTrainer:
         self._online = (world, obs, info)
         self.update()
 
-    def _explorable(self, free: np.ndarray) -> np.ndarray:
-        """The cells a random online action is drawn from: the free cells, or those of them the
-        data chose (``online_explore="data"``; all free cells where none of those is free)."""
+    def _random_cell(self, free: np.ndarray) -> int:
+        """A random online action or start, from the exploration stream: one of the free cells,
+        or of those the data chose (``online_explore="data"``; any free cell where none of those
+        is free)."""
         if self.explore_cells is not None and (free & self.explore_cells).any():
             free = free & self.explore_cells
-        return np.flatnonzero(free)
+        cells = np.flatnonzero(free)
+        return int(cells[self.explore_rng.integers(cells.size)])
 
     def run(self) -> TrainResult:
         """Trains to the stopping rule (resuming a killed run first); returns how it ended."""

@@ -242,21 +242,17 @@ def rho_update(
     entries = torch.ones_like(near_greedy) if rule == "differential" else near_greedy
     weight = entries.to(td_errors.dtype)
     used = entries.sum(dim=1)
-    if rule == "differential":
-        scale = durations_s if reward_mode == "smdp-rate" else torch.ones_like(td_errors)
-        denominator = (scale * weight).sum(dim=1)
-        total = (td_errors * weight).sum(dim=1)
-    elif reward_mode == "telescoping":
+    if reward_mode == "telescoping":
         denominator = weight.sum(dim=1)
-        if rule == "observed":
-            total = (rewards * weight).sum(dim=1) - rho * denominator
-        else:
-            total = (td_errors * weight).sum(dim=1)
     elif reward_mode == "smdp-rate":
         denominator = (durations_s * weight).sum(dim=1)
-        total = (detections * weight).sum(dim=1) - rho * denominator
     else:
         raise RLearningError(f"unknown reward mode {reward_mode!r}")
+    if rule == "observed":
+        outcomes = rewards if reward_mode == "telescoping" else detections
+        total = (outcomes * weight).sum(dim=1) - rho * denominator
+    else:  # td-error (telescoping only) or differential
+        total = (td_errors * weight).sum(dim=1)
     defined = denominator > 0
     mean = total / torch.where(defined, denominator, torch.ones_like(denominator))
     return torch.where(defined, rho + rho_step * mean, rho), used
