@@ -799,6 +799,7 @@ def _cmd_house_train(args: argparse.Namespace) -> int:
             config,
             args.out,
             relabel_every_s=args.relabel_every_s,
+            relabel_horizon_s=args.relabel_horizon_s,
             online_steps=args.online_steps,
             conservative_weight=args.conservative_weight,
             online_explore=args.online_explore,
@@ -1312,6 +1313,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=_non_negative_float,
         default=0.0,
         help="also relabel a drive's sighting every this many s as an action (0: off)",
+    )
+    htr.add_argument(
+        "--relabel-horizon-s",
+        type=_non_negative_float,
+        default=0.0,
+        help="also relabel every state this many s after a decision as an action from it "
+        "(beyond the paper; 0: off)",
     )
     htr.add_argument(
         "--online-steps",

@@ -20,6 +20,9 @@ Usage (from the project root; about 4 minutes a mode on one core):
     .venv/bin/python eval/house_supervision_probe.py --mode dense
     .venv/bin/python eval/house_supervision_probe.py --mode actions
     .venv/bin/python eval/house_supervision_probe.py --mode balanced
+
+`--relabel-horizon-s H` draws the transitions of `house train --relabel-horizon-s H` (more
+cells supervised per state) for the `actions` and `balanced` modes.
 """
 
 from __future__ import annotations
@@ -52,6 +55,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--holdout", type=int, default=3, help="index of the pose left out")
     p.add_argument("--radius-m", type=float, default=2.0, help="target radius around the desk")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--relabel-horizon-s",
+        type=float,
+        default=0.0,
+        help="the transitions of house train --relabel-horizon-s (0: off)",
+    )
     args = p.parse_args(argv)
     if args.steps < 1 or not args.radius_m > 0:
         print("house_supervision_probe: --steps must be >= 1 and --radius-m > 0", file=sys.stderr)
@@ -59,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     try:
         data = read_data(args.data)
-        t = load_transitions(data, 2.0, np.float32)
+        t = load_transitions(data, 2.0, np.float32, args.relabel_horizon_s)
     except (OSError, HouseDataError) as err:
         print(f"house_supervision_probe: {err}", file=sys.stderr)
         return 2

@@ -238,6 +238,46 @@ def test_relabelling_adds_transitions_to_cells_the_drives_passed(tiny_data: Path
     assert all(relabelled.duration_s[k] < real_duration[int(relabelled.obs_id[k])] for k in extra)
 
 
+def test_horizon_relabelling_adds_each_later_cell_once_with_the_outcome_of_the_route_there(
+    tiny_data: Path,
+) -> None:
+    data = read_data(tiny_data)
+    plain = load_transitions(data, relabel_every_s=2.0)
+    horizon_s = 30.0
+    t = load_transitions(data, relabel_every_s=2.0, relabel_horizon_s=horizon_s)
+    key = list(zip(t.obs_id.tolist(), t.next_id.tolist(), t.action.tolist(), strict=True))
+    plain_key = list(zip(plain.obs_id.tolist(), plain.next_id.tolist(), plain.action.tolist(),
+                         strict=True))
+    assert np.array_equal(t.state_robot, plain.state_robot)  # no new states, only new edges
+    extra = [k for k, edge in enumerate(key) if edge not in set(plain_key)]
+    assert len(key) == len(plain_key) + len(extra) and len(extra) > plain.action.size
+    # one transition per (state, cell), never to the state's own cell, within the horizon
+    assert len(set((s, a) for s, _, a in key)) == len(key)
+    assert np.all(t.action[extra] != t.state_robot[t.obs_id[extra]])
+    assert np.all(t.duration_s[extra] <= horizon_s + 1e-3)
+    assert np.array_equal(t.action[extra], t.state_robot[t.next_id[extra]])
+    # independently: each hindsight transition is the route's own decisions chained, the last
+    # one possibly cut short at a relabelled sighting, and sums their detections and seconds
+    real = {int(s): k for k, s in enumerate(plain.obs_id) if not plain.relabelled[k]}
+    cut = {(int(s), int(n)): k for k, (s, n) in enumerate(zip(plain.obs_id, plain.next_id,
+                                                              strict=True)) if plain.relabelled[k]}
+    for k in extra:
+        state, target = int(t.obs_id[k]), int(t.next_id[k])
+        seconds, detections = 0.0, 0.0
+        while (state, target) not in cut and state != target:
+            step = real[state]
+            seconds += plain.duration_s[step]
+            detections += plain.detections[step]
+            state = int(plain.next_id[step])
+        if state != target:
+            seconds += plain.duration_s[cut[(state, target)]]
+            detections += plain.detections[cut[(state, target)]]
+        assert t.detections[k] == detections
+        assert t.duration_s[k] == pytest.approx(seconds, abs=1e-2)
+    with pytest.raises(HouseDataError, match="horizon must be >= 0"):
+        load_transitions(data, relabel_horizon_s=-1.0)
+
+
 def test_a_damaged_data_file_is_refused(tiny_data: Path, tmp_path: Path) -> None:
     cut = tmp_path / "cut.npz"
     cut.write_bytes(tiny_data.read_bytes()[:1000])

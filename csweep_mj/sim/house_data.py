@@ -43,7 +43,16 @@ Data file (``numpy.savez_compressed``, written atomically), arrays:
   ``s`` the drive's start, ``a`` the sighted cell, ``s'`` the state at that second, ``d`` the
   detections up to it. A drive passes many free cells whose outcome is observed; the path to such
   a cell is the start of the drive's path, so the relabelled transition is one the robot could
-  have taken. Its reward uses decision count ``n + 1``, as if the drive had ended there.
+  have taken. Its reward uses decision count ``n + 1``, as if the drive had ended there;
+* with ``relabel_horizon_s > 0`` (beyond the paper, hindsight relabelling over several
+  decisions), also from each decision's state to every later state of its segment (the next
+  decisions' and the relabelled sightings') up to ``relabel_horizon_s`` later, one transition per
+  cell, the earliest: ``a`` the cell the robot was on, ``d`` the detections and ``tau`` the
+  seconds in between, the reward again with count ``n + 1``. The route's path there (stops
+  included) is one the robot could have driven, though not the planner's shortest, so ``tau``
+  is an upper bound on the goal's own duration. A route's decisions supervise one cell of a
+  state each; this gives a state the outcomes of every cell the route reached soon after. The
+  robot's own cell is left out (going there is a one-second wait).
 
 Rewards: ``telescoping`` (the paper's ``(n+1) phi_{n+1} / t_{n+1} - n phi_n / t_n``, 0 for the
 first decision of a segment) is stored as ``r``; ``d`` and ``tau`` serve the ``smdp-rate`` mode.
@@ -566,10 +575,47 @@ class Transitions:
         return obs
 
 
+def _horizon_edges(
+    timeline: Sequence[tuple[int, float, int, int]],
+    decided: Sequence[tuple[int, int, float, int, int]],
+    masks: np.ndarray,
+    horizon_s: float,
+) -> list[tuple[int, int, int, float, int, float]]:
+    """One segment's hindsight transitions (module docstring): from each decision's state to
+    the earliest later state on each cell, up to ``horizon_s`` later, past the states its own
+    next decision already reaches.
+
+    Args:
+        timeline: the segment's states in time order, (state, t_s, robot cell, detections).
+        decided: its decisions' states in time order, (state, n, t_s, detections, mask index).
+        masks: (M, H*W) bool the action masks.
+        horizon_s: how far ahead.
+
+    Returns:
+        (state, next state, action cell, telescoping reward, detections, duration_s) tuples.
+    """
+    position = {state: i for i, (state, *_) in enumerate(timeline)}
+    edges = []
+    for k, (state, n, t_s, total, mask_id) in enumerate(decided[:-1]):
+        # the next decision's state, and the sightings relabelled on its drive, are edges already
+        reached = position[decided[k + 1][0]]
+        cells = {cell for _, _, cell, _ in timeline[position[state] : reached + 1]}
+        for later, t_later, cell, phi in timeline[reached + 1 :]:
+            if t_later - t_s > horizon_s + 1e-9:
+                break
+            if cell in cells or not masks[mask_id, cell]:
+                continue
+            cells.add(cell)
+            reward = telescoping_reward(n + 1, phi, t_later, total, t_s)
+            edges.append((state, later, cell, reward, phi - total, t_later - t_s))
+    return edges
+
+
 def load_transitions(
     data: HouseData,
     relabel_every_s: float = 0.0,
     dtype: type = np.float16,
+    relabel_horizon_s: float = 0.0,
 ) -> Transitions:
     """The data's SMDP transitions (module docstring), their states rebuilt from the sightings.
 
@@ -578,9 +624,12 @@ def load_transitions(
         relabel_every_s: also relabel a drive's sighting every this many seconds as an action
             (0: the route's own decisions only).
         dtype: storage type of the uncertainty channel.
+        relabel_horizon_s: also relabel every later state up to this many seconds after a
+            decision as an action from it (0: off).
     """
-    if not (math.isfinite(relabel_every_s) and relabel_every_s >= 0):
-        raise HouseDataError(f"relabel interval must be >= 0 s, got {relabel_every_s}")
+    for name, value in (("interval", relabel_every_s), ("horizon", relabel_horizon_s)):
+        if not (math.isfinite(value) and value >= 0):
+            raise HouseDataError(f"relabel {name} must be >= 0 s, got {value}")
     a = data.arrays
     height, width = data.grid_shape
     n_cells = height * width
@@ -611,6 +660,10 @@ def load_transitions(
         last_seen = np.full((height, width), -np.inf)
         next_sight = 0
         prev_state = -1
+        # this segment's states in time order, (state, t_s, robot cell, detections so far), and
+        # its decisions' states, (state, n, t_s, detections, mask), for the horizon's relabelling
+        timeline: list[tuple[int, float, int, int]] = []
+        decided: list[tuple[int, int, float, int, int]] = []
         for row in rows.tolist():
             t_end = float(a["decision_t_s"][row])
             n = int(a["decision_n"][row])
@@ -633,10 +686,12 @@ def load_transitions(
                     reward = telescoping_reward(n, phi, t_k, start_total, start_t)
                     state = add_state(obstacle_id, mask_id, cell_k, last_seen, t_k)
                     add_edge(prev_state, state, cell_k, reward, det, t_k - start_t, True)
+                    timeline.append((state, t_k, cell_k, phi))
                     last_relabel = t_k
-            state = add_state(
-                obstacle_id, mask_id, int(a["decision_robot_cell"][row]), last_seen, t_end
-            )
+            robot = int(a["decision_robot_cell"][row])
+            state = add_state(obstacle_id, mask_id, robot, last_seen, t_end)
+            timeline.append((state, t_end, robot, total))
+            decided.append((state, n, t_end, total, mask_id))
             if n > 0:
                 reward = telescoping_reward(n, total, t_end, start_total, start_t)
                 add_edge(
@@ -649,6 +704,11 @@ def load_transitions(
                     False,
                 )
             prev_state = state
+        if relabel_horizon_s > 0:
+            for source, target, cell, reward, det, tau in _horizon_edges(
+                timeline, decided, masks, relabel_horizon_s
+            ):
+                add_edge(source, target, cell, reward, det, tau, True)
     furniture = a.get("furniture")
     return Transitions(
         obstacles=a["obstacles"].reshape(len(a["obstacles"]), n_cells).astype(np.float32),

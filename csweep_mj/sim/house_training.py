@@ -64,10 +64,11 @@ def replay_from_data(
     replay_dtype: str = "float16",
     spare_transitions: int = 0,
     spare_states: int = 0,
+    relabel_horizon_s: float = 0.0,
 ) -> ReplayBuffer:
     """The data's transitions (``load_transitions``) in a replay buffer holding all of them,
     with room for ``spare_transitions`` more (and their ``spare_states``) driven online."""
-    t = load_transitions(data, relabel_every_s, REPLAY_DTYPES[replay_dtype])
+    t = load_transitions(data, relabel_every_s, REPLAY_DTYPES[replay_dtype], relabel_horizon_s)
     # The buffer's static part of a state is its (obstacle grid, action mask) pair.
     pairs, static_id = np.unique(
         np.column_stack([t.state_obstacles, t.state_mask]), axis=0, return_inverse=True
@@ -96,6 +97,7 @@ def train_house(
     policy_path: str | Path,
     *,
     relabel_every_s: float = 0.0,
+    relabel_horizon_s: float = 0.0,
     online_steps: int = 0,
     conservative_weight: float = 0.0,
     online_explore: str = "free",
@@ -114,6 +116,8 @@ def train_house(
         config: the settings; ``config.world`` must be a ``HouseWorldSpec``.
         policy_path: the policy file to write.
         relabel_every_s: relabel a sighting of a drive every this many seconds (0: none).
+        relabel_horizon_s: relabel every state up to this many seconds after a decision as an
+            action from it (beyond the paper; 0: none; ``load_transitions``).
         online_steps: steps of online continuation after the offline phase (0: none).
         conservative_weight: the weight of CQL's penalty (beyond the paper; 0: none, see
             ``csweep_mj.agents.offline``).
@@ -129,7 +133,12 @@ def train_house(
     online_worlds = [s.make() for s in specs] if online_steps else []
     resets = online_steps // config.decisions_per_reset + 1
     buffer = replay_from_data(
-        data, relabel_every_s, config.replay_dtype, online_steps, online_steps + resets
+        data,
+        relabel_every_s,
+        config.replay_dtype,
+        online_steps,
+        online_steps + resets,
+        relabel_horizon_s,
     )
     details = {
         "file": data.path.name,
@@ -137,6 +146,7 @@ def train_house(
         "cubicle_poses": data.meta["cubicle_poses"],
         "duration_s": data.meta["duration_s"],
         "relabel_every_s": relabel_every_s,
+        "relabel_horizon_s": relabel_horizon_s,
         "online_steps": online_steps,
         "online_explore": online_explore,
         "decisions": int(np.count_nonzero(data.arrays["decision_action"] >= 0)),
