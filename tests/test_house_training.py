@@ -249,7 +249,8 @@ def test_horizon_relabelling_adds_each_later_cell_once_with_the_outcome_of_the_r
     plain_key = list(zip(plain.obs_id.tolist(), plain.next_id.tolist(), plain.action.tolist(),
                          strict=True))
     assert np.array_equal(t.state_robot, plain.state_robot)  # no new states, only new edges
-    extra = [k for k, edge in enumerate(key) if edge not in set(plain_key)]
+    plain_edges = set(plain_key)
+    extra = [k for k, edge in enumerate(key) if edge not in plain_edges]
     assert len(key) == len(plain_key) + len(extra) and len(extra) > plain.action.size
     # one transition per (state, cell), never to the state's own cell, within the horizon
     assert len(set((s, a) for s, _, a in key)) == len(key)

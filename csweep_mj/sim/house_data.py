@@ -65,6 +65,7 @@ import json
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -577,7 +578,7 @@ class Transitions:
 
 def _horizon_edges(
     timeline: Sequence[tuple[int, float, int, int]],
-    decided: Sequence[tuple[int, int, float, int, int]],
+    decided: Sequence[tuple[int, int, int]],
     masks: np.ndarray,
     horizon_s: float,
 ) -> list[tuple[int, int, int, float, int, float]]:
@@ -587,27 +588,27 @@ def _horizon_edges(
 
     Args:
         timeline: the segment's states in time order, (state, t_s, robot cell, detections).
-        decided: its decisions' states in time order, (state, n, t_s, detections, mask index).
+        decided: its decisions in time order, (index into ``timeline``, n, mask index).
         masks: (M, H*W) bool the action masks.
         horizon_s: how far ahead.
 
     Returns:
         (state, next state, action cell, telescoping reward, detections, duration_s) tuples.
     """
-    position = {state: i for i, (state, *_) in enumerate(timeline)}
     edges = []
-    for k, (state, n, t_s, total, mask_id) in enumerate(decided[:-1]):
+    for (at, n, mask_id), (reached, _, _) in pairwise(decided):
+        state, t_s, _, total = timeline[at]
         # the next decision's state, and the sightings relabelled on its drive, are edges already
-        reached = position[decided[k + 1][0]]
-        cells = {cell for _, _, cell, _ in timeline[position[state] : reached + 1]}
-        for later, t_later, cell, phi in timeline[reached + 1 :]:
+        cells = {cell for _, _, cell, _ in timeline[at : reached + 1]}
+        for later in range(reached + 1, len(timeline)):
+            target, t_later, cell, phi = timeline[later]
             if t_later - t_s > horizon_s + 1e-9:
                 break
             if cell in cells or not masks[mask_id, cell]:
                 continue
             cells.add(cell)
             reward = telescoping_reward(n + 1, phi, t_later, total, t_s)
-            edges.append((state, later, cell, reward, phi - total, t_later - t_s))
+            edges.append((state, target, cell, reward, phi - total, t_later - t_s))
     return edges
 
 
@@ -661,9 +662,9 @@ def load_transitions(
         next_sight = 0
         prev_state = -1
         # this segment's states in time order, (state, t_s, robot cell, detections so far), and
-        # its decisions' states, (state, n, t_s, detections, mask), for the horizon's relabelling
+        # its decisions, (index into timeline, n, mask), for the horizon's relabelling
         timeline: list[tuple[int, float, int, int]] = []
-        decided: list[tuple[int, int, float, int, int]] = []
+        decided: list[tuple[int, int, int]] = []
         for row in rows.tolist():
             t_end = float(a["decision_t_s"][row])
             n = int(a["decision_n"][row])
@@ -690,8 +691,8 @@ def load_transitions(
                     last_relabel = t_k
             robot = int(a["decision_robot_cell"][row])
             state = add_state(obstacle_id, mask_id, robot, last_seen, t_end)
+            decided.append((len(timeline), n, mask_id))
             timeline.append((state, t_end, robot, total))
-            decided.append((state, n, t_end, total, mask_id))
             if n > 0:
                 reward = telescoping_reward(n, total, t_end, start_total, start_t)
                 add_edge(
