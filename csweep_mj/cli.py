@@ -516,9 +516,9 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
 
         choose_gl_backend()  # before mujoco is imported
     from csweep_mj.core.evaluation import RunTrace, evaluate
+    from csweep_mj.experiments.furniture import make_house_world
     from csweep_mj.record.house_recording import POSE_RATE_HZ, open_house_recording
     from csweep_mj.sim.house_agents import make_house_agent
-    from csweep_mj.sim.house_env import HouseWorld
     from csweep_mj.sim.house_measures import GoalTally, run_fields
 
     if args.trace is not None:
@@ -529,7 +529,7 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
         _check_new_output(args.image, ".png", args.force)
     _set_inference_threads(args)
     scene = _load_scene(args)
-    world = HouseWorld(scene, _house_config(args), event_instance=args.seed)
+    world = make_house_world(args.world, scene, _house_config(args), args.seed)
     inner = make_house_agent(args.agent, world, seed=args.seed, policy=args.policy)
     agent = GoalTally(inner, world)
     options = {"start_xy_m": args.start} if args.start is not None else None
@@ -578,6 +578,7 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
             print(f"wrote {args.image}", file=sys.stderr)
     result = {
         "agent": args.agent,
+        "world": args.world,
         "scene": args.scene.name,
         "cubicle": None if args.cubicle is None else list(args.cubicle),
         "seed": args.seed,
@@ -692,6 +693,16 @@ def _add_rho_rule_arg(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_world_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--world",
+        choices=["physics", "model"],
+        default="physics",
+        help="physics (MuJoCo, the default) or the fast house model (no physics; "
+        "csweep_mj/sim/house_model.py)",
+    )
+
+
 def _add_force_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="replace output files that exist")
 
@@ -756,19 +767,47 @@ def _progress_bar(total: float, unit: str, what: str) -> Any:
         bar.close()
 
 
-def _cmd_house_train(args: argparse.Namespace) -> int:
-    from csweep_mj.agents.progress import ConsoleProgress
-    from csweep_mj.agents.trainer import RLearningConfig
-    from csweep_mj.sim.house_data import read_data
-    from csweep_mj.sim.house_training import HouseWorldSpec, train_house
+_MODEL_ONLY_FLAGS = (
+    "resolution_m",
+    "wheel_noise",
+    "stop_prob",
+    "furniture_channel",
+    "network",
+    "branches",
+    "aux_weight",
+    "eval_poses",
+    "exclude_poses",
+    "buffer_size",
+    "epsilon_decay_steps",
+    "physics_check_s",
+)
+_DATA_ONLY_FLAGS = ("data", "online_steps", "online_epsilon", "conservative_weight")
 
+
+def _cmd_house_train(args: argparse.Namespace) -> int:
     if args.out.suffix != ".pt" or not args.out.parent.is_dir():
         raise UsageError(f"{args.out}: the policy must be a .pt file in an existing folder")
+    if args.world == "model":
+        given = [f for f in _DATA_ONLY_FLAGS if getattr(args, f) not in (None, 0, 0.0)]
+        given += [f for f in ("relabel_every_s", "relabel_horizon_s") if getattr(args, f)]
+        if given:
+            flags = ", ".join("--" + f.replace("_", "-") for f in given)
+            raise UsageError(f"{flags}: for --world data only")
+        _check_policy_output(args.out, args.force)
+        return _train_in_model(args)
+    given = [f for f in _MODEL_ONLY_FLAGS if getattr(args, f) is not None]
+    if given:
+        flags = ", ".join("--" + f.replace("_", "-") for f in given)
+        raise UsageError(f"{flags}: for --world model only")
+    if args.data is None:
+        raise UsageError("--world data needs --data (a file from house collect)")
     _check_policy_output(args.out, args.force)
-    data = read_data(args.data)
-    scene = args.scene if args.scene is not None else Path(data.meta["scene"])
-    spec = HouseWorldSpec(scene=str(scene), house=data.house_config)
-    overrides = {
+    return _train_from_data(args)
+
+
+def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``RLearningConfig`` fields that ``house train``'s flags set."""
+    return {
         key: value
         for key, value in (
             ("max_steps", args.max_steps),
@@ -783,6 +822,93 @@ def _cmd_house_train(args: argparse.Namespace) -> int:
         )
         if value is not None
     }
+
+
+def _train_in_model(args: argparse.Namespace) -> int:
+    """``house train --world model``: the trainer of every world, in the house model."""
+    from csweep_mj.agents.progress import ConsoleProgress
+    from csweep_mj.agents.trainer import RLearningConfig, train
+    from csweep_mj.sim.costmap import CostmapConfig
+    from csweep_mj.sim.house_env import HouseConfig
+    from csweep_mj.sim.house_model import CubicleDraws, HouseModelSpec, ModelConfig
+    from csweep_mj.sim.house_training import check_under_physics
+
+    if args.scene is None:
+        raise UsageError("--world model needs --scene")
+    house = HouseConfig(
+        wheel_speed_noise=args.wheel_noise or 0.0,
+        stop_midway_prob=args.stop_prob or 0.0,
+        furniture_channel=bool(args.furniture_channel),
+        costmap=CostmapConfig(resolution_m=args.resolution_m or MODEL_RESOLUTION_M),
+    )
+    draws = CubicleDraws(exclude_poses=tuple(args.exclude_poses or ()))
+    spec = HouseModelSpec(
+        scene=str(args.scene),
+        house=house,
+        model=ModelConfig(cubicle=draws),
+        eval_poses=tuple(args.eval_poses or ()),
+    )
+    extra = {
+        key: value
+        for key, value in (
+            ("network", args.network),
+            ("branches", args.branches),
+            ("aux_weight", args.aux_weight),
+            ("buffer_size", args.buffer_size),
+            ("epsilon_decay_steps", args.epsilon_decay_steps),
+        )
+        if value is not None
+    }
+    config = RLearningConfig(
+        world=spec,
+        reward=args.reward,
+        rho_rule=args.rho_rule,
+        seed=args.seed,
+        device=args.device,
+        replay_dtype="float16",
+        **_train_overrides(args),
+        **extra,
+    )
+    progress = ConsoleProgress()
+    try:
+        command = " ".join(["csweep", *sys.argv[1:]])
+        result = train(config, args.out, command=command, progress=progress)
+    finally:
+        progress.close()
+    print(
+        f"{result.policy_path}: best DPS {result.best_dps:.4f} in the model at step "
+        f"{result.best_step}, {result.steps} steps, {len(result.evaluations)} evaluations"
+        + (", stopped early" if result.stopped_early else ""),
+        file=sys.stderr,
+    )
+    if spec.eval_poses:
+        duration_s = args.physics_check_s or config.eval_duration_s
+        for check in check_under_physics(result.policy_path, spec, duration_s, seed=args.seed):
+            x_m, y_m, yaw = check.pose
+            print(
+                f"under physics, cubicle ({x_m:g}, {y_m:g}, {math.degrees(yaw):.0f} deg): DPS "
+                f"{check.dps:.4f}, detections {check.detections}",
+                file=sys.stderr,
+            )
+    return 0
+
+
+MODEL_RESOLUTION_M = 0.4
+"""The house model's default cell: the largest at which every room of the 30 m house stays
+reachable (at 0.5 m the inflated costmap closes its doors); 75 x 75 cells."""
+
+
+def _train_from_data(args: argparse.Namespace) -> int:
+    """``house train --world data``: off-policy from route data (the paper's)."""
+    from csweep_mj.agents.progress import ConsoleProgress
+    from csweep_mj.agents.trainer import RLearningConfig
+    from csweep_mj.sim.house_data import read_data
+    from csweep_mj.sim.house_training import HouseWorldSpec, train_house
+
+    data = read_data(args.data)
+    scene = args.scene if args.scene is not None else Path(data.meta["scene"])
+    spec = HouseWorldSpec(scene=str(scene), house=data.house_config)
+    overrides = _train_overrides(args)
     config = RLearningConfig(
         world=spec,
         reward=args.reward,
@@ -839,6 +965,7 @@ def _cmd_house_furniture(args: argparse.Namespace) -> int:
         house=_house_config(args),
         record=args.record,
         command=" ".join(["csweep", *sys.argv[1:]]),
+        world=args.world,
     )
     _check_agents(grid)
     rows = run_grid(grid, args.workers or os.cpu_count() or 1, _runs_progress())
@@ -1181,6 +1308,7 @@ def build_parser() -> argparse.ArgumentParser:
     hev.add_argument("--seed", type=_non_negative_int, default=0, help="run seed")
     hev.add_argument("--start", type=_xy, default=None, help="robot start X,Y (m)")
     hev.add_argument("--policy", type=Path, default=None, help="checkpoint (dps-max)")
+    _add_world_arg(hev)
     _add_house_config_args(hev)
     hev.add_argument("--json", action="store_true", help="print one JSON object")
     _add_trace_arg(hev)
@@ -1302,8 +1430,17 @@ def build_parser() -> argparse.ArgumentParser:
     _add_force_arg(col)
     col.set_defaults(func=_cmd_house_collect)
 
-    htr = house_commands.add_parser("train", help="train DPS-max off-policy from route data")
-    htr.add_argument("--data", type=Path, required=True, help="data file from house collect")
+    htr = house_commands.add_parser(
+        "train", help="train DPS-max off-policy from route data, or online in the house model"
+    )
+    htr.add_argument(
+        "--world",
+        choices=["data", "model"],
+        default="data",
+        help="data: off-policy from --data (the paper's); model: online in the fast house model "
+        "with the cubicle randomised (beyond the paper; needs --scene)",
+    )
+    htr.add_argument("--data", type=Path, default=None, help="data file from house collect")
     htr.add_argument("--scene", type=Path, default=None, help="scene (default: the data's)")
     htr.add_argument("--out", type=Path, required=True, help="policy file (.pt)")
     htr.add_argument("--reward", choices=["telescoping", "smdp-rate"], default="telescoping")
@@ -1363,6 +1500,66 @@ def build_parser() -> argparse.ArgumentParser:
     htr.add_argument("--seed", type=_non_negative_int, default=0, help="training seed")
     htr.add_argument("--threads", type=_positive_int, default=None, help="CPU threads")
     htr.add_argument("--device", default="cpu", help="cpu or cuda")
+    model = htr.add_argument_group("--world model (the house model; each beyond the paper)")
+    model.add_argument(
+        "--resolution-m", type=_positive_float, default=None, help="cell size in m (default 0.4)"
+    )
+    model.add_argument("--wheel-noise", type=_unit_fraction, default=None, metavar="FRAC")
+    model.add_argument("--stop-prob", type=_unit_fraction, default=None, metavar="P")
+    model.add_argument(
+        "--furniture-channel",
+        action="store_const",
+        const=True,
+        default=None,
+        help="a 4th observation channel marking the cubicle's cells",
+    )
+    model.add_argument(
+        "--network",
+        choices=["auto", "paper", "grid20", "unet", "unet-aux"],
+        default=None,
+        help="Q-network: the paper's encoder-decoder (auto, paper, grid20) or the U-Net (unet, "
+        "unet-aux with the auxiliary head; beyond the paper)",
+    )
+    model.add_argument(
+        "--branches",
+        type=_non_negative_int,
+        default=None,
+        help="other goals simulated from each decision's state, stored as transitions",
+    )
+    model.add_argument(
+        "--aux-weight",
+        type=_non_negative_float,
+        default=None,
+        help="weight of the auxiliary head's loss on the true event-rate map (unet-aux)",
+    )
+    model.add_argument(
+        "--eval-poses",
+        type=_poses,
+        default=None,
+        help="X,Y,YAW;... the greedy evaluations' cubicle poses (held out from the draws)",
+    )
+    model.add_argument(
+        "--exclude-poses",
+        type=_poses,
+        default=None,
+        help="X,Y,YAW;... poses never drawn nor evaluated (kept unseen for the furniture table)",
+    )
+    model.add_argument(
+        "--buffer-size", type=_positive_int, default=None, help="replay transitions kept"
+    )
+    model.add_argument(
+        "--epsilon-decay-steps",
+        type=_non_negative_int,
+        default=None,
+        help="steps of epsilon's decay from 1 to its end (default 50,000)",
+    )
+    model.add_argument(
+        "--physics-check-s",
+        type=_positive_float,
+        default=None,
+        help="then run the kept weights under physics at each --eval-poses for this long "
+        "(default: the evaluations' duration)",
+    )
     _add_force_arg(htr)
     htr.set_defaults(func=_cmd_house_train)
 
@@ -1373,6 +1570,7 @@ def build_parser() -> argparse.ArgumentParser:
     fur.add_argument("--poses", type=_poses, required=True, help="X,Y,YAW;X,Y,YAW;... (degrees)")
     fur.add_argument("--agents", default="dps-max,adt-greedy,coverage", help="names a,b,c")
     fur.add_argument("--policy", type=Path, default=None, help="checkpoint (dps-max)")
+    _add_world_arg(fur)
     fur.add_argument("--seeds", type=_seeds, default=[0, 1, 2], help="run seeds a,b,c")
     fur.add_argument("--duration-s", type=_positive_int, required=True, help="simulated s")
     fur.add_argument("--warmup-s", type=_non_negative_int, default=0, help="seconds run first")

@@ -613,6 +613,9 @@ class _WrappedSpec:
     def make(self) -> _Wrapped:
         return _Wrapped(self.grid.make())
 
+    def make_eval_worlds(self) -> list[_Wrapped]:
+        return [self.make()]
+
     def details(self, world: _Wrapped) -> dict:
         return {"wrapped": self.grid.details(world.inner)}
 

@@ -36,6 +36,8 @@
     <camera name="top" pos="0 0 30" xyaxes="1 0 0 0 1 0" projection="orthographic" fovy="16"/>
     <geom name="floor" type="plane" size="7.7 7.7 0.05" material="room_floor_mat"/>
     <site name="robot_start" pos="0 -6 0" euler="0 0 90" size="0.05" group="5"/>
+    <!-- where a randomised cubicle may stand: the room between its walls' inner faces -->
+    <site name="cubicle_region" type="box" pos="0 0 0" size="7.5 7.5 0.01" group="5"/>
 
     <geom name="wall_north" class="room_collision" pos="0 7.6 0.5" size="7.7 0.1 0.5"/>
     <geom class="room_visual" pos="0 7.6 0.5" size="7.7 0.1 0.5"/>

@@ -48,6 +48,8 @@
     <geom name="floor" type="plane" size="15 15 0.05" material="house_floor_mat"/>
     <!-- default robot start: the open room, just north of its archway, facing north -->
     <site name="robot_start" pos="-7.5 1.5 0" euler="0 0 90" size="0.05" group="5"/>
+    <!-- where a randomised cubicle may stand: the open room between its walls' inner faces -->
+    <site name="cubicle_region" type="box" pos="-7.4375 7.4375 0" size="7.3625 7.3625 0.01" group="5"/>
 
     <!-- outer walls: 0.2 m thick, outer faces on the floor's edges -->
     <geom name="wall_north" class="house_collision" pos="0 14.9 0.5" size="15 0.1 0.5"/>

@@ -33,6 +33,7 @@ import torch
 from torch import Tensor
 
 from csweep_mj.agents.qnet import ConvSpec, QNet, QNetConfig, QNetError
+from csweep_mj.agents.unet import UNET_KIND, UNetConfig, UNetQNet, make_network, unet_from_dict
 from csweep_mj.core.gridworld import GridWorld
 
 FORMAT = "csweep_mj.dps-max-policy"
@@ -156,17 +157,22 @@ class PolicyMetadata:
             raise CheckpointError(f"malformed policy metadata ({exc})") from None
 
 
-def network_to_dict(config: QNetConfig) -> dict[str, Any]:
-    """A ``QNetConfig`` as plain JSON-ready values."""
+def network_to_dict(config: QNetConfig | UNetConfig) -> dict[str, Any]:
+    """A network's layers as plain JSON-ready values."""
     return asdict(config)
 
 
-def network_from_dict(raw: dict[str, Any]) -> QNetConfig:
-    """Inverse of ``network_to_dict``.
+def network_from_dict(raw: dict[str, Any]) -> QNetConfig | UNetConfig:
+    """Inverse of ``network_to_dict`` (a U-Net's layers name their ``kind``).
 
     Raises:
         CheckpointError: missing or malformed layers.
     """
+    if raw.get("kind") == UNET_KIND:
+        try:
+            return unet_from_dict(raw)
+        except QNetError as exc:
+            raise CheckpointError(f"policy metadata has impossible network layers: {exc}") from None
     try:
         config = QNetConfig(
             conv1=ConvSpec(**raw["conv1"]),
@@ -202,15 +208,16 @@ class Policy:
     metadata: PolicyMetadata
     params: Tensor
 
-    def network(self, device: str | torch.device = "cpu") -> QNet:
-        """A one-member ``QNet`` holding these weights, on ``device``.
+    def network(self, device: str | torch.device = "cpu") -> QNet | UNetQNet:
+        """A one-member Q-network holding these weights, on ``device``.
 
         Raises:
             CheckpointError: the weights do not fit the layers the metadata names.
         """
         world = self.metadata.world
         try:
-            net = QNet(world.grid_shape, world.channels, network_from_dict(self.metadata.network))
+            layers = network_from_dict(self.metadata.network)
+            net = make_network(world.grid_shape, world.channels, layers)
         except QNetError as exc:
             raise CheckpointError(f"policy network cannot be built: {exc}") from None
         if self.params.shape != (net.layout.size,):

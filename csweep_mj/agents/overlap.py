@@ -39,6 +39,7 @@ from csweep_mj.agents.qnet import AdamStep, QNet
 from csweep_mj.agents.r_learning import (
     UpdateResult,
     UpdateSettings,
+    auxiliary_targets,
     double_q_targets,
     near_greedy,
     next_state_values,
@@ -140,7 +141,9 @@ def r_learning_gradient(
         batch.next_free,
     )
     adam = None if optimizer is None else compiled_adam_step(net, optimizer)
-    q, td, grad = net.td_gradient(batch.obs, batch.actions, targets, meanwhile, adam)
+    q, td, grad = net.td_gradient(
+        batch.obs, batch.actions, targets, meanwhile, adam, auxiliary_targets(batch, config)
+    )
     return TdGradient(q=q, td_errors=td, grad=grad, stepped=adam is not None)
 
 

@@ -310,14 +310,24 @@ class ParamSlot:
 
 
 class ParamLayout:
-    """The flat parameter vector of one member (see the module docstring for the shapes).
+    """The flat parameter vector of one member: its weights and biases one after the other.
 
     Args:
-        config: the layers.
-        geo: their feature-map sides on the grid.
+        shapes: ``(name, shape, fan_in)`` of every weight and bias, in order.
     """
 
-    def __init__(self, config: QNetConfig, geo: Geometry) -> None:
+    def __init__(self, shapes: Sequence[tuple[str, tuple[int, ...], int]]) -> None:
+        slots: list[ParamSlot] = []
+        offset = 0
+        for name, shape, fan in shapes:
+            slots.append(ParamSlot(name=name, shape=shape, offset=offset, fan_in=fan))
+            offset += math.prod(shape)
+        self.slots: tuple[ParamSlot, ...] = tuple(slots)
+        self.size = offset
+
+    @classmethod
+    def encoder_decoder(cls, config: QNetConfig, geo: Geometry) -> ParamLayout:
+        """The layout of the encoder-decoder ``config`` on ``geo`` (module docstring)."""
         c_in, c1, c2, c3 = geo.channels
         flat = geo.bottleneck_size
         specs = (config.conv1, config.conv2, config.conv3)
@@ -347,13 +357,7 @@ class ParamLayout:
                 (f"deconv{i}.weight", (cin, spec.kernel, spec.kernel, cout), fan),
                 (f"deconv{i}.bias", (cout,), fan),
             ]
-        slots: list[ParamSlot] = []
-        offset = 0
-        for name, shape, fan in shapes:
-            slots.append(ParamSlot(name=name, shape=shape, offset=offset, fan_in=fan))
-            offset += math.prod(shape)
-        self.slots: tuple[ParamSlot, ...] = tuple(slots)
-        self.size = offset
+        return cls(shapes)
 
     def split(self, params: Tensor) -> dict[str, Tensor]:
         """Name -> ``(K, *shape)`` view of every parameter in ``(K, P)`` ``params``.
@@ -432,7 +436,7 @@ class QNet(nn.Module):
         self.in_channels = int(in_channels)
         self.config = resolve_config(config, self.grid_shape)
         self.geo = geometry(self.config, self.grid_shape, self.in_channels)
-        self.layout = ParamLayout(self.config, self.geo)
+        self.layout = ParamLayout.encoder_decoder(self.config, self.geo)
         self.backend: Backend | None = backend
         self.channels_last = channels_last
         self.threads = threads
@@ -519,6 +523,7 @@ class QNet(nn.Module):
         targets: Tensor | DoubleQTargets,
         meanwhile: Callable[[], None] | None = None,
         adam: AdamStep | None = None,
+        auxiliary: Any = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """A training update's forward and backward pass on the mean squared TD error.
 
@@ -536,6 +541,7 @@ class QNet(nn.Module):
             meanwhile: a function to run while the pass runs (it must not use this network).
             adam: an Adam step to take on ``self.params`` from the gradient, in the pass
                 (each member's once its gradient is complete; im2col backend only).
+            auxiliary: must be None: this network has no auxiliary head (``unet``'s has).
 
         Returns:
             ``Q(s, .)`` ``(K, N, H*W)``, the TD errors ``Delta = y - Q(s, a)`` ``(K, N)`` and
@@ -546,6 +552,8 @@ class QNet(nn.Module):
                 without a free cell, or an Adam step with moments of another shape or on the
                 conv backend.
         """
+        if auxiliary is not None:
+            raise QNetError("an auxiliary target needs a network with an auxiliary head")
         self._check_params(self.params)
         self._check_groups(obs, self.members)
         shape = (self.members, obs.shape[1])

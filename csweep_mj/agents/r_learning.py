@@ -40,6 +40,14 @@ Reward modes (``RLearningConfig.reward``):
   become the classical SMDP rule ``rho += alpha * (sum d_j / sum tau_j - rho)`` over the same
   near-greedy entries (see ``rho_update``).
 
+An auxiliary head (``aux_weight``, beyond the paper, for training in a simulator): a network
+with a second output map (``unet.UNetConfig.aux_head``) learns, in line 10's pass, to predict
+each state's rate map (the world's ``event_rate_map``: where events happen and how often,
+which the simulator knows and the policy never sees), ``aux_weight`` times its mean squared
+error over the free cells joining the TD loss. Every cell of every state then has a target,
+where a TD target reaches one cell. At ``aux_weight = 0`` (the default) the update is
+Algorithm 1's.
+
 A conservative penalty (``conservative_weight``, beyond the paper, for training from fixed data):
 line 10's loss gains CQL's term (Kumar et al. 2020, CQL(H)), ``w * mean_j (log sum_a exp Q(s_j,
 a) - Q(s_j, a_j))`` over the free cells ``a`` of ``s_j`` (``conservative_gradient``). It pushes
@@ -78,6 +86,7 @@ from torch import Tensor
 from csweep_mj.agents.errors import RLearningError
 from csweep_mj.agents.qnet import DoubleQTargets, QNet, masked_max
 from csweep_mj.agents.replay import TensorBatch
+from csweep_mj.agents.unet import AuxiliaryTargets
 
 RewardMode = Literal["telescoping", "smdp-rate"]
 REWARD_MODES: tuple[str, ...] = ("telescoping", "smdp-rate")
@@ -111,6 +120,19 @@ class UpdateSettings(Protocol):
     def target_sync_steps(self) -> int:
         """Line 15's tau."""
         ...
+
+    @property
+    def aux_weight(self) -> float:
+        """The auxiliary head's loss weight (beyond the paper; 0: none)."""
+        ...
+
+
+def auxiliary_targets(batch: TensorBatch, config: UpdateSettings) -> AuxiliaryTargets | None:
+    """The batch's auxiliary targets for line 10's pass (beyond the paper), or None: the
+    states' rate maps, over their free cells, at ``config.aux_weight``."""
+    if batch.rate_maps is None or config.aux_weight <= 0:
+        return None
+    return AuxiliaryTargets(batch.rate_maps, batch.free, config.aux_weight)
 
 
 def next_state_values(net: QNet, target_params: Tensor, next_obs: Tensor) -> tuple[Tensor, Tensor]:
@@ -351,7 +373,9 @@ def r_learning_update(
     ).evaluate()
     # Line 10: a gradient descent step on (y_j - Q(s_j, a_j; theta))^2, the batch's mean, summed
     # over the members.
-    q, td_errors, grad = net.td_gradient(batch.obs, batch.actions, targets)
+    q, td_errors, grad = net.td_gradient(
+        batch.obs, batch.actions, targets, auxiliary=auxiliary_targets(batch, config)
+    )
     if conservative_weight > 0:  # beyond the paper: CQL's penalty joins line 10's loss
         grad = grad + conservative_gradient(
             net, batch.obs, batch.actions, batch.free, conservative_weight

@@ -39,6 +39,8 @@ class ReplayBatch:
         next_obs: (B, C, H, W) float32 next states ``s_j+1``.
         free: (B, H*W) bool cells that were valid actions in ``s_j``.
         next_free: (B, H*W) bool cells that are valid actions in ``s_j+1``.
+        rate_maps: (B, H*W) float32 the auxiliary targets of ``s_j`` (beyond the paper: the
+            world's ``event_rate_map``), or None for a buffer without them.
     """
 
     obs: np.ndarray
@@ -49,6 +51,7 @@ class ReplayBatch:
     next_obs: np.ndarray
     free: np.ndarray
     next_free: np.ndarray
+    rate_maps: np.ndarray | None = None
 
     @classmethod
     def empty(
@@ -57,6 +60,7 @@ class ReplayBatch:
         channels: int,
         grid_shape: tuple[int, int],
         next_obs: np.ndarray | None = None,
+        rate_maps: bool = False,
     ) -> ReplayBatch:
         """Arrays to draw into: one batch (``lead = (B,)``) or K members' (``(K, B)``).
 
@@ -65,6 +69,7 @@ class ReplayBatch:
             channels, grid_shape: of the observations.
             next_obs: the ``next_obs`` array where it must live elsewhere (a view of the
                 network's input array), or None for a new one.
+            rate_maps: whether to draw the auxiliary targets too.
         """
         obs_shape = (*lead, channels, *grid_shape)
         cells = grid_shape[0] * grid_shape[1]
@@ -77,11 +82,17 @@ class ReplayBatch:
             next_obs=np.empty(obs_shape, dtype=np.float32) if next_obs is None else next_obs,
             free=np.empty((*lead, cells), dtype=bool),
             next_free=np.empty((*lead, cells), dtype=bool),
+            rate_maps=np.empty((*lead, cells), dtype=np.float32) if rate_maps else None,
         )
 
     def member(self, k: int) -> ReplayBatch:
         """Member ``k``'s batch of a K-member one: views of row ``k`` of every field."""
-        return ReplayBatch(*(getattr(self, f.name)[k] for f in fields(ReplayBatch)))
+        return ReplayBatch(
+            *(
+                None if getattr(self, f.name) is None else getattr(self, f.name)[k]
+                for f in fields(ReplayBatch)
+            )
+        )
 
 
 class ReplayBuffer:
@@ -102,6 +113,8 @@ class ReplayBuffer:
         obs_capacity: observation slots (default ``capacity + capacity // 10 + 2``: room for a
             reset every 10 transitions or more).
         dtype: storage type of the non-static channels.
+        rate_maps: keep each state's auxiliary target map (beyond the paper), a part of its
+            static part (it follows the furniture layout, as the obstacle grid does).
     """
 
     def __init__(
@@ -111,6 +124,7 @@ class ReplayBuffer:
         channels: int,
         obs_capacity: int | None = None,
         dtype: type = np.float32,
+        rate_maps: bool = False,
     ) -> None:
         if capacity < 1:
             raise RLearningError(f"replay capacity must be at least 1, got {capacity}")
@@ -135,7 +149,10 @@ class ReplayBuffer:
         self._detections = np.zeros(capacity, dtype=np.float32)
         self._duration = np.zeros(capacity, dtype=np.float32)
         self._static_obstacles = np.zeros((0, n_cells), dtype=np.float32)
+        """The distinct obstacle grids, in rows ``[0, len(_static_keys))`` of a store that
+        doubles when full (appending one per distinct map stays linear over thousands)."""
         self._static_free = np.zeros((0, n_cells), dtype=bool)
+        self._static_rate = np.zeros((0, n_cells), dtype=np.float32) if rate_maps else None
         self._static_keys: dict[bytes, int] = {}
         self._n_obs = 0
         self._n_transitions = 0
@@ -222,12 +239,25 @@ class ReplayBuffer:
         buffer._n_obs, buffer._n_transitions = n_states, n
         return buffer
 
+    def _saved(self, name: str) -> np.ndarray:
+        """Array ``name`` as a resume file holds it (the static store's used rows only)."""
+        array = getattr(self, f"_{name}")
+        return array[: len(self._static_keys)] if name in _STATIC_STORE else array
+
+    @property
+    def _arrays(self) -> tuple[str, ...]:
+        """The arrays of the buffer's state (``state_dict``)."""
+        return _BUFFER_ARRAYS + (() if self._static_rate is None else ("static_rate",))
+
     def _index_static(self) -> None:
-        """Rebuilds the lookup of static parts (obstacle grid and mask) by their bytes."""
+        """Rebuilds the lookup of static parts (obstacle grid, mask, rate map) by their bytes."""
+        rates = self._static_rate
+        if rates is None:
+            rates = [None] * len(self._static_free)
         self._static_keys = {
-            obstacles.tobytes() + free.tobytes(): i
-            for i, (obstacles, free) in enumerate(
-                zip(self._static_obstacles, self._static_free, strict=True)
+            _static_key(obstacles, free, rate): i
+            for i, (obstacles, free, rate) in enumerate(
+                zip(self._static_obstacles, self._static_free, rates, strict=True)
             )
         }
 
@@ -256,10 +286,14 @@ class ReplayBuffer:
             )
             for name in names
         }
+        static = {
+            name: torch.from_numpy(self._saved(name).copy())
+            for name in self._arrays
+            if name in _STATIC_STORE
+        }
         return {
             **suffix,
-            "static_obstacles": torch.from_numpy(self._static_obstacles.copy()),
-            "static_free": torch.from_numpy(self._static_free.copy()),
+            **static,
             "counters": torch.tensor([n_obs, n_transitions, self._current]),
         }
 
@@ -284,8 +318,11 @@ class ReplayBuffer:
         ):
             for name in names:
                 getattr(self, f"_{name}")[start : start + count] = state[name].numpy()
-        self._static_obstacles = state["static_obstacles"].numpy().copy()
-        self._static_free = state["static_free"].numpy().copy()
+        for name in self._arrays:
+            if name in _STATIC_STORE:
+                if name not in state:
+                    raise RLearningError(f"the resume state's replay data has no {name}")
+                setattr(self, f"_{name}", state[name].numpy().copy())
         self._index_static()
         self._n_obs, self._n_transitions = n_obs + added_obs, n_transitions + added
         self._current = current
@@ -299,9 +336,10 @@ class ReplayBuffer:
         """Transitions that can be drawn."""
         return self._n_transitions - self._tail
 
-    def begin(self, obs: np.ndarray, free: np.ndarray) -> None:
-        """Notes the state a run starts from (after a reset)."""
-        self._current = self._store_obs(obs, free)
+    def begin(self, obs: np.ndarray, free: np.ndarray, rate_map: np.ndarray | None = None) -> None:
+        """Notes the state a run starts from (after a reset), with its auxiliary target map
+        (a buffer with ``rate_maps``)."""
+        self._current = self._store_obs(obs, free, rate_map)
 
     def add(
         self,
@@ -311,15 +349,40 @@ class ReplayBuffer:
         duration_s: float,
         next_obs: np.ndarray,
         next_free: np.ndarray,
+        next_rate_map: np.ndarray | None = None,
     ) -> None:
-        """Stores the transition from the current state by ``action`` to ``next_obs``.
+        """Stores the transition from the current state by ``action`` to ``next_obs``, which
+        becomes the current state.
+
+        Raises:
+            RLearningError: no ``begin`` yet.
+        """
+        self._current = self.add_branch(
+            action, reward, detections, duration_s, next_obs, next_free, next_rate_map
+        )
+
+    def add_branch(
+        self,
+        action: int,
+        reward: float,
+        detections: float,
+        duration_s: float,
+        next_obs: np.ndarray,
+        next_free: np.ndarray,
+        next_rate_map: np.ndarray | None = None,
+    ) -> int:
+        """Stores a transition from the current state by ``action`` to ``next_obs``; the
+        current state stays (another action tried from it: branching).
+
+        Returns:
+            The id of ``next_obs``'s stored state.
 
         Raises:
             RLearningError: no ``begin`` yet.
         """
         if self._current < 0:
             raise RLearningError("ReplayBuffer.add before begin: no current state")
-        next_id = self._store_obs(next_obs, next_free)
+        next_id = self._store_obs(next_obs, next_free, next_rate_map)
         slot = self._n_transitions % self.capacity
         self._obs_id[slot] = self._current
         self._next_id[slot] = next_id
@@ -329,9 +392,11 @@ class ReplayBuffer:
         self._duration[slot] = duration_s
         self._n_transitions += 1
         self._tail = max(self._tail, self._n_transitions - self.capacity)
-        self._current = next_id
+        return next_id
 
-    def _store_obs(self, obs: np.ndarray, free: np.ndarray) -> int:
+    def _store_obs(
+        self, obs: np.ndarray, free: np.ndarray, rate_map: np.ndarray | None = None
+    ) -> int:
         height, width = self.grid_shape
         if obs.shape != (self.channels, height, width):
             raise RLearningError(
@@ -344,13 +409,24 @@ class ReplayBuffer:
             raise RLearningError("the robot channel of an observation is not one-hot")
         obstacles = np.ascontiguousarray(obs[OBSTACLE_CHANNEL], dtype=np.float32).ravel()
         free = np.asarray(free, dtype=bool).ravel()
-        key = obstacles.tobytes() + free.tobytes()
+        if (rate_map is None) != (self._static_rate is None):
+            raise RLearningError("a buffer with rate maps takes one with every state, others none")
+        if rate_map is not None:
+            rate_map = np.ascontiguousarray(rate_map, dtype=np.float32).ravel()
+        key = _static_key(obstacles, free, rate_map)
         static_id = self._static_keys.get(key)
         if static_id is None:
             static_id = len(self._static_keys)
             self._static_keys[key] = static_id
-            self._static_obstacles = np.vstack([self._static_obstacles, obstacles[None]])
-            self._static_free = np.vstack([self._static_free, free[None]])
+            if static_id == len(self._static_obstacles):
+                self._static_obstacles = _doubled(self._static_obstacles)
+                self._static_free = _doubled(self._static_free)
+                if self._static_rate is not None:
+                    self._static_rate = _doubled(self._static_rate)
+            self._static_obstacles[static_id] = obstacles
+            self._static_free[static_id] = free
+            if self._static_rate is not None:
+                self._static_rate[static_id] = rate_map
         obs_id = self._n_obs
         slot = obs_id % self.obs_capacity
         self._static_id[slot] = static_id
@@ -430,9 +506,15 @@ class ReplayBuffer:
         if len(self) == 0:
             raise RLearningError("cannot sample from an empty replay buffer")
         if out is None:
-            out = ReplayBatch.empty((batch_size,), self.channels, self.grid_shape)
+            with_rates = self._static_rate is not None
+            out = ReplayBatch.empty(
+                (batch_size,), self.channels, self.grid_shape, rate_maps=with_rates
+            )
         rows = (self._tail + rng.integers(0, len(self), size=batch_size)) % self.capacity
         self._decode(self._obs_id[rows], out.obs, out.free)
+        if self._static_rate is not None and out.rate_maps is not None:
+            static = self._static_id[self._obs_id[rows] % self.obs_capacity]
+            self._take(self._static_rate, static, out.rate_maps)
         self._decode(self._next_id[rows], out.next_obs, out.next_free)
         self._take(self._action, rows, out.actions)
         self._take(self._reward, rows, out.rewards)
@@ -443,7 +525,7 @@ class ReplayBuffer:
     def state_dict(self) -> dict[str, Any]:
         """The buffer's contents as tensors and numbers (for the resume file)."""
         arrays = {
-            name: torch.from_numpy(getattr(self, f"_{name}").copy()) for name in _BUFFER_ARRAYS
+            name: torch.from_numpy(self._saved(name).copy()) for name in self._arrays
         }
         return {
             **arrays,
@@ -456,10 +538,12 @@ class ReplayBuffer:
         Raises:
             RLearningError: the state does not fit this buffer.
         """
-        for name in _BUFFER_ARRAYS:
+        for name in self._arrays:
+            if name not in state:
+                raise RLearningError(f"resume state's replay buffer has no {name}")
             array = state[name].numpy()
             current = getattr(self, f"_{name}")
-            if name.startswith("static_"):
+            if name in _STATIC_STORE:
                 if array.shape[1:] != current.shape[1:]:
                     raise RLearningError("resume state's replay buffer has another grid")
             elif array.shape != current.shape or array.dtype != current.dtype:
@@ -482,6 +566,20 @@ class ReplayBuffer:
         )
 
 
+def _static_key(obstacles: np.ndarray, free: np.ndarray, rate: np.ndarray | None) -> bytes:
+    """The lookup key of a static part."""
+    return obstacles.tobytes() + free.tobytes() + (b"" if rate is None else rate.tobytes())
+
+
+def _doubled(rows: np.ndarray) -> np.ndarray:
+    """``rows`` in a store of twice as many rows (at least 4), the new rows zero."""
+    out = np.zeros((max(4, 2 * len(rows)), *rows.shape[1:]), dtype=rows.dtype)
+    out[: len(rows)] = rows
+    return out
+
+
+_STATIC_STORE = ("static_obstacles", "static_free", "static_rate")
+"""The arrays of the store of distinct static parts (rows: distinct maps, not states)."""
 _TRANSITION_ARRAYS = ("obs_id", "next_id", "action", "reward", "detections", "duration")
 
 _BUFFER_ARRAYS = (
@@ -512,6 +610,7 @@ class TensorBatch:
         next_obs: (K, B, C, H, W) float32.
         free: (K, B, H*W) bool.
         next_free: (K, B, H*W) bool.
+        rate_maps: (K, B, H*W) float32 auxiliary targets of the states, or None.
     """
 
     obs: Tensor
@@ -522,6 +621,7 @@ class TensorBatch:
     next_obs: Tensor
     free: Tensor
     next_free: Tensor
+    rate_maps: Tensor | None = None
 
     @classmethod
     def from_arrays(
@@ -544,6 +644,8 @@ class TensorBatch:
             **{
                 f.name: given[f.name]
                 if f.name in given
+                else None
+                if getattr(arrays, f.name) is None
                 else torch.from_numpy(getattr(arrays, f.name)).to(device)
                 for f in fields(ReplayBatch)
             }

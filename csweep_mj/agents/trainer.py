@@ -65,6 +65,7 @@ from csweep_mj.agents.resume import (
     load_resume_state,
     save_resume_state,
 )
+from csweep_mj.agents.unet import make_network
 from csweep_mj.core.evaluation import evaluate
 from csweep_mj.core.gridworld import GridWorldSpec
 from csweep_mj.core.world import WorldFactory
@@ -82,7 +83,9 @@ class RLearningConfig:
 
     Attributes:
         world: the world to train in (a ``WorldFactory``; the gridworld's by default).
-        network: Q-network preset ("auto": chosen by grid shape, see ``qnet.preset_for_grid``).
+        network: Q-network preset: "auto" (chosen by grid shape, ``qnet.preset_for_grid``),
+            "paper" or "grid20" (the paper's encoder-decoder, ``qnet``), or, beyond the paper,
+            "unet" or "unet-aux" (the fully convolutional network of ``unet``).
         backend: Q-network backend, "im2col", "conv" or "auto" (by grid size and device, see
             ``qnet.QNet``); speed only, the function computed is the same.
         channels_last: channels-last memory in the conv backend (speed only).
@@ -127,6 +130,14 @@ class RLearningConfig:
         replay_dtype: storage type of the replay buffer's uncertainty values ("float16" halves
             the memory at a rounding of 2^-11).
         report_every_steps: steps between progress reports (500: a few a second at most).
+        branches: beyond the paper, for a world that can branch (``snapshot``/``restore``,
+            the house model): before each decision, this many other goals, drawn uniformly
+            among the valid cells, are driven from the same state and put back, and their real
+            outcomes stored as transitions too (0: Algorithm 1's one transition per step).
+        aux_weight: beyond the paper, for a network with an auxiliary head ("unet-aux") in a
+            world with ``event_rate_map`` (the house): the weight of that head's loss on each
+            state's rate map in line 10's pass (``r_learning``; 0: none). 1 makes its mean
+            squared error on maps in [0, 1] about as large as the early TD losses.
     """
 
     world: WorldFactory = field(default_factory=GridWorldSpec)
@@ -156,6 +167,8 @@ class RLearningConfig:
     overlap: bool = True
     replay_dtype: str = "float32"
     report_every_steps: int = 500
+    branches: int = 0
+    aux_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.reward not in REWARD_MODES:
@@ -188,6 +201,12 @@ class RLearningConfig:
             "threads",
             "report_every_steps",
         )
+        if self.branches < 0:
+            raise RLearningError(f"branches must be >= 0, got {self.branches}")
+        if not self.aux_weight >= 0:
+            raise RLearningError(f"aux_weight must be >= 0, got {self.aux_weight}")
+        if self.aux_weight > 0 and self.network != "unet-aux":
+            raise RLearningError("an auxiliary loss needs the network with its head, unet-aux")
         for name in positive:
             if getattr(self, name) < 1:
                 raise RLearningError(f"{name} must be at least 1, got {getattr(self, name)}")
@@ -278,16 +297,22 @@ class _Instance:
         self.config = config
         self.policy_path = policy_path
         self.world = config.world.make()
-        self.eval_world = config.world.make()
+        self.eval_worlds = config.world.make_eval_worlds()
         self.identity = world_identity(self.world)
+        if config.branches and not hasattr(self.world, "snapshot"):
+            raise RLearningError(f"a {type(self.world).__name__} cannot branch (no snapshot)")
         self.rng = np.random.default_rng([config.seed, _TRAIN_STREAM])
+        resets = config.buffer_size // ((1 + config.branches) * config.decisions_per_reset)
         self.buffer = ReplayBuffer(
             config.buffer_size,
             self.identity.grid_shape,
             self.identity.channels,
-            obs_capacity=config.buffer_size + config.buffer_size // config.decisions_per_reset + 2,
+            obs_capacity=config.buffer_size + resets + 2,
             dtype=REPLAY_DTYPES[config.replay_dtype],
+            rate_maps=config.aux_weight > 0,
         )
+        if config.aux_weight > 0 and not hasattr(self.world, "event_rate_map"):
+            raise RLearningError(f"a {type(self.world).__name__} has no event_rate_map")
         self.free_cells = np.asarray(self.world.free_cells)
         self.segments = 0
         self.segment_step = 0
@@ -302,16 +327,23 @@ class _Instance:
         self.steps = 0
 
     def begin_segment(self) -> None:
-        """Resets the world to a random free cell (a new run of ``decisions_per_reset``)."""
+        """Resets the world to a random free cell (a new run of ``decisions_per_reset``); a
+        world whose layout changes at each reset draws its start itself (``core.world``)."""
         seed = _derive_seed(self.config.seed, _SEGMENT_STREAM, self.segments)
-        start = int(self.free_cells[self.rng.integers(self.free_cells.size)])
-        self.obs, self.info = self.world.reset(seed=seed, options={"start_cell": start})
-        self.buffer.begin(self.obs, self.info["action_mask"])
+        if getattr(self.world, "draws_own_start", False):
+            self.obs, self.info = self.world.reset(seed=seed)
+        else:
+            start = int(self.free_cells[self.rng.integers(self.free_cells.size)])
+            self.obs, self.info = self.world.reset(seed=seed, options={"start_cell": start})
+        self.buffer.begin(self.obs, self.info["action_mask"], self.rate_map())
         self.segments += 1
         self.segment_step = 0
 
     def act_and_store(self, greedy_action: int, epsilon: float) -> None:
-        """Line 5 (epsilon-greedy around ``greedy_action``) and line 6."""
+        """Line 5 (epsilon-greedy around ``greedy_action``) and line 6, after the branches
+        (``RLearningConfig.branches``) where there are any."""
+        if self.config.branches:
+            self.branch(self.config.branches)
         if self.rng.random() < epsilon:
             valid = np.flatnonzero(self.info["action_mask"])
             action = int(valid[self.rng.integers(valid.size)])
@@ -319,12 +351,40 @@ class _Instance:
             action = greedy_action
         obs, reward, _, _, info = self.world.step(action)
         self.buffer.add(
-            action, reward, info["detections"], info["duration_s"], obs, info["action_mask"]
+            action,
+            reward,
+            info["detections"],
+            info["duration_s"],
+            obs,
+            info["action_mask"],
+            self.rate_map(),
         )
         self.obs, self.info = obs, info
         self.segment_step += 1
         if self.segment_step == self.config.decisions_per_reset:
             self.segment_step = 0
+
+    def branch(self, n_goals: int) -> None:
+        """Drives ``n_goals`` uniformly drawn valid goals from the current state, each put back
+        afterwards, and stores their outcomes as transitions from that state."""
+        valid = np.flatnonzero(self.info["action_mask"])
+        state = self.world.snapshot()
+        for goal in valid[self.rng.integers(valid.size, size=n_goals)]:
+            obs, reward, _, _, info = self.world.step(int(goal))
+            self.buffer.add_branch(
+                int(goal),
+                reward,
+                info["detections"],
+                info["duration_s"],
+                obs,
+                info["action_mask"],
+                self.rate_map(),
+            )
+            self.world.restore(state)
+
+    def rate_map(self) -> np.ndarray | None:
+        """The world's rate map now where the training has an auxiliary loss, else None."""
+        return self.world.event_rate_map() if self.config.aux_weight > 0 else None
 
     def world_details(self) -> dict[str, Any]:
         """How the world was built (for the policy metadata)."""
@@ -446,7 +506,7 @@ class GroupTrainer:
     def _make_net(self, seeds: Sequence[int] = (), params: Tensor | None = None) -> QNet:
         """The group's network: initialised from ``seeds``, or holding ``params`` (K, P)."""
         cfg = self.config
-        net = QNet(
+        net = make_network(
             self.grid_shape,
             self.channels,
             None if cfg.network == "auto" else cfg.network,
@@ -535,7 +595,9 @@ class GroupTrainer:
         # (for line 5), then the next states of its batch (for line 8).
         lead = (len(members), cfg.batch_size)
         inputs = np.empty((lead[0], lead[1] + 1, self.channels, *self.grid_shape), np.float32)
-        arrays = ReplayBatch.empty(lead, self.channels, self.grid_shape, inputs[:, 1:])
+        arrays = ReplayBatch.empty(
+            lead, self.channels, self.grid_shape, inputs[:, 1:], rate_maps=cfg.aux_weight > 0
+        )
         for k, inst in enumerate(members):
             inputs[k, 0] = inst.obs
             inst.buffer.sample(inst.rng, cfg.batch_size, arrays.member(k))
@@ -616,12 +678,19 @@ class GroupTrainer:
             params = self.net.params.detach()[k : k + 1]
             agent = DpsMaxAgent(self.net, params)
             seed = _derive_seed(inst.config.seed, _EVAL_STREAM, len(inst.evaluations))
-            measure = evaluate(inst.eval_world, agent, seed=seed, steps_s=cfg.eval_duration_s)
+            dps = float(
+                np.mean(
+                    [
+                        evaluate(world, agent, seed=seed, steps_s=cfg.eval_duration_s).dps
+                        for world in inst.eval_worlds
+                    ]
+                )
+            )
             rho = float(self.rho[k])
-            inst.evaluations.append(Evaluation(step=self.step, dps=measure.dps, rho=rho))
-            if measure.dps > inst.best_dps:
-                inst.best_dps, inst.best_step, inst.evals_since_best = measure.dps, self.step, 0
-                save_policy(inst.policy_path, params[0], self._metadata(inst, measure.dps, rho))
+            inst.evaluations.append(Evaluation(step=self.step, dps=dps, rho=rho))
+            if dps > inst.best_dps:
+                inst.best_dps, inst.best_step, inst.evals_since_best = dps, self.step, 0
+                save_policy(inst.policy_path, params[0], self._metadata(inst, dps, rho))
             else:
                 inst.evals_since_best += 1
             if inst.evals_since_best >= cfg.patience:

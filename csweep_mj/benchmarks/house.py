@@ -2,7 +2,10 @@
 
 References measured in the same run: the raw ``mj_step`` rate of the same composed model (the
 issue asks the full loop to keep at least 60% of it, and 200x real time), and the same seeded run
-without recording (recording may cost at most 10%).
+without recording (recording may cost at most 10%). The house model's row
+(``csweep_mj.sim.house_model``, the training world) counts its decisions per second against the
+physics loop's, the same agent from the same seeded starts in the same scene at the model's
+training cell size.
 """
 
 from __future__ import annotations
@@ -16,8 +19,10 @@ import mujoco
 from csweep_mj.benchmarks import BenchRow, median_seconds
 from csweep_mj.core.evaluation import evaluate
 from csweep_mj.core.world import Agent
+from csweep_mj.sim.costmap import CostmapConfig
 from csweep_mj.sim.house_agents import make_house_agent
-from csweep_mj.sim.house_env import HouseWorld
+from csweep_mj.sim.house_env import HouseConfig, HouseWorld
+from csweep_mj.sim.house_model import CubicleDraws, HouseModelWorld, ModelConfig
 from csweep_mj.sim.scene import SCENES_DIR, load_scene
 
 SCENE = SCENES_DIR / "house_default.xml"
@@ -51,6 +56,39 @@ def _recorded_run_seconds(world: HouseWorld, agent: Agent, sim_s: float, seed: i
             return _run_seconds(world, agent, sim_s, seed)
         finally:
             world.observer = None
+
+
+MODEL_CELL_M = 0.4
+"""The house model's training cell (``csweep house train --world model``'s default)."""
+
+
+def _decisions_per_s(world: HouseWorld, sim_s: float, repeats: int) -> float:
+    """Median decisions per wall second of the random agent over ``sim_s`` simulated seconds."""
+    agent = make_house_agent("random", world, seed=0)
+    rates = []
+    for seed in range(repeats):
+        start = time.perf_counter()
+        decisions = evaluate(world, agent, seed=seed, steps_s=sim_s).decisions
+        rates.append(decisions / (time.perf_counter() - start))
+    return sorted(rates)[len(rates) // 2]
+
+
+def model_rows(quick: bool) -> list[BenchRow]:
+    """The house model's decisions per second against the physics loop's."""
+    sim_s, repeats = (120.0, 3) if quick else (600.0, 5)
+    house = HouseConfig(costmap=CostmapConfig(resolution_m=MODEL_CELL_M))
+    fixed = ModelConfig(cubicle=CubicleDraws(randomize=False))
+    physics = _decisions_per_s(HouseWorld(load_scene(SCENE), house), sim_s, repeats)
+    model = HouseModelWorld(load_scene(SCENE), house, 0, fixed)
+    return [
+        BenchRow(
+            name="house.model.decisions_per_s.random",
+            value=_decisions_per_s(model, sim_s, repeats),
+            unit="decisions/s",
+            reference=physics,
+            reference_name="the physics loop: same scene, cell, agent and seeds",
+        )
+    ]
 
 
 def rows(quick: bool) -> list[BenchRow]:
@@ -97,4 +135,5 @@ def rows(quick: bool) -> list[BenchRow]:
             target=RECORDING_OVERHEAD_TARGET,
             higher_is_better=False,
         ),
+        *model_rows(quick),
     ]

@@ -292,6 +292,10 @@ class GridWorldSpec:
         config = GridWorldConfig(alpha_per_s=self.alpha_per_s, person_channel=self.person_channel)
         return GridWorld(grid_map, events, config)
 
+    def make_eval_worlds(self) -> list[GridWorld]:
+        """The world of the greedy evaluations: one like the training world."""
+        return [self.make()]
+
     def details(self, world: GridWorld) -> dict[str, Any]:
         """The recipe's fields and the name of ``world``'s map (for the policy metadata)."""
         return {**asdict(self), "map": world.grid_map.name}

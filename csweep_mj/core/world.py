@@ -49,6 +49,15 @@ paths), then driven by the evaluation loop (``csweep_mj.core.evaluation``)::
 
 A trainer builds its worlds from a ``WorldFactory`` (the gridworld's is
 ``csweep_mj.core.gridworld.GridWorldSpec``).
+
+Optional parts, for trainers:
+
+* ``draws_own_start`` (a bool attribute, False where absent): the world's free cells change at
+  each reset (the house model draws a new furniture layout), so a trainer resets it without a
+  ``start_cell`` and the world draws a seeded start itself.
+* ``snapshot()`` and ``restore(snapshot)``: the whole state of a run, saved and put back, so
+  that a trainer can try other actions from one state (branching) and then go on as if it had
+  not. A world without them cannot branch.
 """
 
 from __future__ import annotations
@@ -145,6 +154,10 @@ class WorldFactory(Protocol):
 
     def make(self) -> Any:
         """A fresh world serving the world interface of this module (Gymnasium API included)."""
+        ...
+
+    def make_eval_worlds(self) -> list[Any]:
+        """The worlds of the greedy evaluations (their mean DPS is an evaluation's)."""
         ...
 
     def details(self, world: Any) -> dict[str, Any]:

@@ -33,7 +33,8 @@ from csweep_mj.record.house_recording import open_house_recording
 from csweep_mj.sim.house_agents import make_house_agent
 from csweep_mj.sim.house_env import HouseConfig, HouseWorld
 from csweep_mj.sim.house_measures import GoalTally, run_fields
-from csweep_mj.sim.scene import load_scene
+from csweep_mj.sim.house_model import CubicleDraws, HouseModelWorld, ModelConfig
+from csweep_mj.sim.scene import Scene, load_scene
 
 Pose = tuple[float, float, float]
 """A cubicle pose ``(x_m, y_m, yaw_rad)``."""
@@ -62,6 +63,8 @@ class HouseRun:
         house: the house settings.
         record: the MCAP file to write, or None.
         command: the command line (recorded in the MCAP).
+        world: ``"physics"`` (MuJoCo, the judge) or ``"model"`` (the fast house model,
+            ``csweep_mj.sim.house_model``, the cubicle fixed at ``pose``).
     """
 
     scene: str
@@ -74,12 +77,32 @@ class HouseRun:
     house: HouseConfig = field(default_factory=HouseConfig)
     record: str | None = None
     command: str = ""
+    world: str = "physics"
+
+
+WORLDS: tuple[str, ...] = ("physics", "model")
+"""What a run drives in (``HouseRun.world``)."""
+
+
+def make_house_world(kind: str, scene: Scene, house: HouseConfig, seed: int) -> HouseWorld:
+    """The world of a run: ``"physics"`` (``HouseWorld``) or ``"model"`` (``HouseModelWorld``
+    with the cubicle where the scene has it); ``seed`` draws the sources of scenes without any.
+
+    Raises:
+        FurnitureError: an unknown kind.
+    """
+    if kind == "physics":
+        return HouseWorld(scene, house, event_instance=seed)
+    if kind == "model":
+        fixed = ModelConfig(cubicle=CubicleDraws(randomize=False))
+        return HouseModelWorld(scene, house, seed, fixed)
+    raise FurnitureError(f"unknown world {kind!r} (choose {', '.join(WORLDS)})")
 
 
 def run_house(run: HouseRun) -> dict[str, Any]:
     """Runs ``run`` and returns its row: the run's settings and ``run_fields``."""
     scene = load_scene(run.scene, cubicle_pose=run.pose)
-    world = HouseWorld(scene, run.house, event_instance=run.seed)
+    world = make_house_world(run.world, scene, run.house, run.seed)
     policy = None if run.policy is None else Path(run.policy)
     agent = GoalTally(make_house_agent(run.agent, world, seed=run.seed, policy=policy), world)
     with contextlib.ExitStack() as stack:
@@ -100,6 +123,7 @@ def run_house(run: HouseRun) -> dict[str, Any]:
         )
     return {
         "agent": run.agent,
+        "world": run.world,
         "pose": None if run.pose is None else list(run.pose),
         "seed": run.seed,
         "recording": run.record,
@@ -123,6 +147,7 @@ class FurnitureGrid:
         house: the house settings (the cell size must be the policy's).
         record: record every run, not only the figure's.
         command: the command line.
+        world: what every run drives in (``WORLDS``; physics by default).
     """
 
     scene: str
@@ -136,6 +161,7 @@ class FurnitureGrid:
     house: HouseConfig = field(default_factory=HouseConfig)
     record: bool = False
     command: str = ""
+    world: str = "physics"
 
     def __post_init__(self) -> None:
         for name in ("poses", "agents", "seeds"):
@@ -175,6 +201,7 @@ class FurnitureGrid:
                             if record
                             else None,
                             command=self.command,
+                            world=self.world,
                         )
                     )
         return runs

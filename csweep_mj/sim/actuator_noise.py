@@ -75,6 +75,13 @@ class ActuatorNoise:
             self._error = self._sigma * self._rng.standard_normal(2)
         return stop_remaining_m
 
+    def drive_error(self) -> float:
+        """The drive's mean wheel-speed error in units of its spread, ``N(0, 1)`` as drawn by
+        ``start_drive`` (0 without wheel noise): ``(e_left + e_right) / (sigma * sqrt(2))``."""
+        if self._sigma == 0:
+            return 0.0
+        return float(self._error.sum() / (self._sigma * math.sqrt(2.0)))
+
     def wheel_factors(self) -> tuple[float, float]:
         """The factors on the (left, right) commanded wheel speeds for the next control period."""
         if self._sigma == 0:

@@ -250,6 +250,10 @@ class HouseWorld(SweepEnv):
         self.costmap_version = -1
         """Counts re-rasterisations (agents rebuild what they derived from the costmap)."""
         self._rebuild_maps()
+        rows, cols = np.mgrid[0:height, 0:width]
+        res, (ox, oy) = self.costmap.resolution_m, self.costmap.origin_xy_m
+        self._cell_xy_m = np.stack([ox + (cols + 0.5) * res, oy + (rows + 0.5) * res])
+        """(2, H, W) the world x and y of every cell's centre."""
 
     # -- maps ---------------------------------------------------------------------------------
 
@@ -264,6 +268,11 @@ class HouseWorld(SweepEnv):
         )
         free = (~self._inflated).astype(np.uint8)
         _, self._components = cv2.connectedComponents(free, connectivity=4)
+        sizes = np.bincount(self._components.ravel())
+        sizes[0] = 0  # label 0 is the inflated obstacles
+        self._start_cells = np.flatnonzero(self._components.ravel() == int(np.argmax(sizes)))
+        """Cells a seeded start is drawn from: the largest free component (not a pocket that the
+        inflated costmap cuts off, where the robot could reach nothing)."""
         self._set_obstacles(self.costmap.grid)
         if self._furniture_rasterizer is not None:
             furniture = self._furniture_rasterizer.rasterize(self.scene.data).grid
@@ -379,6 +388,22 @@ class HouseWorld(SweepEnv):
         k = int(np.argmin((rows - row) ** 2 + (cols - col) ** 2))
         return int(rows[k]) * self.grid_shape[1] + int(cols[k])
 
+    def event_rate_map(self) -> np.ndarray:
+        """(H*W,) float32: the share of the sources' total rate that a robot waiting at each
+        cell would see, the sources within ``detection_radius_m`` of the cell's centre summed
+        (after ``reset``).
+
+        What the simulator knows and an agent never sees: the target of a training's
+        auxiliary head (beyond the paper, ``r_learning``), never an observation.
+        """
+        rates = np.array([loc.rate_per_s for loc in self.locations])
+        seen = np.zeros(self.grid_shape)
+        radius = self.config.detection_radius_m
+        for (x_m, y_m), rate in zip(self._location_xy, rates, strict=True):
+            near = np.hypot(self._cell_xy_m[0] - x_m, self._cell_xy_m[1] - y_m) <= radius
+            seen += rate * near
+        return (seen / rates.sum()).astype(np.float32).ravel()
+
     def move_cubicle(self, pose: Pose2D | tuple[float, float, float]) -> None:
         """Moves the cubicle (and its sources) between runs, and re-rasterises the costmap."""
         set_cubicle_pose(self.scene, pose)
@@ -429,7 +454,8 @@ class HouseWorld(SweepEnv):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Starts a run: the robot at rest on a seeded free cell (or ``options["start_xy_m"]``).
+        """Starts a run: the robot at rest on a seeded cell of the largest free component (or at
+        ``options["start_xy_m"]``).
 
         Options:
             start_xy_m: (x, y) start position; it must lie on a reachable free cell.
@@ -438,9 +464,6 @@ class HouseWorld(SweepEnv):
         """
         super().reset(seed=seed)
         options = options or {}
-        data, model = self.scene.data, self.scene.model
-        mujoco.mj_resetData(model, data)
-        mujoco.mj_kinematics(model, data)
         free = np.flatnonzero(~self._inflated.ravel())
         width = self.grid_shape[1]
         if "start_xy_m" in options:
@@ -453,13 +476,12 @@ class HouseWorld(SweepEnv):
         else:
             start = options.get("start_cell")
             if start is None:
-                start = int(self.np_random.choice(free))
+                start = int(self.np_random.choice(self._start_cells))
             elif self._inflated.ravel()[int(start)]:
                 raise HouseError(f"start cell {start} is not free")
             x_m, y_m = self.costmap.cell_to_world(*divmod(int(start), width))
         yaw = float(self.np_random.uniform(-math.pi, math.pi))
-        self.scene.robot.place(data, x_m, y_m, yaw)
-        mujoco.mj_forward(model, data)
+        self._place_robot(x_m, y_m, yaw)
         self._last_xy = (x_m, y_m)
         self._reset_sweep(float(options.get("time_limit_s", math.inf)))
         spec, self.locations, self._location_xy = self._event_locations()
@@ -532,6 +554,15 @@ class HouseWorld(SweepEnv):
 
     # -- driving ------------------------------------------------------------------------------
 
+    def planned_path(self, goal: int) -> np.ndarray:
+        """(m, 2) the smoothed waypoints in metres that a step to ``goal`` would drive from
+        where the robot stands (as ``step`` plans them).
+
+        Raises:
+            NoPathError: the goal cannot be reached.
+        """
+        return self._plan(self._planning_cell(), int(goal))
+
     def _plan(self, start: int, goal: int) -> np.ndarray:
         """(m, 2) smoothed waypoints in metres from the robot to ``goal``.
 
@@ -553,6 +584,7 @@ class HouseWorld(SweepEnv):
         return np.vstack([(x_m, y_m), xy])
 
     def _drive(self, start: int, goal: int, detected: list[int]) -> str:
+        """Plans to ``goal`` and follows the path (a one-second wait when there is none)."""
         try:
             waypoints = self._plan(start, goal)
         except NoPathError:
@@ -560,6 +592,19 @@ class HouseWorld(SweepEnv):
         if self.observer is not None:
             goal_xy = self.costmap.cell_to_world(*divmod(goal, self.grid_shape[1]))
             self.observer.on_decision(self.time_s, goal, goal_xy, waypoints)
+        return self._follow(waypoints, detected)
+
+    # -- how the robot moves (physics here; ``csweep_mj.sim.house_model`` overrides these) ---
+
+    def _place_robot(self, x_m: float, y_m: float, yaw_rad: float) -> None:
+        """Puts the robot at rest at a pose, the simulation reset around it."""
+        data, model = self.scene.data, self.scene.model
+        mujoco.mj_resetData(model, data)
+        self.scene.robot.place(data, x_m, y_m, yaw_rad)
+        mujoco.mj_forward(model, data)
+
+    def _follow(self, waypoints: np.ndarray, detected: list[int]) -> str:
+        """Drives the (m, 2) waypoints under physics with pure pursuit; returns the status."""
         segment_m = np.linalg.norm(np.diff(waypoints, axis=0), axis=1)
         # Path length from each waypoint to the end (for the stall check).
         to_end_m = np.concatenate([np.cumsum(segment_m[::-1])[::-1], [0.0]]).tolist()

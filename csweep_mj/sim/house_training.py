@@ -5,6 +5,10 @@ trainers build and rebuild it from plain values. ``replay_from_data`` turns a da
 (``csweep_mj.sim.house_data``) into a replay buffer, and ``train_house`` runs Deep R-learning
 off-policy on it (``csweep_mj.agents.offline``), evaluating the greedy policy under physics with
 the cubicle at each pose the data saw.
+
+A policy trained online in the house model instead (``csweep_mj.sim.house_model``, by the
+trainer of every world, ``csweep_mj.agents.trainer``) is checked under physics at the end by
+``check_under_physics``.
 """
 
 from __future__ import annotations
@@ -44,6 +48,10 @@ class HouseWorldSpec:
         """A fresh world."""
         scene = load_scene(self.scene, cubicle_pose=self.cubicle)
         return HouseWorld(scene, self.house, event_instance=self.event_instance)
+
+    def make_eval_worlds(self) -> list[HouseWorld]:
+        """The world of the greedy evaluations: one like the training world."""
+        return [self.make()]
 
     def details(self, world: HouseWorld) -> dict[str, Any]:
         """How the world was built, for the policy metadata."""
@@ -165,3 +173,60 @@ def train_house(
         conservative_weight=conservative_weight,
         online_explore=online_explore,
     ).run()
+
+
+@dataclass(frozen=True)
+class PhysicsCheck:
+    """The kept weights of a model training, run under physics at one cubicle pose.
+
+    Attributes:
+        pose: the cubicle's pose ``(x_m, y_m, yaw_rad)``.
+        dps: detections per second of the run.
+        detections: each source's detections, by name.
+        decisions: decisions of the run.
+        distance_m: distance driven.
+    """
+
+    pose: tuple[float, float, float]
+    dps: float
+    detections: dict[str, int]
+    decisions: int
+    distance_m: float
+
+
+def check_under_physics(
+    policy_path: str | Path, spec: Any, duration_s: float, seed: int = 0
+) -> list[PhysicsCheck]:
+    """Runs a policy trained in the house model (``spec``, a ``HouseModelSpec``) under physics
+    at each of its evaluation poses, for ``duration_s`` from ``seed``'s start, and writes the
+    results into the policy's metadata (``world_details["physics_check"]``).
+
+    Returns:
+        One result per evaluation pose.
+    """
+    from dataclasses import asdict, replace
+
+    from csweep_mj.agents.checkpoint import load_policy, save_policy
+    from csweep_mj.agents.dps_max import DpsMaxAgent
+    from csweep_mj.core.evaluation import evaluate
+    from csweep_mj.sim.house_measures import source_results
+
+    policy = load_policy(policy_path)
+    checks = []
+    for pose in spec.eval_poses:
+        world = HouseWorld(load_scene(spec.scene, cubicle_pose=pose), spec.house)
+        measure = evaluate(
+            world, DpsMaxAgent.from_policy(world, policy), seed=seed, steps_s=duration_s
+        )
+        checks.append(
+            PhysicsCheck(
+                pose=tuple(float(v) for v in pose),
+                dps=measure.dps,
+                detections={s["name"]: s["detections"] for s in source_results(world)},
+                decisions=measure.decisions,
+                distance_m=float(world.distance_m),
+            )
+        )
+    details = {**policy.metadata.world_details, "physics_check": [asdict(c) for c in checks]}
+    save_policy(policy_path, policy.params, replace(policy.metadata, world_details=details))
+    return checks

@@ -49,6 +49,8 @@ CUBICLE_XML = ASSETS_DIR / "cubicle" / "cubicle.xml"
 CUBICLE_BODY = "cubicle"
 CUBICLE_PREFIX = "cubicle/"
 ROBOT_START_SITE = "robot_start"
+CUBICLE_REGION_SITE = "cubicle_region"
+"""A box site, axis-aligned: where a randomised cubicle may stand (``Scene.cubicle_region_m``)."""
 EVENT_SOURCE_PREFIX = "event_source"
 PERIOD_SUFFIX = "/period_s"
 RATE_SUFFIX = "/rate_per_s"
@@ -161,6 +163,8 @@ class Scene:
         config: the configuration it was composed with.
         source_declarations: the event sources the file declares, in site order.
         mjcf_xml: the composed model as one self-contained MJCF document (for recordings).
+        cubicle_region_m: where a randomised cubicle may stand (its whole footprint inside):
+            the box site ``cubicle_region`` when the file declares one, else the floor.
     """
 
     path: Path
@@ -175,6 +179,7 @@ class Scene:
     config: SceneConfig
     source_declarations: tuple[EventSourceDeclaration, ...]
     mjcf_xml: str = ""
+    cubicle_region_m: FloorExtent | None = None
 
 
 def scene_files() -> list[Path]:
@@ -259,6 +264,7 @@ def load_scene(
         config=config,
         source_declarations=_source_declarations(model, data, cubicle_id, path),
         mjcf_xml=mjcf_xml,
+        cubicle_region_m=_cubicle_region(model, data, path) or extent,
     )
     _check_robot_start(scene, start)
     if scene.cubicle_body_id is not None:
@@ -283,7 +289,9 @@ def cubicle_pose(scene: Scene) -> Pose2D | None:
     return Pose2D(float(x_m), float(y_m), yaw_of_quat(scene.data.mocap_quat[mocap_id]))
 
 
-def set_cubicle_pose(scene: Scene, pose: Pose2D | tuple[float, float, float]) -> None:
+def set_cubicle_pose(
+    scene: Scene, pose: Pose2D | tuple[float, float, float], *, ignore_robot: bool = False
+) -> None:
     """Move the cubicle (and the sources on it) to ``pose``, keeping it there across resets.
 
     The new pose is checked first: on failure the cubicle stays where it was.
@@ -291,6 +299,8 @@ def set_cubicle_pose(scene: Scene, pose: Pose2D | tuple[float, float, float]) ->
     Args:
         scene: a scene with a cubicle.
         pose: ``(x_m, y_m, yaw_rad)`` of the cubicle's origin (the centre of its footprint).
+        ignore_robot: do not check the cubicle against the robot's body (a world that places
+            its robot after the cubicle, away from it: ``csweep_mj.sim.house_model``).
 
     Raises:
         SceneError: the scene has no cubicle, or at ``pose`` the cubicle would lie outside the
@@ -310,7 +320,7 @@ def set_cubicle_pose(scene: Scene, pose: Pose2D | tuple[float, float, float]) ->
     data.mocap_pos[mocap_id] = [pose.x_m, pose.y_m, old_pos[2]]
     data.mocap_quat[mocap_id] = _quat_of_yaw(pose.yaw_rad)
     mujoco.mj_kinematics(model, data)
-    problem = _cubicle_problem(scene)
+    problem = _cubicle_problem(scene, ignore_robot=ignore_robot)
     if problem is not None:
         data.mocap_pos[mocap_id] = old_pos
         data.mocap_quat[mocap_id] = old_quat
@@ -499,6 +509,26 @@ def _start_pose(
     return Pose2D(x_m, y_m, float(start_yaw_rad or 0.0))
 
 
+def _cubicle_region(model: mujoco.MjModel, data: mujoco.MjData, path: Path) -> FloorExtent | None:
+    """The ``cubicle_region`` box site's extent on the floor, or None when there is none.
+
+    Raises:
+        SceneError: the site is not a box, or is turned about the vertical.
+    """
+    site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, CUBICLE_REGION_SITE)
+    if site_id < 0:
+        return None
+    if model.site_type[site_id] != mujoco.mjtGeom.mjGEOM_BOX:
+        raise SceneError(f"{path.name}: site {CUBICLE_REGION_SITE!r} must be a box")
+    xmat = data.site_xmat[site_id].reshape(3, 3)
+    if not np.allclose(np.abs(xmat[:2, :2]), np.eye(2), atol=1e-6):
+        raise SceneError(f"{path.name}: site {CUBICLE_REGION_SITE!r} must be axis-aligned")
+    (x_m, y_m), (half_x, half_y) = data.site_xpos[site_id, :2], model.site_size[site_id, :2]
+    return FloorExtent(
+        float(x_m - half_x), float(x_m + half_x), float(y_m - half_y), float(y_m + half_y)
+    )
+
+
 def _free_spot_near_centre(
     model: mujoco.MjModel, data: mujoco.MjData, extent: FloorExtent
 ) -> tuple[float, float]:
@@ -588,7 +618,7 @@ def _first_overlap(scene: Scene, geoms_a: np.ndarray, geoms_b: np.ndarray) -> in
     return None
 
 
-def _cubicle_problem(scene: Scene) -> str | None:
+def _cubicle_problem(scene: Scene, *, ignore_robot: bool = False) -> str | None:
     """Why the cubicle cannot stand where it is now (kinematics up to date), or None."""
     extent, tol = scene.floor_extent_m, scene.config.overlap_tolerance_m
     lo, hi = _world_aabbs(scene.model, scene.data, scene.cubicle_geom_ids)
@@ -602,7 +632,8 @@ def _cubicle_problem(scene: Scene) -> str | None:
     wall = _first_overlap(scene, scene.cubicle_geom_ids, scene.static_geom_ids)
     if wall is not None:
         return f"overlaps the static geom {geom_label(scene.model, wall)!r}"
-    if _first_overlap(scene, scene.cubicle_geom_ids, _robot_collision_geoms(scene)) is not None:
+    robot = _robot_collision_geoms(scene)
+    if not ignore_robot and _first_overlap(scene, scene.cubicle_geom_ids, robot) is not None:
         return "overlaps the robot"
     return None
 
