@@ -456,21 +456,25 @@ def _house_config(args: argparse.Namespace) -> Any:
 
     resolution_m = args.resolution_m
     furniture_channel = args.furniture_channel
+    wait_action = True
     policy = getattr(args, "policy", None)
-    if policy is not None and (resolution_m is None or not furniture_channel):
+    if policy is not None:
         from csweep_mj.agents.checkpoint import load_policy
 
-        trained_in = load_policy(policy).metadata.world
+        metadata = load_policy(policy).metadata
+        trained_in = metadata.world
         resolution_m = resolution_m or trained_in.resolution_m
         furniture_channel = furniture_channel or (
             trained_in.world_kind == HouseWorld.world_kind
             and trained_in.channels == FURNITURE_CHANNEL + 1
         )
+        wait_action = metadata.world_details.get("house", {}).get("wait_action", True) is True
     costmap = CostmapConfig(resolution_m=resolution_m or CostmapConfig().resolution_m)
     return HouseConfig(
         wheel_speed_noise=args.wheel_noise,
         stop_midway_prob=args.stop_prob,
         furniture_channel=furniture_channel,
+        wait_action=wait_action,
         costmap=costmap,
     )
 
@@ -772,6 +776,7 @@ _MODEL_ONLY_FLAGS = (
     "wheel_noise",
     "stop_prob",
     "furniture_channel",
+    "no_wait",
     "network",
     "branches",
     "aux_weight",
@@ -839,6 +844,7 @@ def _train_in_model(args: argparse.Namespace) -> int:
         wheel_speed_noise=args.wheel_noise or 0.0,
         stop_midway_prob=args.stop_prob or 0.0,
         furniture_channel=bool(args.furniture_channel),
+        wait_action=not args.no_wait,
         costmap=CostmapConfig(resolution_m=args.resolution_m or MODEL_RESOLUTION_M),
     )
     draws = CubicleDraws(exclude_poses=tuple(args.exclude_poses or ()))
@@ -1504,8 +1510,28 @@ def build_parser() -> argparse.ArgumentParser:
     model.add_argument(
         "--resolution-m", type=_positive_float, default=None, help="cell size in m (default 0.4)"
     )
-    model.add_argument("--wheel-noise", type=_unit_fraction, default=None, metavar="FRAC")
-    model.add_argument("--stop-prob", type=_unit_fraction, default=None, metavar="P")
+    model.add_argument(
+        "--wheel-noise",
+        type=_unit_fraction,
+        default=None,
+        metavar="FRAC",
+        help="relative std of each wheel's speed (default 0; the furniture tables use 0.1)",
+    )
+    model.add_argument(
+        "--stop-prob",
+        type=_unit_fraction,
+        default=None,
+        metavar="P",
+        help="chance per drive of stopping midway (default 0; the furniture tables use 0.05)",
+    )
+    model.add_argument(
+        "--no-wait",
+        action="store_const",
+        const=True,
+        default=None,
+        help="leave the robot's own cell (a one-second wait) out of the goals: every decision "
+        "drives (policies trained so keep it off wherever they run)",
+    )
     model.add_argument(
         "--furniture-channel",
         action="store_const",

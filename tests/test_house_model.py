@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from csweep_mj.experiments.furniture import FurnitureGrid
 from csweep_mj.sim.costmap import CostmapConfig
 from csweep_mj.sim.house_env import HouseConfig, HouseError, HouseWorld
 from csweep_mj.sim.house_model import (
@@ -146,6 +147,36 @@ def test_with_the_layout_fixed_the_model_starts_where_physics_does() -> None:
     assert np.array_equal(info_m["action_mask"], info_p["action_mask"])
 
 
+@pytest.mark.parametrize("kind", ["physics", "model"])
+def test_without_the_wait_action_the_own_cell_is_no_goal_and_every_decision_drives(kind) -> None:
+    def make(config: HouseConfig) -> HouseWorld:
+        return HouseWorld(load_scene(ROOM), config) if kind == "physics" else model_world(config)
+
+    world = make(replace(COARSE, wait_action=False))
+    _, info = world.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(8):
+        assert not info["action_mask"][world.robot_cell]
+        assert info["action_mask"].sum() == world.goal_mask().sum() > 0
+        valid = np.flatnonzero(info["action_mask"])
+        _, _, _, _, info = world.step(int(valid[rng.integers(valid.size)]))
+        assert info["status"] != "waited"
+    # With it (the default) the own cell is a goal: a one-second wait.
+    world = make(COARSE)
+    world.reset(seed=0)
+    _, _, _, _, info = world.step(world.robot_cell)
+    assert info["status"] == "waited" and info["duration_s"] == 1.0
+
+
+def test_the_furniture_baselines_keep_the_papers_action_set() -> None:
+    grid = FurnitureGrid(
+        str(ROOM), ((1.0, 1.0, 0.0),), ("dps-max", "adt-greedy"), (0,), 60, "out",
+        policy="p.pt", house=replace(COARSE, wait_action=False),
+    )
+    houses = {run.agent: run.house for run in grid.runs()}
+    assert not houses["dps-max"].wait_action and houses["adt-greedy"].wait_action
+
+
 def test_the_rate_map_is_each_sources_share_within_the_detection_radius() -> None:
     world = model_world(randomize=False)
     world.reset(seed=0)
@@ -223,6 +254,14 @@ def test_the_trainer_trains_in_the_model_with_branches_and_the_auxiliary_head(tm
     details = policy.metadata.world_details
     assert details["eval_poses"] == [[1.0, 1.0, 0.0]]
     assert details["model"]["cubicle"]["exclude_poses"] == [[1.0, 1.0, 0.0]]
+    # The furniture table calls a held-out pose unseen, and one the draws allowed seen.
+    grid = FurnitureGrid(
+        config.world.scene, ((1.0, 1.0, 0.0),), ("dps-max",), (0,), 60, str(tmp_path / "f"),
+        policy=str(whole.policy_path),
+    )
+    seen = grid.seen_in_training()
+    assert not seen((1.0, 1.0, 0.0)) and not seen((1.5, 1.0, math.radians(10)))
+    assert seen((1.0, 1.0, math.radians(90))) and seen((-2.0, 1.0, 0.0))
     # Killed after its first evaluation, the same command ends where the unbroken run did.
     with pytest.raises(KeyboardInterrupt):
         train(config, tmp_path / "broken.pt", progress=KillAfter(1))

@@ -20,7 +20,7 @@ import contextlib
 import json
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -171,16 +171,32 @@ class FurnitureGrid:
             raise FurnitureError("agent dps-max needs --policy")
 
     def trained_poses(self) -> list[Pose]:
-        """The cubicle poses of the policy's training data (none without a policy)."""
+        """The cubicle poses of the policy's training data (none without a policy, or for a
+        policy trained in the house model, whose poses were drawn)."""
         if self.policy is None:
             return []
         details = load_policy(self.policy).metadata.world_details
         poses = details.get("data", {}).get("cubicle_poses", [])
         return [tuple(float(v) for v in pose) for pose in poses]  # type: ignore[misc]
 
+    def seen_in_training(self) -> Callable[[Pose], bool]:
+        """Whether the policy's training saw a pose: one of its data's poses (``trained_poses``)
+        or, for a policy trained in the house model, a pose its draws did not exclude (the
+        held-out evaluation and ``--exclude-poses`` poses are unseen; the others lay in the
+        range the cubicle was drawn from)."""
+        if self.policy is not None:
+            details = load_policy(self.policy).metadata.world_details
+            if "model" in details:
+                draws = ModelConfig.from_dict(details["model"]).cubicle
+                return lambda pose: not draws.excludes(pose)
+        trained = self.trained_poses()
+        return lambda pose: is_trained_pose(pose, trained)
+
     def runs(self) -> list[HouseRun]:
         """The grid's runs, pose-major, then agent, then seed."""
         out = Path(self.out_dir)
+        # The baselines keep the paper's action set whatever the policy's (``wait_action``).
+        baseline_house = replace(self.house, wait_action=True)
         runs = []
         for i, pose in enumerate(self.poses):
             for agent in self.agents:
@@ -196,7 +212,7 @@ class FurnitureGrid:
                             duration_s=self.duration_s,
                             warmup_s=self.warmup_s,
                             policy=self.policy if agent == "dps-max" else None,
-                            house=self.house,
+                            house=self.house if agent == "dps-max" else baseline_house,
                             record=str(out / "runs" / f"pose{i}_{agent}_seed{seed}.mcap")
                             if record
                             else None,
@@ -246,7 +262,7 @@ def pose_label(pose: Pose) -> str:
 def summarise(grid: FurnitureGrid, rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """One summary per pose x agent: medians over seeds of DPS, ADT, distance, failures and
     ``goals_near_cubicle``, and per source the mean detections."""
-    trained = grid.trained_poses()
+    seen = grid.seen_in_training()
     out = []
     for i, pose in enumerate(grid.poses):
         for agent in grid.agents:
@@ -261,7 +277,7 @@ def summarise(grid: FurnitureGrid, rows: Sequence[dict[str, Any]]) -> list[dict[
                 {
                     "pose_index": i,
                     "pose": list(pose),
-                    "seen_in_training": is_trained_pose(pose, trained),
+                    "seen_in_training": seen(pose),
                     "agent": agent,
                     "seeds": [r["seed"] for r in mine],
                     "dps": median("dps"),
@@ -297,7 +313,9 @@ def markdown_table(grid: FurnitureGrid, summary: Sequence[dict[str, Any]]) -> st
         "failures",
     ]
     lines = [
-        f"Scene `{Path(grid.scene).name}`, {grid.duration_s:g} s measured per run"
+        f"Scene `{Path(grid.scene).name}`"
+        + (" in the house model (no physics)" if grid.world == "model" else "")
+        + f", {grid.duration_s:g} s measured per run"
         f" after {grid.warmup_s:g} s of warm-up, seeds {', '.join(map(str, grid.seeds))};"
         " medians over seeds (detections: means).",
         "",
@@ -332,7 +350,7 @@ def figure4(grid: FurnitureGrid, rows: Sequence[dict[str, Any]], panel_px: int =
     config = RenderConfig(
         width_px=panel_px, height_px=panel_px, style=OverlayStyle(path_rgb=(0, 0, 0))
     )
-    trained = grid.trained_poses()
+    seen_in_training = grid.seen_in_training()
     panels = []
     for pose in grid.poses:
         row = next(
@@ -342,7 +360,7 @@ def figure4(grid: FurnitureGrid, rows: Sequence[dict[str, Any]], panel_px: int =
             and r["seed"] == grid.seeds[0]
             and _same(r["pose"], pose)
         )
-        seen = "seen in training" if is_trained_pose(pose, trained) else "not seen in training"
+        seen = "seen in training" if seen_in_training(pose) else "not seen in training"
         title = f"{grid.agents[0]}, cubicle {pose_label(pose)}, {seen}"
         panels.append(
             render_recording(read_recording(row["recording"]), config=config, title=title)

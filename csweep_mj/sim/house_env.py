@@ -121,6 +121,11 @@ class HouseConfig:
         furniture_channel: beyond the paper, a fourth observation channel (``FURNITURE_CHANNEL``)
             marking the movable cubicle's cells, 1 where it blocks, as a semantic map that tells
             furniture from walls would (the paper's state has the costmap only).
+        wait_action: the robot's own cell is a valid goal, a one-second wait (the paper's
+            action set: any free cell). False (beyond the paper) leaves it out, so every
+            decision drives: a wait's target bootstraps from its own state one second older,
+            where an overestimate feeds itself, and a greedy policy can wait out of every
+            source's sight for ever.
         costmap: costmap settings (resolution, height band, inflation).
         pursuit: controller settings (the wheel geometry is replaced by the robot's own).
     """
@@ -137,6 +142,7 @@ class HouseConfig:
     stop_midway_prob: float = 0.0
     bound: int | None = 1
     drawn_events: str = "periodic"
+    wait_action: bool = True
     furniture_channel: bool = False
     costmap: CostmapConfig = field(default_factory=CostmapConfig)
     pursuit: PursuitConfig = field(default_factory=PursuitConfig)
@@ -186,7 +192,8 @@ class HouseWorld(SweepEnv):
     Gazebo actions are: the same drive takes varying time, and some stop midway (drawn from a
     generator derived from the reset seed, so a seed still fixes the run).
     Valid goals (``info["action_mask"]``) are the free cells of the inflated costmap reachable
-    from the robot; another goal, or the robot's own cell, waits one second.
+    from the robot (less its own with ``wait_action`` off); another goal, or the robot's own
+    cell, waits one second.
 
     ## Observation
     ``Box(0, 1, (3, H, W), float32)``: the costmap (the cubicle where it is now), the robot's
@@ -333,11 +340,11 @@ class HouseWorld(SweepEnv):
     @property
     def free_cells(self) -> np.ndarray:
         """(n,) flat indices of the valid goals now: free inflated cells reachable by the robot."""
-        return np.flatnonzero(self._reachable_mask().ravel())
+        return np.flatnonzero(self._valid_goals())
 
     def goal_mask(self) -> np.ndarray:
         """(H*W,) bool: the valid goals now (as ``info["action_mask"]``)."""
-        return self._reachable_mask().ravel()
+        return self._valid_goals()
 
     def inflated_costmap(self) -> np.ndarray:
         """(H, W) bool: obstacles grown by the robot's radius (what the planner avoids)."""
@@ -372,6 +379,13 @@ class HouseWorld(SweepEnv):
         """Flat costmap index of the cell holding world point ``(x_m, y_m)``."""
         row, col = self.costmap.world_to_cell(x_m, y_m)
         return row * self.grid_shape[1] + col
+
+    def _valid_goals(self) -> np.ndarray:
+        """(H*W,) bool: the reachable free cells, less the robot's own without ``wait_action``."""
+        mask = self._reachable_mask().ravel()
+        if not self.config.wait_action:
+            mask[self._planning_cell()] = False
+        return mask
 
     def _reachable_mask(self) -> np.ndarray:
         """(H, W) bool: free inflated cells connected to the robot's (planning) cell."""
@@ -503,7 +517,7 @@ class HouseWorld(SweepEnv):
         self.failures = 0
         self.collisions = 0
         self._colliding = False
-        self._mask = self._reachable_mask().ravel()
+        self._mask = self._valid_goals()
         if self.observer is not None:
             self.observer.on_reset(self)
         self._sight_cells, self._sight_times_s = [], []
@@ -528,7 +542,7 @@ class HouseWorld(SweepEnv):
             status = self._drive(start, goal, detected)
         duration = self.time_s - t0
         reward = self._end_decision(len(detected))
-        self._mask = self._reachable_mask().ravel()
+        self._mask = self._valid_goals()
         truncated = self._truncated()
         info = self._info(duration, detected, t0, invalid=invalid, status=status)
         if self.observer is not None:
