@@ -448,27 +448,23 @@ def _add_house_config_args(p: argparse.ArgumentParser) -> None:
 
 
 def _house_config(args: argparse.Namespace) -> Any:
-    """The ``HouseConfig`` of ``_add_house_config_args``'s flags; the cell size and the
-    furniture channel default to the policy's (``args.policy``, when the command has one) so
-    that a policy fits its world."""
+    """The ``HouseConfig`` of ``_add_house_config_args``'s flags; the cell size, the furniture
+    channel and the wait action follow the policy's (``args.policy``, when the command has one)
+    so that a policy fits its world."""
     from csweep_mj.sim.costmap import CostmapConfig
-    from csweep_mj.sim.house_env import FURNITURE_CHANNEL, HouseConfig, HouseWorld
+    from csweep_mj.sim.house_env import HouseConfig
 
     resolution_m = args.resolution_m
     furniture_channel = args.furniture_channel
     wait_action = True
     policy = getattr(args, "policy", None)
     if policy is not None:
-        from csweep_mj.agents.checkpoint import load_policy
+        from csweep_mj.sim.house_agents import PolicyHouse
 
-        metadata = load_policy(policy).metadata
-        trained_in = metadata.world
-        resolution_m = resolution_m or trained_in.resolution_m
-        furniture_channel = furniture_channel or (
-            trained_in.world_kind == HouseWorld.world_kind
-            and trained_in.channels == FURNITURE_CHANNEL + 1
-        )
-        wait_action = metadata.world_details.get("house", {}).get("wait_action", True) is True
+        trained = PolicyHouse.of(policy)
+        resolution_m = resolution_m or trained.resolution_m
+        furniture_channel = furniture_channel or trained.furniture_channel
+        wait_action = trained.wait_action
     costmap = CostmapConfig(resolution_m=resolution_m or CostmapConfig().resolution_m)
     return HouseConfig(
         wheel_speed_noise=args.wheel_noise,

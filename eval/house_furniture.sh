@@ -1,5 +1,5 @@
 #!/bin/sh
-# Regenerates the four furniture experiments of eval/house_furniture.md: every pose x agent x
+# Regenerates the five furniture experiments of eval/house_furniture.md: every pose x agent x
 # seed, 1,200 s per run from the start (the paper's metrics: no warm-up), actuator noise on
 # except in the last. Run from the repository root: sh eval/house_furniture.sh
 set -eu
@@ -18,6 +18,10 @@ $CSWEEP house furniture --scene assets/scenes/house_default.xml \
     --policy policies/house/house_dependent.pt \
     "--poses=-7.5,7.5,0;-11,11,0;-4,4,180;-11,4,-90;-4,11,90" $COMMON $NOISE \
     --out-dir $OUT/house_dependent
+$CSWEEP house furniture --scene assets/scenes/house_fixed_sources.xml \
+    --policy policies/house/house_independent.pt \
+    "--poses=-7.5,7.5,0;-11,11,0;-4,4,180;-11,4,-90;-4,11,90" $COMMON $NOISE \
+    --out-dir $OUT/house_independent
 $CSWEEP house furniture --scene assets/scenes/empty_room_cubicle.xml \
     --policy policies/house/empty_room_dependent.pt "$ROOM" $COMMON \
     --out-dir $OUT/empty_room_dependent_noise_off

@@ -15,13 +15,15 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from csweep_mj.agents.checkpoint import atomic_write, load_policy
+from csweep_mj.agents.checkpoint import atomic_write
 from csweep_mj.experiments.furniture import HouseRun, pose_label, run_house
 from csweep_mj.sim.costmap import CostmapConfig
+from csweep_mj.sim.house_agents import PolicyHouse
 from csweep_mj.sim.house_env import HouseConfig
 
 
@@ -47,9 +49,12 @@ def main() -> None:
     args = parser.parse_args()
     agents = [a for a in args.agents.split(",") if a]
     resolution = args.resolution_m
+    wait_action = True
     if args.policy is not None:
         agents.insert(0, "dps-max")
-        resolution = resolution or load_policy(args.policy).metadata.world.resolution_m
+        trained = PolicyHouse.of(args.policy)
+        resolution = resolution or trained.resolution_m
+        wait_action = trained.wait_action
     house = HouseConfig(
         wheel_speed_noise=0.1,
         stop_midway_prob=0.05,
@@ -68,7 +73,9 @@ def main() -> None:
                             seed=seed,
                             duration_s=args.duration_s,
                             policy=args.policy if agent == "dps-max" else None,
-                            house=house,
+                            house=house
+                            if agent != "dps-max"
+                            else replace(house, wait_action=wait_action),
                             world=world,
                         )
                     )

@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from csweep_mj.experiments.furniture import FurnitureGrid
 from csweep_mj.sim.costmap import CostmapConfig
+from csweep_mj.sim.house_agents import PolicyHouse
 from csweep_mj.sim.house_env import HouseConfig, HouseError, HouseWorld
 from csweep_mj.sim.house_model import (
     CubicleDraws,
@@ -214,7 +215,8 @@ def _model_config(**overrides):
 
     from csweep_mj.agents.trainer import RLearningConfig
 
-    spec = HouseModelSpec(scene=str(ROOM), house=COARSE, eval_poses=((1.0, 1.0, 0.0),))
+    house = replace(COARSE, wait_action=False)
+    spec = HouseModelSpec(scene=str(ROOM), house=house, eval_poses=((1.0, 1.0, 0.0),))
     settings_ = dict(
         world=spec,
         network="unet-aux",
@@ -254,6 +256,8 @@ def test_the_trainer_trains_in_the_model_with_branches_and_the_auxiliary_head(tm
     details = policy.metadata.world_details
     assert details["eval_poses"] == [[1.0, 1.0, 0.0]]
     assert details["model"]["cubicle"]["exclude_poses"] == [[1.0, 1.0, 0.0]]
+    # The house it runs in keeps the cell and the action set it was trained with.
+    assert PolicyHouse.of(whole.policy_path) == PolicyHouse(0.4, False, False)
     # The furniture table calls a held-out pose unseen, and one the draws allowed seen.
     grid = FurnitureGrid(
         config.world.scene, ((1.0, 1.0, 0.0),), ("dps-max",), (0,), 60, str(tmp_path / "f"),

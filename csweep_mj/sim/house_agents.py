@@ -2,11 +2,40 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 from csweep_mj.agents import BASELINES, Agent, make_agent
+from csweep_mj.agents.checkpoint import load_policy
 from csweep_mj.sim.decision_grid import CoarseAgent
-from csweep_mj.sim.house_env import HouseWorld
+from csweep_mj.sim.house_env import FURNITURE_CHANNEL, HouseWorld
+
+
+@dataclass(frozen=True)
+class PolicyHouse:
+    """The house settings a house policy was trained with, that the house must keep for it.
+
+    Attributes:
+        resolution_m: the costmap's cell.
+        furniture_channel: the fourth observation channel (beyond the paper).
+        wait_action: whether the robot's own cell was a goal (``HouseConfig.wait_action``).
+    """
+
+    resolution_m: float
+    furniture_channel: bool
+    wait_action: bool
+
+    @classmethod
+    def of(cls, policy: Path | str) -> PolicyHouse:
+        """The settings of the policy file ``policy`` (``CheckpointError`` when unreadable)."""
+        metadata = load_policy(policy).metadata
+        world = metadata.world
+        return cls(
+            resolution_m=world.resolution_m,
+            furniture_channel=world.world_kind == HouseWorld.world_kind
+            and world.channels == FURNITURE_CHANNEL + 1,
+            wait_action=metadata.world_details.get("house", {}).get("wait_action", True) is True,
+        )
 
 
 def make_house_agent(name: str, world: HouseWorld, seed: int, policy: Path | None = None) -> Agent:
