@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch
 
 from csweep_mj.agents.errors import RLearningError
 from csweep_mj.agents.replay import ReplayBuffer
@@ -85,3 +86,36 @@ def test_a_buffer_with_rate_maps_takes_one_with_every_state_and_others_none() ->
         ReplayBuffer(5, SHAPE, 3, rate_maps=True).begin(state(0), FREE)
     with pytest.raises(RLearningError, match="rate maps"):
         ReplayBuffer(5, SHAPE, 3).begin(state(0), FREE, np.zeros(CELLS))
+
+
+def test_masks_without_the_robots_own_cell_share_one_static_part_and_round_trip() -> None:
+    buffer = ReplayBuffer(20, SHAPE, 3)
+    masks = []
+    for robot in range(6):
+        mask = FREE.copy()
+        mask[robot] = False  # a world without the wait action
+        masks.append(mask)
+    buffer.begin(state(0), masks[0])
+    for robot in range(1, 6):
+        buffer.add(robot, 0.0, 0.0, 1.0, state(robot), masks[robot])
+    assert len(buffer._static_keys) == 1
+    batch = buffer.sample(np.random.default_rng(0), 40)
+    for obs, free, next_obs, next_free in zip(
+        batch.obs, batch.free, batch.next_obs, batch.next_free, strict=True
+    ):
+        assert np.array_equal(free, masks[int(np.argmax(obs[1]))])
+        assert np.array_equal(next_free, masks[int(np.argmax(next_obs[1]))])
+    # A resume state of before the robot cell's own flag derives it from its static masks.
+    plain = ReplayBuffer(20, SHAPE, 3)
+    plain.begin(state(0), masks[0])
+    plain.add(1, 0.0, 0.0, 1.0, state(1), FREE)
+    saved = plain.state_dict()
+    # As the old store held them: each state's own mask, one static part per mask.
+    saved["static_free"] = torch.from_numpy(np.stack([masks[0], FREE]))
+    saved["static_obstacles"] = torch.zeros((2, CELLS))
+    saved["static_id"][1] = 1
+    del saved["robot_free"]
+    restored = ReplayBuffer(20, SHAPE, 3)
+    restored.load_state_dict(saved)
+    batch = restored.sample(np.random.default_rng(1), 10)
+    assert np.array_equal(batch.free[0], masks[0]) and np.array_equal(batch.next_free[0], FREE)

@@ -75,6 +75,7 @@ HOUSE_POLICIES = {
     "empty_room_dependent": "empty_room_cubicle.xml",
     "empty_room_independent": "empty_room_fixed_sources.xml",
     "house_dependent": "house_default.xml",
+    "house_independent": "house_fixed_sources.xml",
 }
 
 
@@ -82,22 +83,36 @@ HOUSE_POLICIES = {
 def test_every_house_policy_has_a_card_with_its_commands_and_fits_its_scene_only(name):
     from csweep_mj.agents.checkpoint import check_fits
     from csweep_mj.paths import SCENES_DIR
+    from csweep_mj.sim.costmap import CostmapConfig
+    from csweep_mj.sim.house_agents import PolicyHouse
     from csweep_mj.sim.house_data import read_data
-    from csweep_mj.sim.house_env import HouseWorld
+    from csweep_mj.sim.house_env import HouseConfig, HouseWorld
     from csweep_mj.sim.scene import load_scene
 
     policy = POLICIES_DIR / "house" / f"{name}.pt"
     card = policy.with_suffix(".md").read_text()
-    for command in ("csweep house collect", "csweep house train", "csweep house furniture"):
-        assert command in card, command
     metadata = load_policy(policy).metadata
-    shown = " ".join(card.replace("\\\n", " ").replace(".venv/bin/", "").split())
+    in_model = "model" in metadata.world_details
+    commands = ["csweep house train", "csweep house furniture"]
+    commands += ["--world model"] if in_model else ["csweep house collect"]
+    for command in commands:
+        assert command in card, command
+    shown = card.replace("\\\n", " ").replace(".venv/bin/", "").replace('"', "")
+    shown = " ".join(shown.split())
     assert metadata.command.startswith("csweep house train") and metadata.command in shown
     assert metadata.world_details["scene"] == HOUSE_POLICIES[name]
-    # the data it was trained on is shipped beside it, and is the data the policy names
-    data = read_data(POLICIES_DIR / "house" / "data" / f"{name}.npz")
-    assert metadata.world_details["data"]["file"] == f"{name}.npz"
-    house = data.house_config
+    if in_model:
+        trained = PolicyHouse.of(policy)
+        house = HouseConfig(
+            wheel_speed_noise=metadata.world_details["house"]["wheel_speed_noise"],
+            wait_action=trained.wait_action,
+            costmap=CostmapConfig(resolution_m=trained.resolution_m),
+        )
+    else:
+        # the data it was trained on is shipped beside it, and is the data the policy names
+        data = read_data(POLICIES_DIR / "house" / "data" / f"{name}.npz")
+        assert metadata.world_details["data"]["file"] == f"{name}.npz"
+        house = data.house_config
     assert house.actuator_noise  # trained with noisy drives on
     moved = (-11.0, 4.0, -1.5) if name.startswith("house") else (0.5, -0.5, 1.0)
     scene = load_scene(SCENES_DIR / HOUSE_POLICIES[name], cubicle_pose=moved)

@@ -142,6 +142,10 @@ class ReplayBuffer:
         self._dynamic = np.zeros((self.obs_capacity, channels - 2, n_cells), dtype=dtype)
         self._static_id = np.zeros(self.obs_capacity, dtype=np.int32)
         self._robot = np.zeros(self.obs_capacity, dtype=np.int32)
+        self._robot_free = np.ones(self.obs_capacity, dtype=bool)
+        """Whether each state's robot cell was a valid action: the static mask holds that cell
+        as valid, so a mask that leaves out the robot's own cell (a world without the wait
+        action) needs no static part per robot cell."""
         self._obs_id = np.zeros(capacity, dtype=np.int64)
         self._next_id = np.zeros(capacity, dtype=np.int64)
         self._action = np.zeros(capacity, dtype=np.int64)
@@ -226,6 +230,7 @@ class ReplayBuffer:
         buffer._robot[:n_states] = robot
         buffer._static_obstacles = np.ascontiguousarray(static_obstacles, dtype=np.float32)
         buffer._static_free = np.ascontiguousarray(static_free, dtype=bool)
+        buffer._robot_free[:n_states] = buffer._static_free[static_id, robot]
         buffer._index_static()
         for name, values in (
             ("obs_id", obs_id),
@@ -248,6 +253,15 @@ class ReplayBuffer:
     def _arrays(self) -> tuple[str, ...]:
         """The arrays of the buffer's state (``state_dict``)."""
         return _BUFFER_ARRAYS + (() if self._static_rate is None else ("static_rate",))
+
+    def _derive_robot_free(self, slots: np.ndarray) -> None:
+        """Sets the robot cell's validity of the states in ``slots`` from their static masks
+        (a buffer state of before ``robot_free``, whose static masks are each state's own)."""
+        if len(self._static_free) == 0:
+            return
+        slots = slots % self.obs_capacity
+        static = self._static_id[slots]
+        self._robot_free[slots] = self._static_free[static, self._robot[slots]]
 
     def _index_static(self) -> None:
         """Rebuilds the lookup of static parts (obstacle grid, mask, rate map) by their bytes."""
@@ -281,7 +295,7 @@ class ReplayBuffer:
         suffix = {
             name: torch.from_numpy(getattr(self, f"_{name}")[start:end].copy())
             for names, start, end in (
-                (("dynamic", "static_id", "robot"), n_obs, self._n_obs),
+                (_STATE_ARRAYS, n_obs, self._n_obs),
                 (_TRANSITION_ARRAYS, n_transitions, self._n_transitions),
             )
             for name in names
@@ -313,16 +327,21 @@ class ReplayBuffer:
         if n_obs + added_obs > self.obs_capacity or n_transitions + added > self.capacity:
             raise RLearningError("the resume state's replay data does not fit the buffer")
         for names, start, count in (
-            (("dynamic", "static_id", "robot"), n_obs, added_obs),
+            (_STATE_ARRAYS, n_obs, added_obs),
             (_TRANSITION_ARRAYS, n_transitions, added),
         ):
             for name in names:
-                getattr(self, f"_{name}")[start : start + count] = state[name].numpy()
+                if name in state:
+                    getattr(self, f"_{name}")[start : start + count] = state[name].numpy()
+                elif name != "robot_free":
+                    raise RLearningError(f"the resume state's replay data has no {name}")
         for name in self._arrays:
             if name in _STATIC_STORE:
                 if name not in state:
                     raise RLearningError(f"the resume state's replay data has no {name}")
                 setattr(self, f"_{name}", state[name].numpy().copy())
+        if "robot_free" not in state:
+            self._derive_robot_free(np.arange(n_obs, n_obs + added_obs))
         self._index_static()
         self._n_obs, self._n_transitions = n_obs + added_obs, n_transitions + added
         self._current = current
@@ -408,7 +427,9 @@ class ReplayBuffer:
         if robot[robot_cell] != 1.0 or np.count_nonzero(robot) != 1:
             raise RLearningError("the robot channel of an observation is not one-hot")
         obstacles = np.ascontiguousarray(obs[OBSTACLE_CHANNEL], dtype=np.float32).ravel()
-        free = np.asarray(free, dtype=bool).ravel()
+        free = np.array(free, dtype=bool).ravel()
+        robot_free = bool(free[robot_cell])
+        free[robot_cell] = True
         if (rate_map is None) != (self._static_rate is None):
             raise RLearningError("a buffer with rate maps takes one with every state, others none")
         if rate_map is not None:
@@ -431,6 +452,7 @@ class ReplayBuffer:
         slot = obs_id % self.obs_capacity
         self._static_id[slot] = static_id
         self._robot[slot] = robot_cell
+        self._robot_free[slot] = robot_free
         self._dynamic[slot] = obs[2:].reshape(self.channels - 2, -1)
         self._n_obs += 1
         # Drop the transitions whose state was in the slot just overwritten.
@@ -478,6 +500,7 @@ class ReplayBuffer:
             flat[np.arange(n), 1, self._robot[slots]] = 1.0
             flat[:, 2:] = self._dynamic[slots].reshape(n, self.channels - 2, cells)
         self._take(self._static_free, static, free_out)
+        free_out[np.arange(n), self._robot[slots]] = self._robot_free[slots]
 
     @staticmethod
     def _take(values: np.ndarray, rows: np.ndarray, out: np.ndarray) -> None:
@@ -539,6 +562,8 @@ class ReplayBuffer:
             RLearningError: the state does not fit this buffer.
         """
         for name in self._arrays:
+            if name == "robot_free" and name not in state:
+                continue  # a file of before: derived from its static masks below
             if name not in state:
                 raise RLearningError(f"resume state's replay buffer has no {name}")
             array = state[name].numpy()
@@ -560,6 +585,8 @@ class ReplayBuffer:
             or not np.all((self._robot >= 0) & (self._robot < n_cells))
         ):
             raise RLearningError("resume state's replay buffer is inconsistent")
+        if "robot_free" not in state:
+            self._derive_robot_free(np.arange(self.obs_capacity))
         self._index_static()
         self._n_obs, self._n_transitions, self._tail, self._current = (
             int(v) for v in state["counters"].tolist()
@@ -578,6 +605,8 @@ def _doubled(rows: np.ndarray) -> np.ndarray:
     return out
 
 
+_STATE_ARRAYS = ("dynamic", "static_id", "robot", "robot_free")
+"""The arrays of the states (rows: observation slots)."""
 _STATIC_STORE = ("static_obstacles", "static_free", "static_rate")
 """The arrays of the store of distinct static parts (rows: distinct maps, not states)."""
 _TRANSITION_ARRAYS = ("obs_id", "next_id", "action", "reward", "detections", "duration")
@@ -586,6 +615,7 @@ _BUFFER_ARRAYS = (
     "dynamic",
     "static_id",
     "robot",
+    "robot_free",
     "obs_id",
     "next_id",
     "action",
