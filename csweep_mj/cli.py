@@ -825,10 +825,27 @@ def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+def _house_train_config(args: argparse.Namespace, spec: Any, **extra: Any) -> Any:
+    """The ``RLearningConfig`` of ``house train`` in the world ``spec``, with ``extra``'s
+    fields too."""
+    from csweep_mj.agents.trainer import RLearningConfig
+
+    return RLearningConfig(
+        world=spec,
+        reward=args.reward,
+        rho_rule=args.rho_rule,
+        seed=args.seed,
+        device=args.device,
+        replay_dtype="float16",
+        **_train_overrides(args),
+        **extra,
+    )
+
+
 def _train_in_model(args: argparse.Namespace) -> int:
     """``house train --world model``: the trainer of every world, in the house model."""
     from csweep_mj.agents.progress import ConsoleProgress
-    from csweep_mj.agents.trainer import RLearningConfig, train
+    from csweep_mj.agents.trainer import train
     from csweep_mj.sim.costmap import CostmapConfig
     from csweep_mj.sim.house_env import HouseConfig
     from csweep_mj.sim.house_model import CubicleDraws, HouseModelSpec, ModelConfig
@@ -861,16 +878,7 @@ def _train_in_model(args: argparse.Namespace) -> int:
         )
         if value is not None
     }
-    config = RLearningConfig(
-        world=spec,
-        reward=args.reward,
-        rho_rule=args.rho_rule,
-        seed=args.seed,
-        device=args.device,
-        replay_dtype="float16",
-        **_train_overrides(args),
-        **extra,
-    )
+    config = _house_train_config(args, spec, **extra)
     progress = ConsoleProgress()
     try:
         command = " ".join(["csweep", *sys.argv[1:]])
@@ -903,23 +911,13 @@ reachable (at 0.5 m the inflated costmap closes its doors); 75 x 75 cells."""
 def _train_from_data(args: argparse.Namespace) -> int:
     """``house train --world data``: off-policy from route data (the paper's)."""
     from csweep_mj.agents.progress import ConsoleProgress
-    from csweep_mj.agents.trainer import RLearningConfig
     from csweep_mj.sim.house_data import read_data
     from csweep_mj.sim.house_training import HouseWorldSpec, train_house
 
     data = read_data(args.data)
     scene = args.scene if args.scene is not None else Path(data.meta["scene"])
     spec = HouseWorldSpec(scene=str(scene), house=data.house_config)
-    overrides = _train_overrides(args)
-    config = RLearningConfig(
-        world=spec,
-        reward=args.reward,
-        rho_rule=args.rho_rule,
-        seed=args.seed,
-        device=args.device,
-        replay_dtype="float16",
-        **overrides,
-    )
+    config = _house_train_config(args, spec)
     progress = ConsoleProgress()
     try:
         result = train_house(

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -350,15 +350,7 @@ class _Instance:
         else:
             action = greedy_action
         obs, reward, _, _, info = self.world.step(action)
-        self.buffer.add(
-            action,
-            reward,
-            info["detections"],
-            info["duration_s"],
-            obs,
-            info["action_mask"],
-            self.rate_map(),
-        )
+        self.store(self.buffer.add, action, reward, obs, info)
         self.obs, self.info = obs, info
         self.segment_step += 1
         if self.segment_step == self.config.decisions_per_reset:
@@ -371,16 +363,27 @@ class _Instance:
         state = self.world.snapshot()
         for goal in valid[self.rng.integers(valid.size, size=n_goals)]:
             obs, reward, _, _, info = self.world.step(int(goal))
-            self.buffer.add_branch(
-                int(goal),
-                reward,
-                info["detections"],
-                info["duration_s"],
-                obs,
-                info["action_mask"],
-                self.rate_map(),
-            )
+            self.store(self.buffer.add_branch, int(goal), reward, obs, info)
             self.world.restore(state)
+
+    def store(
+        self,
+        add: Callable[..., None],
+        action: int,
+        reward: float,
+        obs: np.ndarray,
+        info: dict[str, Any],
+    ) -> None:
+        """Stores a step's outcome with ``add`` (the buffer's ``add`` or ``add_branch``)."""
+        add(
+            action,
+            reward,
+            info["detections"],
+            info["duration_s"],
+            obs,
+            info["action_mask"],
+            self.rate_map(),
+        )
 
     def rate_map(self) -> np.ndarray | None:
         """The world's rate map now where the training has an auxiliary loss, else None."""
