@@ -359,6 +359,16 @@ def test_empty_room_sources_follow_the_cubicle_only_when_declared_on_it():
         ),
         (
             '<site name="event_source_a"/>',
+            '<numeric name="event_source_a/period_s" data="2.5"/>',
+            "must be a whole number of seconds",
+        ),
+        (
+            '<site name="event_source_a"/>',
+            '<numeric name="event_source_a/period_s" data="1e-9"/>',
+            "must be a whole number of seconds",
+        ),
+        (
+            '<site name="event_source_a"/>',
             '<numeric name="event_source_a/period_s" data="5"/>'
             '<numeric name="event_source_b/period_s" data="5"/>',
             "numeric 'event_source_b/period_s' names no event_source site",

@@ -453,7 +453,7 @@ class HouseWorld(SweepEnv):
                 )
             cell = self.cell_of(x_m, y_m)
             if source.period_s is not None:
-                period = max(1, round(source.period_s))
+                period = int(source.period_s)  # a whole number of seconds (the scene's check)
                 locations.append(EventLocation(cell=cell, rate_per_s=1.0 / period, period_s=period))
             else:
                 rate = float(source.rate_per_s)

@@ -673,6 +673,11 @@ def _source_declarations(
             )
         period_s = _positive_numeric(model, numerics.pop(name + PERIOD_SUFFIX, None), path)
         rate_per_s = _positive_numeric(model, numerics.pop(name + RATE_SUFFIX, None), path)
+        if period_s is not None and (period_s < 1 or period_s != round(period_s)):
+            raise SceneError(
+                f"{path.name}: numeric '{name}{PERIOD_SUFFIX}' must be a whole number of seconds "
+                f"(events fall on the clock's seconds), got {period_s:g}"
+            )
         if (period_s is None) == (rate_per_s is None):
             raise SceneError(
                 f"{path.name}: event source {name!r} needs exactly one of the numerics "
