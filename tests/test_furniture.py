@@ -76,6 +76,12 @@ def test_a_grid_without_what_it_needs_is_refused() -> None:
         FurnitureGrid(SCENE, POSES, ("dps-max",), (0,), 60, "out")
     with pytest.raises(FurnitureError, match="poses"):
         FurnitureGrid(SCENE, (), ("coverage",), (0,), 60, "out")
+    with pytest.raises(FurnitureError, match="which --agents does not name"):
+        FurnitureGrid(SCENE, POSES, ("adt-greedy",), (0,), 60, "out", policy="p.pt")
+    with pytest.raises(FurnitureError, match="seeds repeat"):
+        FurnitureGrid(SCENE, POSES, ("coverage",), (0, 0), 60, "out")
+    with pytest.raises(FurnitureError, match="agents repeat"):
+        FurnitureGrid(SCENE, POSES, ("coverage", "coverage"), (0,), 60, "out")
 
 
 def test_workers_give_the_rows_one_process_gives_in_the_grid_order(tmp_path: Path) -> None:

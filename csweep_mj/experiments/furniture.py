@@ -169,6 +169,12 @@ class FurnitureGrid:
                 raise FurnitureError(f"the grid needs at least one of its {name}")
         if "dps-max" in self.agents and self.policy is None:
             raise FurnitureError("agent dps-max needs --policy")
+        if self.policy is not None and "dps-max" not in self.agents:
+            raise FurnitureError("--policy is for agent dps-max, which --agents does not name")
+        for name in ("poses", "agents", "seeds"):
+            values = getattr(self, name)
+            if len(set(values)) != len(values):
+                raise FurnitureError(f"the grid's {name} repeat one another: {list(values)}")
 
     def trained_poses(self) -> list[Pose]:
         """The cubicle poses of the policy's training data (none without a policy, or for a
