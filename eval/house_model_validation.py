@@ -15,13 +15,12 @@ from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from csweep_mj.agents.checkpoint import atomic_write
-from csweep_mj.experiments.furniture import HouseRun, pose_label, run_house
+from csweep_mj.experiments.furniture import HouseRun, agent_house, pose_label, run_house
 from csweep_mj.sim.costmap import CostmapConfig
 from csweep_mj.sim.house_agents import PolicyHouse
 from csweep_mj.sim.house_env import HouseConfig
@@ -58,6 +57,7 @@ def main() -> None:
     house = HouseConfig(
         wheel_speed_noise=0.1,
         stop_midway_prob=0.05,
+        wait_action=wait_action,
         costmap=CostmapConfig(resolution_m=resolution or CostmapConfig().resolution_m),
     )
     rows = []
@@ -73,9 +73,7 @@ def main() -> None:
                             seed=seed,
                             duration_s=args.duration_s,
                             policy=args.policy if agent == "dps-max" else None,
-                            house=house
-                            if agent != "dps-max"
-                            else replace(house, wait_action=wait_action),
+                            house=agent_house(agent, house),
                             world=world,
                         )
                     )

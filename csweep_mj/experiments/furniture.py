@@ -84,6 +84,12 @@ WORLDS: tuple[str, ...] = ("physics", "model")
 """What a run drives in (``HouseRun.world``)."""
 
 
+def agent_house(agent: str, house: HouseConfig) -> HouseConfig:
+    """The house settings of ``agent``'s run: ``house`` for dps-max (its policy's), and for a
+    baseline the same with the paper's action set, whatever the policy's ``wait_action``."""
+    return house if agent == "dps-max" else replace(house, wait_action=True)
+
+
 def make_house_world(kind: str, scene: Scene, house: HouseConfig, seed: int) -> HouseWorld:
     """The world of a run: ``"physics"`` (``HouseWorld``) or ``"model"`` (``HouseModelWorld``
     with the cubicle where the scene has it); ``seed`` draws the sources of scenes without any.
@@ -201,8 +207,6 @@ class FurnitureGrid:
     def runs(self) -> list[HouseRun]:
         """The grid's runs, pose-major, then agent, then seed."""
         out = Path(self.out_dir)
-        # The baselines keep the paper's action set whatever the policy's (``wait_action``).
-        baseline_house = replace(self.house, wait_action=True)
         runs = []
         for i, pose in enumerate(self.poses):
             for agent in self.agents:
@@ -218,7 +222,7 @@ class FurnitureGrid:
                             duration_s=self.duration_s,
                             warmup_s=self.warmup_s,
                             policy=self.policy if agent == "dps-max" else None,
-                            house=self.house if agent == "dps-max" else baseline_house,
+                            house=agent_house(agent, self.house),
                             record=str(out / "runs" / f"pose{i}_{agent}_seed{seed}.mcap")
                             if record
                             else None,
