@@ -780,6 +780,7 @@ _MODEL_ONLY_FLAGS = (
     "exclude_poses",
     "buffer_size",
     "epsilon_decay_steps",
+    "eval_same_starts",
     "physics_check_s",
 )
 _DATA_ONLY_FLAGS = ("data", "online_steps", "online_epsilon", "conservative_weight")
@@ -875,6 +876,7 @@ def _train_in_model(args: argparse.Namespace) -> int:
             ("aux_weight", args.aux_weight),
             ("buffer_size", args.buffer_size),
             ("epsilon_decay_steps", args.epsilon_decay_steps),
+            ("eval_same_starts", args.eval_same_starts),
         )
         if value is not None
     }
@@ -1572,6 +1574,14 @@ def build_parser() -> argparse.ArgumentParser:
         type=_non_negative_int,
         default=None,
         help="steps of epsilon's decay from 1 to its end (default 50,000)",
+    )
+    model.add_argument(
+        "--eval-same-starts",
+        action="store_const",
+        const=True,
+        default=None,
+        help="every evaluation from the same seeds (starts and events), so that evaluations "
+        "differ by the weights alone",
     )
     model.add_argument(
         "--physics-check-s",

@@ -590,6 +590,23 @@ def test_a_killed_run_resumes_and_ends_bit_for_bit_like_an_unbroken_run(tmp_path
         train(dataclasses.replace(config, seed=9), tmp_path / "again.pt")
 
 
+def test_evaluations_from_the_same_starts_differ_by_the_weights_alone(tmp_path):
+    from csweep_mj.agents.trainer import _EVAL_STREAM, _derive_seed
+
+    settings_ = dict(max_steps=750, rho_step=1e-4)
+    for same in (False, True):
+        config = _tiny_config(tmp_path, eval_same_starts=same, **settings_)
+        result = train(config, tmp_path / f"{same}.pt")
+        index = [e.step for e in result.evaluations].index(result.best_step)
+        seed = _derive_seed(config.seed, _EVAL_STREAM, 0 if same else index)
+        world = config.world.make_eval_worlds()[0]
+        kept = DpsMaxAgent.from_policy(world, load_policy(result.policy_path))
+        assert index > 0 and result.best_dps > 0
+        assert evaluate(world, kept, seed=seed, steps_s=config.eval_duration_s).dps == (
+            result.best_dps
+        )
+
+
 class _Wrapped:
     """A gridworld behind the world interface only (not a ``GridWorld``), as the house is."""
 

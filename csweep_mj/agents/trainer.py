@@ -115,6 +115,9 @@ class RLearningConfig:
         eval_interval_steps: training steps between greedy evaluations (paper: 20,000).
         eval_duration_s: simulated seconds of one evaluation run (a random start each time);
             2,000 s spans the 10-50 s event periods dozens of times.
+        eval_same_starts: beyond the paper: every evaluation runs from the same seeds (the same
+            starts and event draws), so that two evaluations differ by the weights alone, not
+            by the draw (False: a new seed each time, the paper's random starts).
         patience: evaluations without a DPS improvement before stopping (paper: 10).
         max_steps: cap on training steps: training ends at the first evaluation at or after it
             (the paper's runs stopped near 400,000).
@@ -159,6 +162,7 @@ class RLearningConfig:
     decisions_per_reset: int = 50
     eval_interval_steps: int = 20_000
     eval_duration_s: float = 2_000.0
+    eval_same_starts: bool = False
     patience: int = 10
     max_steps: int = 2_000_000
     seed: int = 0
@@ -680,7 +684,8 @@ class GroupTrainer:
         for k, inst in enumerate(self.members):
             params = self.net.params.detach()[k : k + 1]
             agent = DpsMaxAgent(self.net, params)
-            seed = _derive_seed(inst.config.seed, _EVAL_STREAM, len(inst.evaluations))
+            index = 0 if cfg.eval_same_starts else len(inst.evaluations)
+            seed = _derive_seed(inst.config.seed, _EVAL_STREAM, index)
             dps = float(
                 np.mean(
                     [
