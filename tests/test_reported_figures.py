@@ -1,0 +1,49 @@
+"""The figures that the reports quote are the figures of the results they name."""
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+GRID_COMPARE = ROOT / "eval" / "grid_compare"
+COLUMNS = (
+    "dps_diff_pct.adt-greedy",
+    "adt_diff_pct.adt-greedy",
+    "dps_diff_pct.adt-greedy-total",
+    "adt_diff_pct.adt-greedy-total",
+)
+
+
+def _summary_rows() -> list[tuple[str, str, list[str]]]:
+    """(experiment, table file, its four quoted figures) of the grid comparisons' summary."""
+    rows = []
+    for line in (GRID_COMPARE / "README.md").read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        table = re.fullmatch(r"`([\w.-]+\.md)`", cells[1]) if len(cells) == 7 else None
+        if table:
+            rows.append((cells[0], table.group(1), [c.strip("*") for c in cells[2:6]]))
+    return rows
+
+
+def _quoted(summary: dict) -> str:
+    """A result's mean (and spread over instances) as the report writes it."""
+    if summary["std"] is None:
+        return f"{summary['mean']:+.1f}%"
+    return f"{summary['mean']:+.1f} +- {summary['std']:.1f}%"
+
+
+def test_the_summary_quotes_every_comparison_table():
+    tables = {row[1] for row in _summary_rows()}
+    assert tables == {p.with_suffix(".md").name for p in GRID_COMPARE.glob("*.json")}
+
+
+@pytest.mark.parametrize("experiment, table, figures", _summary_rows())
+def test_each_summary_row_quotes_its_own_results(experiment, table, figures):
+    result = json.loads((GRID_COMPARE / table).with_suffix(".json").read_text())
+    assert figures == [_quoted(result["overall"][column]) for column in COLUMNS]
+    if "person" in experiment:  # the row says which policy it is: with the channel or without
+        person_channel = result["comparison"]["world"]["person_channel"]
+        assert ("with the channel" in experiment) == person_channel
+        assert ("no person channel" in experiment) == (not person_channel)
