@@ -379,6 +379,14 @@ def test_every_cubicle_pose_is_checked_before_the_drive_starts(tmp_path: Path) -
     assert not out.exists()
 
 
+def test_the_step_cap_holds_below_an_evaluation_interval_in_both_phases(
+    tiny_data: Path, tmp_path: Path
+) -> None:
+    config = replace(_short_training(), eval_interval_steps=100, decisions_per_reset=25)
+    result = train_house(read_data(tiny_data), config, tmp_path / "p.pt", online_steps=75)
+    assert result.steps == 125 and [e.step for e in result.evaluations] == [50, 100, 125]
+
+
 def test_online_continuation_drives_stores_and_resumes_bit_for_bit(
     tiny_data: Path, tmp_path: Path
 ) -> None:

@@ -434,6 +434,7 @@ def test_replay_buffer_refuses_misuse():
     [
         ({"reward": "dps"}, "unknown reward mode"),
         ({"eval_interval_steps": 1_025}, "multiple of"),
+        ({"max_steps": 2_010}, "max_steps .2010. must be a multiple of"),
         ({"epsilon_end": 1.5}, r"\[0, 1\]"),
         ({"learning_starts": 8}, "at least the batch size"),
         ({"batch_size": 0}, "batch_size must be at least 1"),
@@ -588,6 +589,14 @@ def test_a_killed_run_resumes_and_ends_bit_for_bit_like_an_unbroken_run(tmp_path
         train(config, tmp_path / "again.pt", progress=KillAfter(1))
     with pytest.raises(RLearningError, match="another training command"):
         train(dataclasses.replace(config, seed=9), tmp_path / "again.pt")
+
+
+def test_max_steps_is_the_cap_even_below_an_evaluation_interval(tmp_path):
+    config = _tiny_config(tmp_path, eval_interval_steps=500, max_steps=300, patience=10)
+    result = train(config, tmp_path / "capped.pt")
+    assert result.steps == 300 and [e.step for e in result.evaluations] == [300]
+    longer = train(dataclasses.replace(config, max_steps=700), tmp_path / "longer.pt")
+    assert [e.step for e in longer.evaluations] == [500, 700] and longer.steps == 700
 
 
 def test_evaluations_from_the_same_starts_differ_by_the_weights_alone(tmp_path):

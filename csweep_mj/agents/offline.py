@@ -247,6 +247,7 @@ class OfflineTrainer:
             last = (time.perf_counter(), self.step)
             while not finished:
                 next_eval = (self.step // cfg.eval_interval_steps + 1) * cfg.eval_interval_steps
+                next_eval = min(next_eval, self._phase_end_step())  # a cap is an evaluation
                 while self.step < next_eval:
                     if self.online_from_step is None:
                         self.update()
@@ -283,9 +284,15 @@ class OfflineTrainer:
         """Whether the patience rule ended training (an online phase runs all its steps)."""
         return self.online_from_step is None and self.evals_since_best >= self.config.patience
 
+    def _phase_end_step(self) -> int:
+        """The step at which the current phase ends at the latest (its cap)."""
+        if self.online_from_step is not None:
+            return self.online_from_step + self.online_steps
+        return self.config.max_steps
+
     def _finished(self) -> bool:
         if self.online_from_step is not None:
-            return self.step >= self.online_from_step + self.online_steps
+            return self.step >= self._phase_end_step()
         return self.evals_since_best >= self.config.patience or self.step >= self.config.max_steps
 
     def greedy_dps(self, evaluation: int) -> float:

@@ -119,8 +119,8 @@ class RLearningConfig:
             starts and event draws), so that two evaluations differ by the weights alone, not
             by the draw (False: a new seed each time, the paper's random starts).
         patience: evaluations without a DPS improvement before stopping (paper: 10).
-        max_steps: cap on training steps: training ends at the first evaluation at or after it
-            (the paper's runs stopped near 400,000).
+        max_steps: cap on training steps: training ends there, with a last evaluation at it (a
+            multiple of ``decisions_per_reset``; the paper's runs stopped near 400,000).
         seed: seed of everything random in training (initial weights, exploration, resets).
         device: torch device ("cpu", "cuda", "cuda:1", ...).
         threads: CPU threads (the network's compiled passes, or torch's, see
@@ -229,12 +229,13 @@ class RLearningConfig:
             raise RLearningError(
                 f"epsilon_decay_steps must be >= 0, got {self.epsilon_decay_steps}"
             )
-        if self.eval_interval_steps % self.decisions_per_reset:
-            raise RLearningError(
-                f"eval_interval_steps ({self.eval_interval_steps}) must be a multiple of "
-                f"decisions_per_reset ({self.decisions_per_reset}) so that the training state "
-                "is saved between runs"
-            )
+        for name in ("eval_interval_steps", "max_steps"):
+            if getattr(self, name) % self.decisions_per_reset:
+                raise RLearningError(
+                    f"{name} ({getattr(self, name)}) must be a multiple of decisions_per_reset "
+                    f"({self.decisions_per_reset}) so that the training state is saved between "
+                    "runs"
+                )
 
     def epsilon(self, step: int) -> float:
         """Exploration probability at training step ``step`` (linear decay, then constant)."""
@@ -640,6 +641,7 @@ class GroupTrainer:
             last_time, last_step = time.perf_counter(), self.step
             while self.members:
                 next_eval = (self.step // cfg.eval_interval_steps + 1) * cfg.eval_interval_steps
+                next_eval = min(next_eval, cfg.max_steps)  # the cap is the last evaluation
                 while self.step < next_eval:
                     chunk = min(
                         cfg.report_every_steps - self.step % cfg.report_every_steps,
