@@ -4,6 +4,7 @@ import dataclasses
 import io
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -597,6 +598,21 @@ def test_max_steps_is_the_cap_even_below_an_evaluation_interval(tmp_path):
     assert result.steps == 300 and [e.step for e in result.evaluations] == [300]
     longer = train(dataclasses.replace(config, max_steps=700), tmp_path / "longer.pt")
     assert [e.step for e in longer.evaluations] == [500, 700] and longer.steps == 700
+
+
+def test_a_diverged_training_stops_at_the_next_report_and_never_marks_its_policy_finished(
+    tmp_path,
+):
+    config = _tiny_config(tmp_path, learning_rate=1e9, eval_interval_steps=250, max_steps=1_000)
+    policy = tmp_path / "diverged.pt"
+    with pytest.raises(RLearningError, match="diverged by step") as raised:
+        train(config, policy)
+    step = int(re.search(r"step ([\d,]+)", str(raised.value)).group(1).replace(",", ""))
+    assert config.learning_starts < step < config.max_steps
+    assert step % config.report_every_steps == 0 or step % config.eval_interval_steps == 0
+    if policy.exists():  # an evaluation before the divergence kept finite weights
+        kept = load_policy(policy)
+        assert not kept.metadata.finished and bool(torch.isfinite(kept.params).all())
 
 
 def test_evaluations_from_the_same_starts_differ_by_the_weights_alone(tmp_path):

@@ -61,7 +61,13 @@ from csweep_mj.agents.qnet import QNet
 from csweep_mj.agents.r_learning import r_learning_update
 from csweep_mj.agents.replay import ReplayBatch, ReplayBuffer, TensorBatch
 from csweep_mj.agents.resume import read_resume_file
-from csweep_mj.agents.trainer import Evaluation, RLearningConfig, TrainResult, policy_metadata
+from csweep_mj.agents.trainer import (
+    Evaluation,
+    RLearningConfig,
+    TrainResult,
+    check_finite,
+    policy_metadata,
+)
 from csweep_mj.core.evaluation import evaluate
 
 ONLINE_EXPLORE: tuple[str, ...] = ("free", "data")
@@ -254,7 +260,9 @@ class OfflineTrainer:
                     else:
                         self.online_step()
                     if self.step % cfg.report_every_steps == 0 and self.step < next_eval:
+                        check_finite(self.net.params, self.rho, self.step)
                         last = self._report(last, evaluated=False)
+                check_finite(self.net.params, self.rho, self.step)
                 self._evaluate()
                 finished = self._finished()
                 if finished and self.online_from_step is None and self.online_steps > 0:

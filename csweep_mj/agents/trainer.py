@@ -249,6 +249,26 @@ class RLearningConfig:
         return replace(self, world=None, seed=0)
 
 
+def check_finite(params: Tensor, rho: Tensor, step: int) -> None:
+    """Stops a training whose weights or rho have left the finite numbers.
+
+    Args:
+        params: (K, P) the members' weights.
+        rho: (K,) their average-reward estimates.
+        step: the training step reached, for the message.
+
+    Raises:
+        RLearningError: some weight or rho is NaN or infinite.
+    """
+    finite = torch.isfinite(params.detach().flatten(1)).all(dim=1) & torch.isfinite(rho)
+    if not bool(finite.all()):
+        raise RLearningError(
+            f"training diverged by step {step:,}: weights or rho are NaN or infinite (a lower "
+            "--learning-rate may help); the policy file keeps its last finite evaluation and "
+            "is not marked finished"
+        )
+
+
 def _derive_seed(seed: int, stream: int, index: int) -> int:
     """A 32-bit seed for item ``index`` of random stream ``stream`` of ``seed``."""
     return int(np.random.SeedSequence([seed, stream, index]).generate_state(1)[0])
@@ -569,6 +589,7 @@ class GroupTrainer:
                 self._step()
         for inst in self.members:
             inst.steps = self.step
+        check_finite(self.net.params, self.rho, self.step)
 
     def _step(self) -> None:
         """One training step, one thing at a time: line 7's draw, lines 5-6, lines 8-15."""
