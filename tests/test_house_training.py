@@ -288,6 +288,38 @@ def test_a_damaged_data_file_is_refused(tiny_data: Path, tmp_path: Path) -> None
         read_data(tmp_path / "missing.npz")
 
 
+def _set_entry(name: str, index: int, value: float):
+    def edit(arrays: dict) -> None:
+        arrays[name] = arrays[name].copy()
+        arrays[name][index] = value
+
+    return edit
+
+
+@pytest.mark.parametrize(
+    "edit, fragment",
+    [
+        (_set_entry("decision_t_s", 3, 1.0), "decision times that go backwards"),
+        (_set_entry("decision_t_s", 2, np.nan), "decision time that is negative, NaN"),
+        (_set_entry("sight_t_s", 5, -1.0), "sight time that is negative"),
+        (_set_entry("decision_detections_total", 4, -2), "detection counts that are negative"),
+        (_set_entry("detection_t_s", 0, np.inf), "detection time that is negative, NaN or inf"),
+        (_set_entry("sight_segment", 0, 2), "sights out of segment order"),
+    ],
+)
+def test_data_whose_timelines_break_is_refused_on_loading(
+    tiny_data: Path, tmp_path: Path, edit, fragment
+) -> None:
+    with np.load(tiny_data, allow_pickle=False) as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    edit(arrays)
+    broken = tmp_path / "broken.npz"
+    np.savez(broken, **arrays)
+    with pytest.raises(HouseDataError, match=fragment):
+        read_data(broken)
+    assert read_data(tiny_data).meta  # the original loads
+
+
 def test_off_policy_training_from_a_route_ranks_the_sources_cells_above_far_ones(
     tiny_data: Path, tmp_path: Path
 ) -> None:

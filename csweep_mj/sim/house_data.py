@@ -511,8 +511,36 @@ def _check_consistent(data: HouseData) -> None:
     for name in ("decision_segment", "sight_segment", "detection_segment"):
         if not np.all((a[name] >= 0) & (a[name] < segments)):
             problems.append(f"{name} names an unknown segment")
+    problems += _timeline_problems(a)
     if problems:
         raise HouseDataError(f"{data.path} is inconsistent: {'; '.join(problems)}")
+
+
+def _timeline_problems(a: dict[str, np.ndarray]) -> list[str]:
+    """What breaks the data's timelines: every time finite and >= 0, each kind of record in
+    segment order, decision times strictly increasing within a segment (sightings and
+    detections never going back), detection counts >= 0 that never fall."""
+    problems = []
+    for kind in ("decision", "sight", "detection"):
+        segment, t_s = a[f"{kind}_segment"], a[f"{kind}_t_s"]
+        if segment.shape != t_s.shape or segment.ndim != 1:
+            problems.append(f"{kind} segments and times of different lengths")
+            continue
+        if not np.all(np.isfinite(t_s) & (t_s >= 0)):
+            problems.append(f"a {kind} time that is negative, NaN or infinite")
+        if np.any(np.diff(segment) < 0):
+            problems.append(f"{kind}s out of segment order")
+        same = segment[1:] == segment[:-1]
+        step_s = np.diff(t_s)[same]
+        if np.any(step_s <= 0 if kind == "decision" else step_s < 0):
+            problems.append(f"{kind} times that go backwards within a segment")
+        if kind == "decision":
+            counts = a["decision_detections_total"]
+            if counts.shape != t_s.shape:
+                problems.append("detection counts not one per decision")
+            elif np.any(counts < 0) or np.any(np.diff(counts)[same] < 0):
+                problems.append("detection counts that are negative or fall")
+    return problems
 
 
 @dataclass(frozen=True)
