@@ -117,6 +117,10 @@ CASES = {
     "furniture folder holds results": (["house", "furniture", "--scene", HOUSE, "--poses",
                                         "0,0,0", "--duration-s", "5", "--out-dir", "results"],
                                        "holds earlier results"),
+    "furniture with a second pose that does not fit": (
+        ["house", "furniture", "--scene", HOUSE, "--poses=-7.5,7.5,0;0,7.5,0", "--agents",
+         "adt-greedy", "--seeds", "0", "--duration-s", "5", "--out-dir", "new_results"],
+        "overlaps the static geom"),
     "a map without its image": (["import-map", "no_image.yaml", "--out", "s.xml"],
                                 "cannot read its image"),
     "a rotated map": (["import-map", "rotated.yaml", "--out", "s.xml"], "rotated origin"),

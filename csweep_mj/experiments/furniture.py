@@ -256,7 +256,12 @@ def run_grid(
 
     Returns:
         One row per run (``run_house``), in ``grid.runs()``'s order.
+
+    Raises:
+        SceneError: a pose puts the cubicle where it does not fit (before any run).
     """
+    for pose in grid.poses:  # every pose is checked before the first run and the first file
+        load_scene(grid.scene, cubicle_pose=pose)
     (Path(grid.out_dir) / "runs").mkdir(parents=True, exist_ok=True)
     return map_in_workers(run_house, grid.runs(), workers, progress)
 
