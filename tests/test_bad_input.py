@@ -117,6 +117,9 @@ CASES = {
     "furniture folder holds results": (["house", "furniture", "--scene", HOUSE, "--poses",
                                         "0,0,0", "--duration-s", "5", "--out-dir", "results"],
                                        "holds earlier results"),
+    "house eval with the person follower": (
+        ["house", "eval", "--scene", HOUSE, "--agent", "person-follower", "--duration-s", "5"],
+        "only the gridworld has"),
     "furniture with a second pose that does not fit": (
         ["house", "furniture", "--scene", HOUSE, "--poses=-7.5,7.5,0;0,7.5,0", "--agents",
          "adt-greedy", "--seeds", "0", "--duration-s", "5", "--out-dir", "new_results"],

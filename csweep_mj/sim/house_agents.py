@@ -7,6 +7,7 @@ from pathlib import Path
 
 from csweep_mj.agents import BASELINES, Agent, make_agent
 from csweep_mj.agents.checkpoint import load_policy
+from csweep_mj.agents.person_follower import PersonFollowerAgent
 from csweep_mj.sim.decision_grid import CoarseAgent
 from csweep_mj.sim.house_env import FURNITURE_CHANNEL, HouseWorld
 
@@ -48,8 +49,11 @@ def make_house_agent(name: str, world: HouseWorld, seed: int, policy: Path | Non
         policy: checkpoint file (DPS-max only).
 
     Raises:
-        ValueError: unknown name, or a policy for an agent that takes none.
+        ValueError: unknown name, a gridworld-only agent, or a policy for an agent that takes
+            none.
     """
+    if name == PersonFollowerAgent.name:
+        raise ValueError(f"agent {name} follows person events, which only the gridworld has")
     if name in BASELINES:
         if policy is not None:
             raise ValueError(f"agent {name} takes no --policy")
