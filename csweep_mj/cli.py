@@ -1095,6 +1095,8 @@ def _int_list(text: str) -> list[int]:
     """``a,b,c`` or ``a-b`` (inclusive), each >= 0, none repeated."""
     values: list[int] = []
     for part in text.split(","):
+        if part.strip().startswith("-"):
+            raise argparse.ArgumentTypeError(f"must be non-negative integers, got {text!r}")
         low, dash, high = part.partition("-")
         if dash:
             first, last = _non_negative_int(low), _non_negative_int(high)

@@ -117,6 +117,11 @@ CASES = {
     "furniture folder holds results": (["house", "furniture", "--scene", HOUSE, "--poses",
                                         "0,0,0", "--duration-s", "5", "--out-dir", "results"],
                                        "holds earlier results"),
+    "house eval at cells too coarse for any free one": (
+        ["house", "eval", "--scene", HOUSE, "--agent", "adt-greedy", "--duration-s", "5",
+         "--resolution-m", "20"], "no free cell once its obstacles are inflated"),
+    "sweep of a negative instance": (["sweep", "--instances", "-1", "--dir", "s"],
+                                     "must be non-negative integers, got '-1'"),
     "house eval with the person follower": (
         ["house", "eval", "--scene", HOUSE, "--agent", "person-follower", "--duration-s", "5"],
         "only the gridworld has"),

@@ -273,6 +273,11 @@ class HouseWorld(SweepEnv):
         self._clearance_m = distance_field_m(
             self.costmap.grid.astype(bool), self.costmap.resolution_m
         )
+        if self._inflated.all():
+            raise HouseError(
+                f"{self.scene.path.name} at {self.costmap.resolution_m:g} m cells has no free "
+                "cell once its obstacles are inflated: use a finer --resolution-m"
+            )
         free = (~self._inflated).astype(np.uint8)
         _, self._components = cv2.connectedComponents(free, connectivity=4)
         sizes = np.bincount(self._components.ravel())
