@@ -40,8 +40,34 @@ class UsageError(ValueError):
     """A request that cannot be carried out as given."""
 
 
+def _given_once(action_class: type[argparse.Action]) -> type[argparse.Action]:
+    """``action_class``, refusing its option when the command line gives it a second time
+    (argparse would keep the last value without a word)."""
+
+    class Once(action_class):  # type: ignore[misc,valid-type]
+        def __call__(
+            self,
+            parser: argparse.ArgumentParser,
+            namespace: argparse.Namespace,
+            values: Any,
+            option_string: str | None = None,
+        ) -> None:
+            marker = f"_given_{self.dest}"
+            if getattr(namespace, marker, False):
+                parser.error(f"argument {'/'.join(self.option_strings)}: given twice")
+            setattr(namespace, marker, True)
+            super().__call__(parser, namespace, values, option_string)
+
+    return Once
+
+
 class _Parser(argparse.ArgumentParser):
-    """argparse, but a usage error is one line on stderr."""
+    """argparse, but a usage error is one line on stderr, and an option given twice is one."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        for name in (None, "store", "store_const", "store_true", "store_false"):
+            self.register("action", name, _given_once(self._registry_get("action", name)))
 
     def error(self, message: str) -> NoReturn:
         sys.stderr.write(f"csweep: error: {message}\n")
@@ -297,25 +323,30 @@ def _cmd_grid_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _distinct(values: list[Any], text: str) -> list[Any]:
+    """``values`` parsed from a list ``text``, refused when one repeats (a repeated seed or
+    name would be counted, run or trained twice)."""
+    if len(set(values)) != len(values):
+        raise argparse.ArgumentTypeError(f"values repeat: {text!r}")
+    return values
+
+
 def _agent_names(text: str) -> list[str]:
     """Agent names separated by commas."""
     names = [part.strip() for part in text.split(",") if part.strip()]
     if not names:
         raise argparse.ArgumentTypeError("needs at least one agent")
-    return names
+    return _distinct(names, text)
 
 
 def _seeds(text: str) -> list[int]:
-    """Run seeds separated by commas (each >= 0)."""
-    return [_non_negative_int(part) for part in text.split(",")]
+    """Run seeds separated by commas (each >= 0, none repeated)."""
+    return _distinct([_non_negative_int(part) for part in text.split(",")], text)
 
 
 def _instances(text: str) -> list[int]:
     """One instance seed, or several separated by commas (trained together)."""
-    values = [_non_negative_int(part) for part in text.split(",")]
-    if len(set(values)) != len(values):
-        raise argparse.ArgumentTypeError(f"instances repeat: {text!r}")
-    return values
+    return _distinct([_non_negative_int(part) for part in text.split(",")], text)
 
 
 def _cmd_grid_train(args: argparse.Namespace) -> int:
@@ -1086,7 +1117,7 @@ def _names(choices: Sequence[str]) -> Callable[[str], list[str]]:
             raise argparse.ArgumentTypeError(
                 f"expected some of {', '.join(choices)} separated by commas, got {text!r}"
             )
-        return names
+        return _distinct(names, text)
 
     return parse
 
@@ -1105,9 +1136,7 @@ def _int_list(text: str) -> list[int]:
             values += range(first, last + 1)
         else:
             values.append(_non_negative_int(part))
-    if len(set(values)) != len(values):
-        raise argparse.ArgumentTypeError(f"values repeat: {text!r}")
-    return values
+    return _distinct(values, text)
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:

@@ -22,7 +22,7 @@ GRID = ["--events", "periodic", "--bound", "1", "--instance", "0"]
 EVAL = ["grid", "eval", "--agent", "adt-greedy", *GRID, "--steps", "100"]
 DPS_MAX = ["grid", "eval", "--agent", "dps-max", *GRID, "--steps", "100", "--policy"]
 HOUSE_EVAL = ["house", "eval", "--agent", "random", "--scene", HOUSE, "--duration-s", "5"]
-TRAIN = ["grid", "train", *GRID, "--max-steps", "10", "--out"]
+TRAIN = ["grid", "train", *GRID, "--max-steps", "50", "--out"]
 
 
 def _policy_record(path: Path) -> dict:
@@ -120,6 +120,16 @@ CASES = {
     "house eval at cells too coarse for any free one": (
         ["house", "eval", "--scene", HOUSE, "--agent", "adt-greedy", "--duration-s", "5",
          "--resolution-m", "20"], "no free cell once its obstacles are inflated"),
+    "a flag given twice": (["grid", "eval", "--agent", "coverage", "--events", "periodic",
+                            "--events", "binomial", "--bound", "1", "--instance", "0",
+                            "--steps", "10"], "argument --events: given twice"),
+    "a flag given twice in a group": (["house", "train", "--world", "model", "--scene", HOUSE,
+                                       "--no-wait", "--no-wait", "--out", "p.pt"],
+                                      "argument --no-wait: given twice"),
+    "repeated run seeds": (["grid", "compare", "--events", "periodic", "--bound", "1",
+                            "--instance", "0", "--seeds", "0,0"], "values repeat: '0,0'"),
+    "repeated event kinds in a sweep": (["sweep", "--events", "binomial,binomial", "--dir", "s"],
+                                        "values repeat: 'binomial,binomial'"),
     "sweep of a negative instance": (["sweep", "--instances", "-1", "--dir", "s"],
                                      "must be non-negative integers, got '-1'"),
     "house eval with the person follower": (

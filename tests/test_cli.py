@@ -82,7 +82,7 @@ def test_training_refuses_to_overwrite_a_finished_policy(tmp_path):
     finished = tmp_path / "done.pt"
     finished.write_bytes(b"a policy someone trained")
     done = run_cli(["grid", "train", "--events", "periodic", "--bound", "1", "--instance", "0",
-                    "--out", str(finished), "--max-steps", "10"])
+                    "--out", str(finished), "--max-steps", "50"])
     assert done.returncode == 2 and done.stderr.count("\n") == 1
     assert "finished policy" in done.stderr
     assert finished.read_bytes() == b"a policy someone trained"
@@ -152,7 +152,7 @@ def test_compare_over_instances_needs_a_policy_pattern(capsys):
     [
         [*COMPARE[:-1], "--instance", "0", "--policy", "p{x}.pt"],
         ["grid", "train", "--events", "periodic", "--bound", "1", "--instance", "0",
-         "--out", "p{x}.pt", "--max-steps", "10"],
+         "--out", "p{x}.pt", "--max-steps", "50"],
     ],
 )
 def test_an_unknown_placeholder_in_a_policy_path_gives_one_line_and_exit_2(args):
