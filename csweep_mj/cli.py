@@ -137,7 +137,7 @@ def _add_grid_world_args(
         help="per-cell bound (the paper's 1-6, any n >= 1, or inf)",
     )
     p.add_argument("--instance", required=True, type=instance, help=instance_help)
-    p.add_argument("--map", type=Path, default=None, help="map file (default: house20)")
+    p.add_argument("--map", type=_path, default=None, help="map file (default: house20)")
     p.add_argument(
         "--alpha", type=_positive_float, default=None, help="uncertainty rate alpha (1/s)"
     )
@@ -323,6 +323,13 @@ def _cmd_grid_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _path(text: str) -> Path:
+    """A path argument; an empty one (which would name the current folder) is refused."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty path")
+    return Path(text)
+
+
 def _distinct(values: list[Any], text: str) -> list[Any]:
     """``values`` parsed from a list ``text``, refused when one repeats (a repeated seed or
     name would be counted, run or trained twice)."""
@@ -380,6 +387,8 @@ def _cmd_grid_train(args: argparse.Namespace) -> int:
             )
         )
         outs.append(_policy_path(args.out, args, instance))
+    for out in outs:
+        _check_policy_path(out)
     resume = Path(f"{outs[0]}.resume")
     for out in outs if not resume.exists() else []:  # a group resumes from beside its first
         _check_policy_output(out, args.force)
@@ -509,7 +518,7 @@ def _house_config(args: argparse.Namespace) -> Any:
 def _add_trace_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--trace",
-        type=Path,
+        type=_path,
         default=None,
         help="write every event and decision as JSON lines (FILE.jsonl)",
     )
@@ -520,7 +529,7 @@ def _add_scene_args(p: argparse.ArgumentParser) -> None:
 
     p.add_argument(
         "--scene",
-        type=Path,
+        type=_path,
         default=SCENES_DIR / "house_default.xml",
         help="house or scene MJCF file (default: assets/scenes/house_default.xml)",
     )
@@ -684,6 +693,16 @@ def _check_output_dir(path: Path) -> None:
         raise UsageError(f"{path}: folder {path.parent} does not exist")
 
 
+def _check_policy_path(out: Path) -> None:
+    """A training's ``--out`` names a ``.pt`` file in a folder that exists.
+
+    Raises:
+        UsageError: it does not.
+    """
+    if out.suffix != ".pt" or not out.parent.is_dir():
+        raise UsageError(f"{out}: the policy must be a .pt file in an existing folder")
+
+
 def _check_policy_output(out: Path, force: bool) -> None:
     """A training's ``--out``: a resume state beside it resumes the training; an unfinished
     policy with none (a training killed before its first resume state) trains again; a finished
@@ -818,8 +837,7 @@ _DATA_ONLY_FLAGS = ("data", "online_steps", "online_epsilon", "conservative_weig
 
 
 def _cmd_house_train(args: argparse.Namespace) -> int:
-    if args.out.suffix != ".pt" or not args.out.parent.is_dir():
-        raise UsageError(f"{args.out}: the policy must be a .pt file in an existing folder")
+    _check_policy_path(args.out)
     if args.world == "model":
         given = [f for f in _DATA_ONLY_FLAGS if getattr(args, f) not in (None, 0, 0.0)]
         given += [f for f in ("relabel_every_s", "relabel_horizon_s") if getattr(args, f)]
@@ -1324,7 +1342,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=_non_negative_int, default=0, help="run seed")
     ev.add_argument("--steps", type=_positive_int, required=True, help="simulated seconds")
     ev.add_argument("--warmup", type=_non_negative_int, default=0, help="seconds run first")
-    ev.add_argument("--policy", type=Path, default=None, help="checkpoint (dps-max)")
+    ev.add_argument("--policy", type=_path, default=None, help="checkpoint (dps-max)")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     _add_trace_arg(ev)
     _add_force_arg(ev)
@@ -1340,15 +1358,15 @@ def build_parser() -> argparse.ArgumentParser:
     hev.add_argument("--warmup-s", type=_non_negative_int, default=0, help="seconds run first")
     hev.add_argument("--seed", type=_non_negative_int, default=0, help="run seed")
     hev.add_argument("--start", type=_xy, default=None, help="robot start X,Y (m)")
-    hev.add_argument("--policy", type=Path, default=None, help="checkpoint (dps-max)")
+    hev.add_argument("--policy", type=_path, default=None, help="checkpoint (dps-max)")
     _add_world_arg(hev)
     _add_house_config_args(hev)
     hev.add_argument("--json", action="store_true", help="print one JSON object")
     _add_trace_arg(hev)
     _add_force_arg(hev)
     _add_threads_arg(hev)
-    hev.add_argument("--record", type=Path, default=None, help="write an MCAP recording")
-    hev.add_argument("--image", type=Path, default=None, help="write a top-down path image")
+    hev.add_argument("--record", type=_path, default=None, help="write an MCAP recording")
+    hev.add_argument("--image", type=_path, default=None, help="write a top-down path image")
     hev.add_argument(
         "--pose-rate-hz",
         type=_positive_float,
@@ -1368,8 +1386,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     cost = commands.add_parser("costmap", help="rasterise a scene to an occupancy grid")
     _add_scene_args(cost)
-    cost.add_argument("--out", type=Path, required=True, help="output .npy (uint8, 1 = obstacle)")
-    cost.add_argument("--png", type=Path, default=None, help="also write a picture (north up)")
+    cost.add_argument("--out", type=_path, required=True, help="output .npy (uint8, 1 = obstacle)")
+    cost.add_argument("--png", type=_path, default=None, help="also write a picture (north up)")
     cost.add_argument(
         "--resolution-m", type=_positive_float, default=0.1, help="cell size in m (0.1)"
     )
@@ -1377,8 +1395,8 @@ def build_parser() -> argparse.ArgumentParser:
     cost.set_defaults(func=_cmd_costmap)
 
     imp = commands.add_parser("import-map", help="a ROS map_server map as a house scene (MJCF)")
-    imp.add_argument("map", type=Path, help="the map's YAML file (its image beside it)")
-    imp.add_argument("--out", type=Path, required=True, help="the scene to write (.xml)")
+    imp.add_argument("map", type=_path, help="the map's YAML file (its image beside it)")
+    imp.add_argument("--out", type=_path, required=True, help="the scene to write (.xml)")
     imp.add_argument(
         "--wall-height-m", type=_positive_float, default=1.0, help="obstacle height (1 m)"
     )
@@ -1390,18 +1408,18 @@ def build_parser() -> argparse.ArgumentParser:
     imp.set_defaults(func=_cmd_import_map)
 
     render = commands.add_parser("render", help="draw a recording top-down (PNG, optional MP4)")
-    render.add_argument("recording", type=Path, help="an MCAP recording")
-    render.add_argument("--out", type=Path, required=True, help="output PNG")
+    render.add_argument("recording", type=_path, help="an MCAP recording")
+    render.add_argument("--out", type=_path, required=True, help="output PNG")
     render.add_argument("--from-s", type=float, default=None, help="start of the window (s)")
     render.add_argument("--to-s", type=float, default=None, help="end of the window (s)")
     render.add_argument("--size", dest="size_px", type=_image_px, default=1024, help="pixels")
-    render.add_argument("--video", type=Path, default=None, help="also write an MP4 of the run")
+    render.add_argument("--video", type=_path, default=None, help="also write an MP4 of the run")
     _add_force_arg(render)
     render.set_defaults(func=_cmd_render)
 
     rec = commands.add_parser("recover", help="rewrite a killed run's recording, indexed")
-    rec.add_argument("input", type=Path, help="the damaged or unfinished MCAP")
-    rec.add_argument("output", type=Path, help="the new MCAP to write")
+    rec.add_argument("input", type=_path, help="the damaged or unfinished MCAP")
+    rec.add_argument("output", type=_path, help="the new MCAP to write")
     _add_force_arg(rec)
     rec.set_defaults(func=_cmd_recover)
 
@@ -1410,7 +1428,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cmp_.add_argument("--agent", default="dps-max", help="the compared agent (dps-max)")
     cmp_.add_argument(
-        "--policy", type=Path, default=None, help="DPS-max checkpoint ({instance} for several)"
+        "--policy", type=_path, default=None, help="DPS-max checkpoint ({instance} for several)"
     )
     cmp_.add_argument(
         "--baselines",
@@ -1423,7 +1441,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--steps", type=_positive_int, default=20_000, help="simulated seconds")
     cmp_.add_argument("--warmup", type=_non_negative_int, default=0, help="seconds run first")
     cmp_.add_argument("--json", action="store_true", help="print one JSON object")
-    cmp_.add_argument("--markdown", type=Path, default=None, help="write the table (FILE.md)")
+    cmp_.add_argument("--markdown", type=_path, default=None, help="write the table (FILE.md)")
     _add_force_arg(cmp_)
     cmp_.add_argument(
         "--workers", type=_positive_int, default=os.cpu_count() or 1, help="worker processes"
@@ -1449,7 +1467,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     col = house_commands.add_parser("collect", help="drive a route, log off-policy data")
     _add_scene_args(col)
-    col.add_argument("--route", type=Path, required=True, help="route file (assets/routes)")
+    col.add_argument("--route", type=_path, required=True, help="route file (assets/routes)")
     col.add_argument(
         "--cubicle-poses", type=_poses, default=[], help="X,Y,YAW;X,Y,YAW;... visited in turn"
     )
@@ -1457,8 +1475,8 @@ def build_parser() -> argparse.ArgumentParser:
     col.add_argument("--move-every-s", type=_positive_float, default=600.0, help="s per pose")
     col.add_argument("--seed", type=_non_negative_int, default=0, help="run seed")
     _add_house_config_args(col)
-    col.add_argument("--out", type=Path, required=True, help="data file (.npz)")
-    col.add_argument("--record", type=Path, default=None, help="also write the drive as MCAP")
+    col.add_argument("--out", type=_path, required=True, help="data file (.npz)")
+    col.add_argument("--record", type=_path, default=None, help="also write the drive as MCAP")
     col.add_argument("--json", action="store_true", help="print one JSON object")
     _add_force_arg(col)
     col.set_defaults(func=_cmd_house_collect)
@@ -1473,9 +1491,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="data: off-policy from --data (the paper's); model: online in the fast house model "
         "with the cubicle randomised (beyond the paper; needs --scene)",
     )
-    htr.add_argument("--data", type=Path, default=None, help="data file from house collect")
-    htr.add_argument("--scene", type=Path, default=None, help="scene (default: the data's)")
-    htr.add_argument("--out", type=Path, required=True, help="policy file (.pt)")
+    htr.add_argument("--data", type=_path, default=None, help="data file from house collect")
+    htr.add_argument("--scene", type=_path, default=None, help="scene (default: the data's)")
+    htr.add_argument("--out", type=_path, required=True, help="policy file (.pt)")
     htr.add_argument("--reward", choices=["telescoping", "smdp-rate"], default="telescoping")
     _add_rho_rule_arg(htr)
     htr.add_argument(
@@ -1627,16 +1645,16 @@ def build_parser() -> argparse.ArgumentParser:
     fur = house_commands.add_parser(
         "furniture", help="the furniture experiment: every pose x agent x seed, table, figure"
     )
-    fur.add_argument("--scene", type=Path, required=True, help="scene MJCF file")
+    fur.add_argument("--scene", type=_path, required=True, help="scene MJCF file")
     fur.add_argument("--poses", type=_poses, required=True, help="X,Y,YAW;X,Y,YAW;... (degrees)")
     fur.add_argument("--agents", default="dps-max,adt-greedy,coverage", help="names a,b,c")
-    fur.add_argument("--policy", type=Path, default=None, help="checkpoint (dps-max)")
+    fur.add_argument("--policy", type=_path, default=None, help="checkpoint (dps-max)")
     _add_world_arg(fur)
     fur.add_argument("--seeds", type=_seeds, default=[0, 1, 2], help="run seeds a,b,c")
     fur.add_argument("--duration-s", type=_positive_int, required=True, help="simulated s")
     fur.add_argument("--warmup-s", type=_non_negative_int, default=0, help="seconds run first")
     _add_house_config_args(fur)
-    fur.add_argument("--out-dir", type=Path, required=True, help="folder of the outputs")
+    fur.add_argument("--out-dir", type=_path, required=True, help="folder of the outputs")
     fur.add_argument("--record", action="store_true", help="record every run (MCAP)")
     _add_force_arg(fur)
     fur.add_argument(
@@ -1653,7 +1671,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--bounds", type=_int_list, default=[1, 2, 3, 4, 5, 6], help="e.g. 1-6")
     sw.add_argument("--instances", type=_int_list, default=list(range(8)), help="e.g. 0-7")
     sw.add_argument("--reward", type=_names(("telescoping", "smdp-rate")), default=["telescoping"])
-    sw.add_argument("--dir", type=Path, default=None, help="the sweep's folder (SWEEP_DIR)")
+    sw.add_argument("--dir", type=_path, default=None, help="the sweep's folder (SWEEP_DIR)")
     sw.add_argument("--executor", choices=["local", "ray"], default="local")
     sw.add_argument(
         "--ray-address", default=None, help="a running Ray cluster (default: start one)"
@@ -1674,8 +1692,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.set_defaults(func=_cmd_sweep)
     sweep_commands = sw.add_subparsers(dest="sweep_command", parser_class=_Parser)
     srep = sweep_commands.add_parser("report", help="the sweep's table and Figure 3")
-    srep.add_argument("sweep_dir", type=Path, help="the sweep's folder")
-    srep.add_argument("--out", type=Path, required=True, help="folder of the report")
+    srep.add_argument("sweep_dir", type=_path, help="the sweep's folder")
+    srep.add_argument("--out", type=_path, required=True, help="folder of the report")
     _add_force_arg(srep)
     srep.set_defaults(func=_cmd_sweep_report)
 

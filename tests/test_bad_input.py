@@ -120,6 +120,11 @@ CASES = {
     "house eval at cells too coarse for any free one": (
         ["house", "eval", "--scene", HOUSE, "--agent", "adt-greedy", "--duration-s", "5",
          "--resolution-m", "20"], "no free cell once its obstacles are inflated"),
+    "grid train into a text file": ([*TRAIN, "a.txt"], "must be a .pt file in an existing"),
+    "grid train into a missing folder": ([*TRAIN, "missing/p.pt"], "in an existing folder"),
+    "a sweep into an empty path": (["sweep", "--dir", "", "--instances", "0"], "an empty path"),
+    "a sweep report into an empty path": (["sweep", "report", "results", "--out", ""],
+                                          "an empty path"),
     "a flag given twice": (["grid", "eval", "--agent", "coverage", "--events", "periodic",
                             "--events", "binomial", "--bound", "1", "--instance", "0",
                             "--steps", "10"], "argument --events: given twice"),
