@@ -53,6 +53,9 @@ def folder(tmp_path, monkeypatch):
     text = TINY_ROOM.read_text()
     Path("huge.xml").write_text(text.replace('size="3 3 0.05"', 'size="150 150 0.05"'))
     Path("in_wall.xml").write_text(text.replace('pos="2.2 2.2 0.05"', 'pos="2.9 0 0.05"'))
+    Path("nan_geom.xml").write_text(
+        '<mujoco><worldbody><geom type="box" size="nan 1 1"/></worldbody></mujoco>'
+    )
     Path("no_image.yaml").write_text("image: missing.pgm\nresolution: 0.1\norigin: [0, 0, 0]\n")
     Path("rotated.yaml").write_text("image: missing.pgm\nresolution: 0.1\norigin: [0, 0, 0.5]\n")
     return tmp_path
@@ -125,6 +128,9 @@ CASES = {
     "a sweep into an empty path": (["sweep", "--dir", "", "--instances", "0"], "an empty path"),
     "a sweep report into an empty path": (["sweep", "report", "results", "--out", ""],
                                           "an empty path"),
+    "a scene with a NaN size (no MuJoCo log left behind)": (
+        ["house", "eval", "--scene", "nan_geom.xml", "--agent", "adt-greedy", "--duration-s",
+         "5"], "nan_geom.xml: has no floor"),
     "a flag given twice": (["grid", "eval", "--agent", "coverage", "--events", "periodic",
                             "--events", "binomial", "--bound", "1", "--instance", "0",
                             "--steps", "10"], "argument --events: given twice"),

@@ -187,6 +187,27 @@ def scene_files() -> list[Path]:
     return sorted(SCENES_DIR.glob("*.xml"))
 
 
+@contextmanager
+def _mujoco_warnings_collected() -> Iterator[None]:
+    """Collect MuJoCo's C-level warnings (instead of printing them and appending them to
+    ``MUJOCO_LOG.TXT`` in the working folder); on success re-issue each distinct one, but the
+    robot's empty attach prefix, through Python's ``warnings``; on failure drop them (the
+    error says what failed, in one line)."""
+    collected: list[str] = []
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(collected.append)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=_EMPTY_PREFIX_WARNING)
+            yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
+    for message in dict.fromkeys(collected):
+        if not message.startswith(_EMPTY_PREFIX_WARNING):
+            warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=3)
+
+
+@_mujoco_warnings_collected()
 def load_scene(
     path: str | Path,
     *,
@@ -244,10 +265,9 @@ def load_scene(
             f"({extent.describe()})"
         )
 
-    with _quiet_empty_prefix_warning():
-        _attach_robot(spec, start, float(bare_model.geom_pos[floor_id, 2]))
-        model = _mujoco_call(path, "does not compile with the robot", spec.compile)
-        mjcf_xml = spec.to_xml()
+    _attach_robot(spec, start, float(bare_model.geom_pos[floor_id, 2]))
+    model = _mujoco_call(path, "does not compile with the robot", spec.compile)
+    mjcf_xml = spec.to_xml()
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     cubicle_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, CUBICLE_BODY)
@@ -418,28 +438,6 @@ def _mujoco_call(path: Path, failure: str, call: Callable[[], _T]) -> _T:
         return call()
     except ValueError as error:
         raise SceneError(f"{path.name}: {failure}: {_one_line(str(error))}") from error
-
-
-@contextmanager
-def _quiet_empty_prefix_warning() -> Iterator[None]:
-    """Silence MuJoCo's warning about the robot's empty attach prefix, and only that warning.
-
-    While active, MuJoCo's C-level warnings are collected (instead of printed and appended to
-    ``MUJOCO_LOG.TXT``); on exit the previous handler is restored and every other collected
-    warning is re-issued through Python's ``warnings``.
-    """
-    collected: list[str] = []
-    previous = mujoco.get_mju_user_warning()
-    mujoco.set_mju_user_warning(collected.append)
-    try:
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message=_EMPTY_PREFIX_WARNING)
-            yield
-    finally:
-        mujoco.set_mju_user_warning(previous)
-    for message in collected:
-        if not message.startswith(_EMPTY_PREFIX_WARNING):
-            warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=3)
 
 
 def _name_floor(spec: mujoco.MjSpec, path: Path) -> None:
