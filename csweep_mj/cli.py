@@ -672,6 +672,32 @@ def _positive_float(text: str) -> float:
     return value
 
 
+MAX_SIM_S = 10_000_000
+"""The longest simulated time one flag may ask for (about 116 days; the project's longest runs
+are 20,000 s): a larger one is a typo that would run for days."""
+MAX_TRAINING_STEPS = 100_000_000
+"""The most training steps one flag may ask for (250 times the paper's 400,000)."""
+
+
+def _at_most(parse: Callable[[str], Any], limit: int, unit: str) -> Callable[[str], Any]:
+    """``parse``, refusing values above ``limit`` (``unit`` names them in the message)."""
+
+    def parse_at_most(text: str) -> Any:
+        value = parse(text)
+        if value > limit:
+            raise argparse.ArgumentTypeError(f"at most {limit:,} {unit}, got {text!r}")
+        return value
+
+    return parse_at_most
+
+
+_sim_s = _at_most(_positive_int, MAX_SIM_S, "simulated seconds")
+_sim_s_float = _at_most(_positive_float, MAX_SIM_S, "simulated seconds")
+_warmup_s = _at_most(_non_negative_int, MAX_SIM_S, "simulated seconds")
+_training_steps = _at_most(_positive_int, MAX_TRAINING_STEPS, "training steps")
+_online_steps = _at_most(_non_negative_int, MAX_TRAINING_STEPS, "training steps")
+
+
 def _check_new_output(path: Path, suffix: str, force: bool) -> None:
     """Refuses an output path before any work: a wrong suffix, a missing folder, a folder, or
     (without ``--force``) a file that exists: no command replaces a file unasked."""
@@ -1340,8 +1366,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--agent", required=True, help="adt-greedy, coverage, random, dps-max")
     _add_grid_world_args(ev, _non_negative_int, "instance seed")
     ev.add_argument("--seed", type=_non_negative_int, default=0, help="run seed")
-    ev.add_argument("--steps", type=_positive_int, required=True, help="simulated seconds")
-    ev.add_argument("--warmup", type=_non_negative_int, default=0, help="seconds run first")
+    ev.add_argument("--steps", type=_sim_s, required=True, help="simulated seconds")
+    ev.add_argument("--warmup", type=_warmup_s, default=0, help="seconds run first")
     ev.add_argument("--policy", type=_path, default=None, help="checkpoint (dps-max)")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     _add_trace_arg(ev)
@@ -1354,8 +1380,8 @@ def build_parser() -> argparse.ArgumentParser:
     hev = house_commands.add_parser("eval", help="evaluate an agent in a house scene")
     hev.add_argument("--agent", required=True, help="adt-greedy, coverage, random, dps-max")
     _add_scene_args(hev)
-    hev.add_argument("--duration-s", type=_positive_int, required=True, help="simulated seconds")
-    hev.add_argument("--warmup-s", type=_non_negative_int, default=0, help="seconds run first")
+    hev.add_argument("--duration-s", type=_sim_s, required=True, help="simulated seconds")
+    hev.add_argument("--warmup-s", type=_warmup_s, default=0, help="seconds run first")
     hev.add_argument("--seed", type=_non_negative_int, default=0, help="run seed")
     hev.add_argument("--start", type=_xy, default=None, help="robot start X,Y (m)")
     hev.add_argument("--policy", type=_path, default=None, help="checkpoint (dps-max)")
@@ -1438,8 +1464,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_grid_world_args(cmp_, _instances, "instance seed, or seeds a,b,c compared one by one")
     cmp_.add_argument("--seeds", type=_seeds, default=[0, 1, 2, 3, 4], help="run seeds a,b,c")
-    cmp_.add_argument("--steps", type=_positive_int, default=20_000, help="simulated seconds")
-    cmp_.add_argument("--warmup", type=_non_negative_int, default=0, help="seconds run first")
+    cmp_.add_argument("--steps", type=_sim_s, default=20_000, help="simulated seconds")
+    cmp_.add_argument("--warmup", type=_warmup_s, default=0, help="seconds run first")
     cmp_.add_argument("--json", action="store_true", help="print one JSON object")
     cmp_.add_argument("--markdown", type=_path, default=None, help="write the table (FILE.md)")
     _add_force_arg(cmp_)
@@ -1455,8 +1481,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--out", required=True, help="policy file ({instance} for several)")
     tr.add_argument("--reward", choices=["telescoping", "smdp-rate"], default="telescoping")
     _add_rho_rule_arg(tr)
-    tr.add_argument("--max-steps", type=_positive_int, default=None, help="training-step cap")
-    tr.add_argument("--eval-interval", type=_positive_int, default=None, help="steps per eval")
+    tr.add_argument("--max-steps", type=_training_steps, default=None, help="training-step cap")
+    tr.add_argument("--eval-interval", type=_training_steps, default=None, help="steps per eval")
     tr.add_argument("--patience", type=_positive_int, default=None, help="evals w/o progress")
     tr.add_argument(
         "--threads", type=_positive_int, default=None, help="CPU threads (default 2; same weights)"
@@ -1471,8 +1497,8 @@ def build_parser() -> argparse.ArgumentParser:
     col.add_argument(
         "--cubicle-poses", type=_poses, default=[], help="X,Y,YAW;X,Y,YAW;... visited in turn"
     )
-    col.add_argument("--duration-s", type=_positive_float, required=True, help="simulated s")
-    col.add_argument("--move-every-s", type=_positive_float, default=600.0, help="s per pose")
+    col.add_argument("--duration-s", type=_sim_s_float, required=True, help="simulated s")
+    col.add_argument("--move-every-s", type=_sim_s_float, default=600.0, help="s per pose")
     col.add_argument("--seed", type=_non_negative_int, default=0, help="run seed")
     _add_house_config_args(col)
     col.add_argument("--out", type=_path, required=True, help="data file (.npz)")
@@ -1511,7 +1537,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     htr.add_argument(
         "--online-steps",
-        type=_non_negative_int,
+        type=_online_steps,
         default=0,
         help="then drive epsilon-greedily under physics for this many steps (0: off)",
     )
@@ -1528,9 +1554,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="where the online steps' random goals and starts come from: any free cell (the "
         "paper's) or the cells the data chose (beyond the paper)",
     )
-    htr.add_argument("--max-steps", type=_positive_int, default=None, help="update cap")
-    htr.add_argument("--eval-interval", type=_positive_int, default=None, help="updates per eval")
-    htr.add_argument("--eval-duration-s", type=_positive_float, default=None, help="s per eval")
+    htr.add_argument("--max-steps", type=_training_steps, default=None, help="update cap")
+    htr.add_argument("--eval-interval", type=_training_steps, default=None, help="updates per eval")
+    htr.add_argument("--eval-duration-s", type=_sim_s_float, default=None, help="s per eval")
     htr.add_argument("--patience", type=_positive_int, default=None, help="evals w/o progress")
     htr.add_argument("--learning-rate", type=_positive_float, default=None, help="Adam step")
     htr.add_argument(
@@ -1634,7 +1660,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     model.add_argument(
         "--physics-check-s",
-        type=_positive_float,
+        type=_sim_s_float,
         default=None,
         help="then run the kept weights under physics at each --eval-poses for this long "
         "(default: the evaluations' duration)",
@@ -1651,8 +1677,8 @@ def build_parser() -> argparse.ArgumentParser:
     fur.add_argument("--policy", type=_path, default=None, help="checkpoint (dps-max)")
     _add_world_arg(fur)
     fur.add_argument("--seeds", type=_seeds, default=[0, 1, 2], help="run seeds a,b,c")
-    fur.add_argument("--duration-s", type=_positive_int, required=True, help="simulated s")
-    fur.add_argument("--warmup-s", type=_non_negative_int, default=0, help="seconds run first")
+    fur.add_argument("--duration-s", type=_sim_s, required=True, help="simulated s")
+    fur.add_argument("--warmup-s", type=_warmup_s, default=0, help="seconds run first")
     _add_house_config_args(fur)
     fur.add_argument("--out-dir", type=_path, required=True, help="folder of the outputs")
     fur.add_argument("--record", action="store_true", help="record every run (MCAP)")
@@ -1679,15 +1705,15 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument(
         "--workers", type=_positive_int, default=os.cpu_count() or 1, help="local tasks at once"
     )
-    sw.add_argument("--max-steps", type=_positive_int, default=200_000, help="training-step cap")
-    sw.add_argument("--eval-interval", type=_positive_int, default=20_000, help="steps per eval")
+    sw.add_argument("--max-steps", type=_training_steps, default=200_000, help="training-step cap")
+    sw.add_argument("--eval-interval", type=_training_steps, default=20_000, help="steps per eval")
     sw.add_argument(
-        "--eval-duration-s", type=_positive_float, default=2_000.0, help="s per greedy eval"
+        "--eval-duration-s", type=_sim_s_float, default=2_000.0, help="s per greedy eval"
     )
     sw.add_argument("--patience", type=_positive_int, default=10, help="evals w/o progress")
     sw.add_argument("--seed", type=_non_negative_int, default=0, help="training seed")
     sw.add_argument("--seeds", type=_seeds, default=[0, 1, 2, 3, 4], help="comparison seeds")
-    sw.add_argument("--steps", type=_positive_int, default=20_000, help="s per comparison run")
+    sw.add_argument("--steps", type=_sim_s, default=20_000, help="s per comparison run")
     sw.add_argument("--device", default="cpu", help="cpu or cuda")
     sw.set_defaults(func=_cmd_sweep)
     sweep_commands = sw.add_subparsers(dest="sweep_command", parser_class=_Parser)
@@ -1704,7 +1730,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.set_defaults(func=_cmd_bench)
 
     demo = commands.add_parser("demo", help="the main job: the house policy on moved furniture")
-    demo.add_argument("--house-s", type=_positive_int, default=600, help="run length (sim s)")
+    demo.add_argument("--house-s", type=_sim_s, default=600, help="run length (sim s)")
     demo.add_argument("--workers", type=_positive_int, default=None, help="worker processes")
     demo.set_defaults(func=_cmd_demo)
     return parser

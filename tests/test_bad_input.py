@@ -131,6 +131,14 @@ CASES = {
     "a scene with a NaN size (no MuJoCo log left behind)": (
         ["house", "eval", "--scene", "nan_geom.xml", "--agent", "adt-greedy", "--duration-s",
          "5"], "nan_geom.xml: has no floor"),
+    "a run of 1e17 simulated seconds": (
+        ["grid", "eval", "--agent", "coverage", "--events", "periodic", "--bound", "1",
+         "--instance", "0", "--steps", "100000000000000000"], "at most 10,000,000 simulated"),
+    "a house collection of 1e17 s": (
+        ["house", "collect", "--scene", HOUSE, "--route", "r.json", "--duration-s", "1e17",
+         "--out", "d.npz"], "at most 10,000,000 simulated seconds, got '1e17'"),
+    "a training of a billion steps": ([*TRAIN[:-3], "--max-steps", "1000000000", "--out",
+                                       "p.pt"], "at most 100,000,000 training steps"),
     "a flag given twice": (["grid", "eval", "--agent", "coverage", "--events", "periodic",
                             "--events", "binomial", "--bound", "1", "--instance", "0",
                             "--steps", "10"], "argument --events: given twice"),
