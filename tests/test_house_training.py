@@ -81,6 +81,16 @@ def test_a_route_file_of_another_format_is_refused(tmp_path: Path) -> None:
                        f'"waypoints_m": [[0, 0], [1, 1]], "pause_s": {pause}}}')
         with pytest.raises(RouteError, match="pause_s"):
             load_route(bad)
+    head = '{"format": "csweep_mj.route", '
+    for body, fragment in (
+        ('"version": true, "waypoints_m": [[0, 0], [1, 1]]}', "route version True"),
+        ('"version": 1, "waypoints_m": [[0, 0], [1, 1]], "pauses": 3}', "unknown keys"),
+        ('"version": 1, "version": 1, "waypoints_m": [[0, 0], [1, 1]]}', "repeats the keys"),
+        ('"version": 1, "waypoints_m": [[0, 0], [1, 1]], "description": 7}', "must be text"),
+    ):
+        bad.write_text(head + body)
+        with pytest.raises(RouteError, match=fragment):
+            load_route(bad)
 
 
 def test_a_route_with_pauses_stops_after_each_drive_with_one_second_waits(tmp_path: Path) -> None:

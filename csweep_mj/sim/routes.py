@@ -37,6 +37,8 @@ import numpy as np
 
 ROUTE_FORMAT = "csweep_mj.route"
 ROUTE_VERSION = 1
+ROUTE_KEYS = ("format", "version", "description", "waypoints_m", "pause_s")
+"""Every key a route file may hold (another is a typo that would be ignored)."""
 
 
 class RouteError(ValueError):
@@ -68,14 +70,19 @@ def load_route(path: str | Path) -> Route:
     """
     path = Path(path)
     try:
-        raw = json.loads(path.read_text())
+        raw = json.loads(path.read_text(), object_pairs_hook=_unique_keys)
     except FileNotFoundError:
         raise RouteError(f"route file {path} does not exist") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise RouteError(f"route file {path} cannot be read ({exc})") from None
+    except RouteError as exc:
+        raise RouteError(f"route file {path} {exc}") from None
     if not isinstance(raw, dict) or raw.get("format") != ROUTE_FORMAT:
         raise RouteError(f'{path} is not a route file (no "format": "{ROUTE_FORMAT}")')
-    if raw.get("version") != ROUTE_VERSION:
+    unknown = sorted(set(raw) - set(ROUTE_KEYS))
+    if unknown:
+        raise RouteError(f"{path}: unknown keys {unknown} (a route holds {', '.join(ROUTE_KEYS)})")
+    if type(raw.get("version")) is not int or raw["version"] != ROUTE_VERSION:
         raise RouteError(
             f"{path} has route version {raw.get('version')}, this csweep_mj reads {ROUTE_VERSION}"
         )
@@ -90,12 +97,23 @@ def load_route(path: str | Path) -> Route:
     pause_s = raw.get("pause_s", 0)
     if isinstance(pause_s, bool) or not isinstance(pause_s, int) or pause_s < 0:
         raise RouteError(f"{path}: pause_s must be a whole number of seconds >= 0, got {pause_s!r}")
+    if not isinstance(raw.get("description", ""), str):
+        raise RouteError(f"{path}: description must be text")
     return Route(
         path=path,
-        description=str(raw.get("description", "")),
+        description=raw.get("description", ""),
         waypoints_m=waypoints,
         pause_s=pause_s,
     )
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """A JSON object's pairs as a dict, refusing a key given twice (JSON keeps the last)."""
+    keys = [key for key, _ in pairs]
+    repeated = sorted({key for key in keys if keys.count(key) > 1})
+    if repeated:
+        raise RouteError(f"repeats the keys {repeated}")
+    return dict(pairs)
 
 
 def route_length_m(route: Route) -> float:
