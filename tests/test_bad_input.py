@@ -44,6 +44,9 @@ def folder(tmp_path, monkeypatch):
     Path("results", "results.md").write_text("earlier results\n")
     record = _policy_record(SHIPPED)
     torch.save({**record, "params": torch.full_like(record["params"], float("nan"))}, "nan.pt")
+    torch.save({**record, "params": torch.full_like(record["params"], 1e38)}, "huge.pt")
+    banana = {**json.loads(record["metadata"]), "reward_mode": "banana"}
+    torch.save({**record, "metadata": json.dumps(banana)}, "banana.pt")
     meta = json.loads(record["metadata"])
     meta["network"]["fc_units"] = -5
     torch.save({**record, "metadata": json.dumps(meta)}, "fc.pt")
@@ -76,6 +79,9 @@ CASES = {
     "nan lifetime": ([*EVAL, "--lifetime-s", "nan"], "finite"),
     "a map too large": ([*EVAL, "--map", "big.txt"], "free cells are supported"),
     "a policy with NaN weights": ([*DPS_MAX, "nan.pt"], "NaN or infinite"),
+    "a policy with weights of 1e38": ([*DPS_MAX, "huge.pt"], "beyond +-10000 (largest 1e+38)"),
+    "a policy of an unknown reward mode": ([*DPS_MAX, "banana.pt"],
+                                           "unknown reward mode 'banana'"),
     "impossible layers": ([*DPS_MAX, "fc.pt"], "fc_units=-5"),
     "trace not jsonl": ([*EVAL, "--trace", "t.txt"], "must end in .jsonl"),
     "smdp-rate with the td-error rho rule": (

@@ -33,6 +33,7 @@ import torch
 from torch import Tensor
 
 from csweep_mj.agents.qnet import ConvSpec, QNet, QNetConfig, QNetError
+from csweep_mj.agents.r_learning import REWARD_MODES
 from csweep_mj.agents.unet import UNET_KIND, UNetConfig, UNetQNet, make_network, unet_from_dict
 from csweep_mj.core.gridworld import GridWorld
 
@@ -100,6 +101,10 @@ def world_identity(world: Any) -> WorldIdentity:
     )
 
 
+MAX_ABS_WEIGHT = 1e4
+"""The largest weight a policy file may hold: trained weights stay far below it (the shipped
+policies' largest is 2.2), while a larger one overflows the Q-values to infinity or NaN."""
+
 @dataclass(frozen=True)
 class PolicyMetadata:
     """Everything a policy file says about its weights.
@@ -152,9 +157,15 @@ class PolicyMetadata:
             world["grid_shape"] = tuple(world["grid_shape"])
             if world.get("floor_extent_m") is not None:
                 world["floor_extent_m"] = tuple(world["floor_extent_m"])
-            return cls(world=WorldIdentity(**world), **raw)
+            metadata = cls(world=WorldIdentity(**world), **raw)
         except (TypeError, KeyError, ValueError, AttributeError) as exc:
             raise CheckpointError(f"malformed policy metadata ({exc})") from None
+        if metadata.reward_mode not in REWARD_MODES:
+            raise CheckpointError(
+                f"policy metadata names an unknown reward mode {metadata.reward_mode!r} "
+                f"({', '.join(REWARD_MODES)})"
+            )
+        return metadata
 
 
 def network_to_dict(config: QNetConfig | UNetConfig) -> dict[str, Any]:
@@ -338,6 +349,12 @@ def load_policy(path: str | Path) -> Policy:
     if not bool(torch.isfinite(params).all()):
         bad = int((~torch.isfinite(params)).sum())
         raise CheckpointError(f"{path} has {bad} weights that are NaN or infinite")
+    if bool((params.abs() > MAX_ABS_WEIGHT).any()):
+        largest = float(params.abs().max())
+        raise CheckpointError(
+            f"{path} has weights beyond +-{MAX_ABS_WEIGHT:g} (largest {largest:g}): not trained "
+            "weights"
+        )
     return Policy(metadata=PolicyMetadata.from_json(str(record.get("metadata"))), params=params)
 
 
