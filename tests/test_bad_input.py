@@ -56,6 +56,11 @@ def folder(tmp_path, monkeypatch):
     text = TINY_ROOM.read_text()
     Path("huge.xml").write_text(text.replace('size="3 3 0.05"', 'size="150 150 0.05"'))
     Path("in_wall.xml").write_text(text.replace('pos="2.2 2.2 0.05"', 'pos="2.9 0 0.05"'))
+    Path("free_body.xml").write_text(text.replace(
+        "</worldbody>",
+        '<body name="ball" pos="1 1 0.5"><freejoint/><geom type="sphere" size="0.1"/></body>'
+        "</worldbody>",
+    ))
     Path("nan_geom.xml").write_text(
         '<mujoco><worldbody><geom type="box" size="nan 1 1"/></worldbody></mujoco>'
     )
@@ -145,6 +150,9 @@ CASES = {
          "--out", "d.npz"], "at most 10,000,000 simulated seconds, got '1e17'"),
     "a training of a billion steps": ([*TRAIN[:-3], "--max-steps", "1000000000", "--out",
                                        "p.pt"], "at most 100,000,000 training steps"),
+    "a scene with a free-jointed body": (
+        ["house", "eval", "--scene", "free_body.xml", "--agent", "adt-greedy", "--duration-s",
+         "5"], "lets body 'ball' move; a scene is static"),
     "a flag given twice": (["grid", "eval", "--agent", "coverage", "--events", "periodic",
                             "--events", "binomial", "--bound", "1", "--instance", "0",
                             "--steps", "10"], "argument --events: given twice"),

@@ -235,9 +235,9 @@ def load_scene(
 
     Raises:
         SceneError: the file does not parse or compile (MuJoCo's message is passed on), it has
-            no floor or already a robot, the cubicle is nested or jointed, lies outside the
-            floor or overlaps a static geom or the robot, the robot's start is off the floor or
-            overlaps something, or an event source is malformed.
+            no floor or already a robot, a body has a joint, the cubicle is nested or jointed,
+            lies outside the floor or overlaps a static geom or the robot, the robot's start is
+            off the floor or overlaps something, or an event source is malformed.
     """
     config = config or SceneConfig()
     if not config.timestep_s > 0:
@@ -254,6 +254,13 @@ def load_scene(
     cubicle_added = _prepare_cubicle(spec, path, wanted=cubicle_pose is not None)
 
     bare_model = _mujoco_call(path, "does not compile", spec.compile)
+    if bare_model.njnt > 0:
+        name = mujoco.mj_id2name(bare_model, mujoco.mjtObj.mjOBJ_JOINT, 0) or "0"
+        body = mujoco.mj_id2name(bare_model, mujoco.mjtObj.mjOBJ_BODY, bare_model.jnt_bodyid[0])
+        raise SceneError(
+            f"{path.name}: joint {name!r} lets body {body!r} move; a scene is static (only the "
+            "robot, added by csweep_mj, and the cubicle move)"
+        )
     bare_data = mujoco.MjData(bare_model)
     mujoco.mj_kinematics(bare_model, bare_data)
     floor_id = mujoco.mj_name2id(bare_model, mujoco.mjtObj.mjOBJ_GEOM, FLOOR_GEOM)
