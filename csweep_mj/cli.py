@@ -237,7 +237,7 @@ def _write_trace(path: Path | None, trace: Any) -> None:
     """Writes an evaluation's trace as JSON lines, atomically (``--trace``)."""
     if path is None:
         return
-    from csweep_mj.agents.checkpoint import atomic_write
+    from csweep_mj.core.files import atomic_write
 
     text = "".join(f"{line}\n" for line in trace.jsonl_lines())
     atomic_write(path, lambda handle: handle.write(text.encode()))
@@ -277,7 +277,7 @@ def _cmd_grid_compare(args: argparse.Namespace) -> int:
     """An agent (DPS-max by default) against the baselines on the same instances and seeds (the
     paper's % differences; ``csweep_mj.experiments.grid_compare``)."""
     from csweep_mj.agents import LEARNED
-    from csweep_mj.agents.checkpoint import atomic_write
+    from csweep_mj.core.files import atomic_write
     from csweep_mj.experiments.grid_compare import Comparison, markdown_table, run_comparison
 
     learned = args.agent in LEARNED

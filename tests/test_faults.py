@@ -89,16 +89,55 @@ def test_a_second_writer_on_a_recording_in_progress_is_refused_and_the_first_is_
     AppendOnlyFile(path).close()  # once the first writer is done, the path is free again
 
 
+def test_a_replacing_writer_keeps_the_old_file_until_it_closes_and_locks_it_meanwhile(tmp_path):
+    path = tmp_path / "run.mcap"
+    path.write_bytes(b"an earlier run")
+    failed = AppendOnlyFile(path)
+    failed.write(b"half a run")
+    assert failed.replaces and path.read_bytes() == b"an earlier run"
+    with pytest.raises(RecorderError, match="being recorded by another process"):
+        AppendOnlyFile(path, whole_only=True)  # recover's writer takes the same lock
+    failed.discard()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.mcap"]
+    assert path.read_bytes() == b"an earlier run"
+    done = AppendOnlyFile(path)
+    done.write(b"a whole run")
+    done.close()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.mcap"]
+    assert path.read_bytes() == b"a whole run"
+    new = tmp_path / "new.mcap"
+    whole = AppendOnlyFile(new, whole_only=True)
+    whole.write(b"records")
+    assert new.read_bytes() == b""  # an empty file holds the lock until the rename
+    whole.discard()
+    assert not new.exists()
+
+
+def test_a_full_disk_while_replacing_a_recording_leaves_the_old_one_as_it_was(tmp_path):
+    path = tmp_path / "run.mcap"
+    eval_ = ["house", "eval", "--agent", "coverage", "--scene", SCENE, "--record", path]
+    made = run([*eval_, "--duration-s", "600"])
+    assert made.returncode == 0, made.stderr
+    before = snapshot(tmp_path)
+    full = run([*eval_, "--duration-s", "100000", "--force"], limit_bytes=path.stat().st_size)
+    one_line_error(full, "too large")
+    assert snapshot(tmp_path) == before  # the old recording whole, no temporary left behind
+
+
 def test_two_house_runs_recording_to_one_path_leave_the_first_run_readable(tmp_path):
-    path = tmp_path / "c.mcap"
+    path, other = tmp_path / "c.mcap", tmp_path / "other.mcap"
     eval_ = ["house", "eval", "--agent", "coverage", "--scene", SCENE, "--duration-s", "100000",
              "--record", path]
+    made = run(["house", "eval", "--agent", "coverage", "--scene", SCENE, "--duration-s", "30",
+                "--record", other])
+    assert made.returncode == 0, made.stderr
     first = subprocess.Popen([*CLI, *map(str, eval_)], stdout=subprocess.DEVNULL,
                              stderr=subprocess.PIPE, text=True, preexec_fn=default_signals)
     try:
         wait_until(lambda: recorded_poses(path) > 10, what="the first run's first chunk")
         one_line_error(run(eval_), "exists: pass --force")
         one_line_error(run([*eval_, "--force"]), "being recorded by another process")
+        one_line_error(run(["recover", other, path, "--force"]), "being recorded by another")
     finally:
         first.send_signal(signal.SIGINT)
         first.communicate(timeout=60)
@@ -190,6 +229,21 @@ def test_a_full_disk_during_recover_leaves_the_old_output_as_it_was(tmp_path):
     done = run(["recover", source, out, "--force"])
     assert done.returncode == 0, done.stderr
     assert json.loads(done.stdout)["had_footer"] is True
+
+
+def test_a_full_disk_while_replacing_an_image_leaves_the_old_one_as_it_was(tmp_path):
+    source, image = tmp_path / "run.mcap", tmp_path / "path.png"
+    made = run(["house", "eval", "--agent", "coverage", "--scene", SCENE, "--duration-s", "60",
+                "--record", source, "--image", image])
+    assert made.returncode == 0, made.stderr
+    before = snapshot(tmp_path)
+    for command, fragment in (
+        (["render", source, "--out", image, "--force"], f"cannot write {image}"),
+        (["house", "eval", "--agent", "coverage", "--scene", SCENE, "--duration-s", "60",
+          "--image", image, "--force"], "too large"),
+    ):
+        one_line_error(run(command, limit_bytes=1000), fragment)
+        assert snapshot(tmp_path) == before
 
 
 # -- outputs the command line does not name -----------------------------------------------------

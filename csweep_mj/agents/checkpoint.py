@@ -22,12 +22,10 @@ from __future__ import annotations
 
 import io
 import json
-import os
-import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -35,6 +33,7 @@ from torch import Tensor
 from csweep_mj.agents.qnet import ConvSpec, QNet, QNetConfig, QNetError
 from csweep_mj.agents.r_learning import REWARD_MODES
 from csweep_mj.agents.unet import UNET_KIND, UNetConfig, UNetQNet, make_network, unet_from_dict
+from csweep_mj.core.files import atomic_write
 from csweep_mj.core.gridworld import GridWorld
 
 FORMAT = "csweep_mj.dps-max-policy"
@@ -240,28 +239,6 @@ class Policy:
             net.params.copy_(self.params[None])
         net.requires_grad_(False)
         return net.to(device)
-
-
-def atomic_write(path: str | Path, write: Callable[[BinaryIO], None]) -> None:
-    """``write`` into a temporary file beside ``path``, then ``os.replace`` it onto ``path``.
-
-    A reader (or a run killed mid-write) sees the old file or the new one, never half of one.
-    The file gets the usual permissions (the process's umask), like any file it writes.
-    """
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        with open(tmp, "xb") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except OSError as err:  # a full disk, a size limit, a read-only folder: name the file
-        tmp.unlink(missing_ok=True)
-        raise OSError(err.errno, f"cannot write {path}: {err.strerror or err}") from None
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def atomic_torch_save(obj: Any, path: str | Path) -> None:

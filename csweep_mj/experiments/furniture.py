@@ -26,8 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from csweep_mj.agents.checkpoint import atomic_write, load_policy
+from csweep_mj.agents.checkpoint import load_policy
 from csweep_mj.core.evaluation import evaluate
+from csweep_mj.core.files import atomic_write
 from csweep_mj.experiments.pool import map_in_workers
 from csweep_mj.record.house_recording import open_house_recording
 from csweep_mj.sim.house_agents import make_house_agent

@@ -30,7 +30,8 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from csweep_mj.agents.checkpoint import CheckpointError, atomic_write, load_policy
+from csweep_mj.agents.checkpoint import CheckpointError, load_policy
+from csweep_mj.core.files import atomic_write
 from csweep_mj.core.gridworld import GridWorldSpec
 
 EXECUTORS = ("local", "ray")

@@ -13,7 +13,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from csweep_mj.agents.checkpoint import atomic_write
+from csweep_mj.core.files import atomic_write
 from csweep_mj.core.gridworld import GridWorldSpec
 from csweep_mj.experiments.grid_compare import Comparison, summarise
 from csweep_mj.experiments.sweep import RESULT_FORMAT, SweepError

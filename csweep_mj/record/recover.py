@@ -70,28 +70,24 @@ def recover(
 
     Raises:
         RecordingError: the input is missing, empty or not MCAP, or is the output itself, or
-            the output cannot be written (a full disk, a size limit).
+            the output cannot be written (a full disk, a size limit, another writer holding it).
     """
     in_path, out_path = Path(in_path), Path(out_path)
     scan = McapScan(in_path)
     if out_path.exists() and os.path.samefile(in_path, out_path):
         raise RecordingError(f"recover would overwrite its input {in_path}: name another output")
     config = config if config is not None else RecorderConfig()
-    tmp_path = out_path.with_name(f".{out_path.name}.{os.getpid()}.recover.tmp")
     try:
-        summary = _copy(scan, in_path, tmp_path, config)
-        os.replace(tmp_path, out_path)
+        return _copy(scan, in_path, out_path, config)
     except (OSError, RecorderError) as err:
         reason = err.strerror if isinstance(err, OSError) and err.strerror else str(err)
         raise RecordingError(f"cannot write {out_path}: {reason}") from None
-    finally:
-        tmp_path.unlink(missing_ok=True)
-    return summary
 
 
 def _copy(scan: McapScan, in_path: Path, out_path: Path, config: RecorderConfig) -> RecoverySummary:
-    """``recover``'s copy of every readable record of ``scan`` into the new file ``out_path``."""
-    sink = AppendOnlyFile(out_path, fsync_on_flush=True)
+    """``recover``'s copy of every readable record of ``scan`` into ``out_path``, which appears
+    whole or not at all (locked like every recording while it is written)."""
+    sink = AppendOnlyFile(out_path, fsync_on_flush=True, whole_only=True)
     writer = make_mcap_writer(sink, config)
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, int] = {}
@@ -162,6 +158,7 @@ def _copy(scan: McapScan, in_path: Path, out_path: Path, config: RecorderConfig)
         )
         writer.finish()
         sink.flush()
-    finally:
         sink.close()
+    finally:
+        sink.discard()  # after a failure: the partial copy goes, an earlier output stays
     return summary

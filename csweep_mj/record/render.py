@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from csweep_mj.core.files import atomic_write
 from csweep_mj.record.reader import Recording
 from csweep_mj.record.writer import SCENE_ATTACHMENT_NAME
 
@@ -789,18 +790,22 @@ def render_recording(
 
 
 def write_png(path: str | Path, image_rgb: np.ndarray) -> Path:
-    """Writes an (H, W, 3) uint8 RGB image as PNG.
+    """Writes an (H, W, 3) uint8 RGB image as PNG, whole or not at all (``atomic_write``: a
+    failed write leaves an earlier file as it was).
 
     Raises:
-        RenderError: the file cannot be written.
+        RenderError: the image cannot be encoded.
+        OSError: the file cannot be written (it names the file).
     """
     import cv2
 
     path = Path(path)
     if path.suffix.lower() != ".png":
         raise RenderError(f"{path} must end in .png")
-    if not cv2.imwrite(str(path), np.ascontiguousarray(image_rgb[:, :, ::-1])):
-        raise RenderError(f"cannot write {path}")
+    encoded, png = cv2.imencode(".png", np.ascontiguousarray(image_rgb[:, :, ::-1]))
+    if not encoded:
+        raise RenderError(f"cannot encode the image for {path}")
+    atomic_write(path, lambda handle: handle.write(png.tobytes()))
     return path
 
 

@@ -364,35 +364,55 @@ class AppendOnlyFile:
     The MCAP writer only appends, and what reaches the OS survives the process being killed, so
     a crash leaves every record written so far intact and at most one record cut short at the
     end (which the reader drops).
+
+    A new file is written in place, so that a killed run leaves its records there. A file that
+    exists (a ``--force`` replacement), or any file when ``whole_only`` is set, is written
+    beside its path under a temporary name and renamed onto it by ``close``: until then the
+    earlier file stays as it was, and ``discard`` (a failed run) keeps it.
+
+    Every writer of a path locks it (``flock``, exclusive, on the file at the path) before it
+    writes and holds the lock until ``close`` or ``discard``, so a second writer of the same path,
+    replacing or not, fails at once and the first one's records stay.
     """
 
-    def __init__(self, path: str | Path, fsync_on_flush: bool = False) -> None:
-        """Creates (or empties) ``path`` for appending, locked against a second writer.
-
-        The file is locked (``flock``, exclusive) before it is emptied and held until ``close``,
-        so a second recorder on the same path fails at once and the first one's records stay.
+    def __init__(
+        self, path: str | Path, fsync_on_flush: bool = False, *, whole_only: bool = False
+    ) -> None:
+        """Opens ``path`` for appending, locked against a second writer.
 
         Args:
             path: the file to write.
             fsync_on_flush: whether ``flush`` also fsyncs the file.
+            whole_only: write beside ``path`` and rename at ``close`` even when it is new (a
+                file that must appear whole or not at all).
 
         Raises:
-            RecorderError: the file cannot be opened, or another process is recording into it.
+            RecorderError: the file cannot be opened, or another process is writing it.
         """
+        self.path = Path(path)
+        existed = self.path.exists()
         flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND | getattr(os, "O_CLOEXEC", 0)
-        try:
-            fd = os.open(path, flags, 0o644)
-        except OSError as err:
-            raise RecorderError(f"cannot open {path} for writing: {err.strerror}") from err
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            os.close(fd)
-            raise RecorderError(f"{path} is being recorded by another process") from None
-        os.ftruncate(fd, 0)
+        self._lock_fd = _locked_open(self.path, flags)
+        self._created = not existed
+        self._temp: Path | None = None
+        fd = self._lock_fd
+        if existed or whole_only:
+            self._temp = self.path.with_name(f".{self.path.name}.{os.getpid()}.{id(self):x}.tmp")
+            try:
+                fd = _locked_open(self._temp, flags | os.O_EXCL)
+            except RecorderError:
+                os.close(self._lock_fd)
+                raise
+        else:
+            os.ftruncate(fd, 0)
         self._fd: int | None = fd
         self._position_bytes = 0
         self._fsync_on_flush = fsync_on_flush
+
+    @property
+    def replaces(self) -> bool:
+        """Whether the records go to a temporary file renamed onto ``path`` at ``close``."""
+        return self._temp is not None
 
     def write(self, data: bytes | bytearray | memoryview) -> int:
         """Writes all of ``data`` at the end of the file; returns its length."""
@@ -415,10 +435,59 @@ class AppendOnlyFile:
             os.fsync(self._fd)
 
     def close(self) -> None:
-        """Closes the file (idempotent)."""
-        if self._fd is not None:
-            os.close(self._fd)
-            self._fd = None
+        """Closes the file, renaming a temporary one onto ``path`` first (idempotent).
+
+        Raises:
+            OSError: the temporary file cannot be synced or renamed (it is removed, and the
+                earlier file stays).
+        """
+        if self._fd is None:
+            return
+        if self._temp is not None:
+            try:
+                os.fsync(self._fd)
+                os.replace(self._temp, self.path)
+            except OSError:
+                self.discard()
+                raise
+            self._temp = None
+        self._release()
+
+    def discard(self) -> None:
+        """Closes the file as a failed run's (idempotent): a temporary file is removed, so an
+        earlier file stays as it was; a file written in place keeps its records."""
+        if self._fd is None:
+            return
+        if self._temp is not None:
+            self._temp.unlink(missing_ok=True)
+            if self._created:  # the empty file that held the lock
+                self.path.unlink(missing_ok=True)
+            self._temp = None
+        self._release()
+
+    def _release(self) -> None:
+        fd, self._fd = self._fd, None
+        if fd is not None and fd != self._lock_fd:
+            os.close(fd)
+        os.close(self._lock_fd)
+
+
+def _locked_open(path: Path, flags: int) -> int:
+    """``os.open`` then an exclusive, non-blocking ``flock``.
+
+    Raises:
+        RecorderError: the file cannot be opened, or another process holds its lock.
+    """
+    try:
+        fd = os.open(path, flags, 0o644)
+    except OSError as err:
+        raise RecorderError(f"cannot open {path} for writing: {err.strerror}") from err
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        raise RecorderError(f"{path} is being recorded by another process") from None
+    return fd
 
 
 def make_mcap_writer(sink: AppendOnlyFile, config: RecorderConfig) -> Writer:
@@ -542,8 +611,8 @@ class RunRecorder:
         self.open()
         return self
 
-    def __exit__(self, *exc_info: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: object, *exc_info: object) -> None:
+        self.close(complete=exc_type is None)
 
     def open(self) -> None:
         """Creates the file and writes the header, the run metadata and the scene attachments."""
@@ -569,8 +638,14 @@ class RunRecorder:
             )
         self._install_signal_handlers()
 
-    def close(self) -> None:
-        """Writes the last chunk, the indexes and the footer, and closes the file (idempotent)."""
+    def close(self, complete: bool = True) -> None:
+        """Writes the last chunk, the indexes and the footer, and closes the file (idempotent).
+
+        Args:
+            complete: False for a run that failed or was interrupted: a recording that replaces
+                an earlier file is then dropped and the earlier file stays (``AppendOnlyFile``);
+                a new one is closed as usual and keeps every record so far.
+        """
         if self._writer is None:
             self._closed = True
             return
@@ -578,11 +653,17 @@ class RunRecorder:
             writer, sink = self._writer, self._sink
             self._writer, self._sink, self._closed = None, None, True
             self._pose_gate.reopen()
+            assert sink is not None
+            if not complete and sink.replaces:
+                sink.discard()
+                self._restore_signal_handlers()
+                return
             try:
                 writer.finish()
                 sink.flush()
-            finally:
                 sink.close()
+            finally:
+                sink.discard()  # after a failed close: nothing half-written replaces the old
                 self._restore_signal_handlers()
 
     def camera_due(self, t_s: float) -> bool:
@@ -934,8 +1015,9 @@ class RunRecorder:
         self._guard.deliver(signum)
 
     def _close_and_reraise(self, signum: int) -> None:
-        """Closes the file, then lets the handler from before see the signal."""
-        self.close()
+        """Closes the file (as an interrupted run's), then lets the handler from before see the
+        signal."""
+        self.close(complete=False)
         signal.raise_signal(signum)
 
 

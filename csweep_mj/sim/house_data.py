@@ -71,7 +71,8 @@ from typing import Any
 
 import numpy as np
 
-from csweep_mj.agents.checkpoint import atomic_write, world_identity
+from csweep_mj.agents.checkpoint import world_identity
+from csweep_mj.core.files import atomic_write
 from csweep_mj.core.sweep_env import uncertainty_channel
 from csweep_mj.core.world import (
     OBSTACLE_CHANNEL,
