@@ -783,6 +783,14 @@ def _add_force_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="replace output files that exist")
 
 
+@contextlib.contextmanager
+def _collected(data_tmp: Path, out: Path) -> Any:
+    """Renames the collected data onto ``out`` once everything entered after it (the recording)
+    closed without an error."""
+    yield
+    os.replace(data_tmp, out)
+
+
 def _cmd_house_collect(args: argparse.Namespace) -> int:
     from csweep_mj.sim.house_data import collect
     from csweep_mj.sim.routes import load_route
@@ -793,7 +801,12 @@ def _cmd_house_collect(args: argparse.Namespace) -> int:
     route = load_route(args.route)
     scene = _load_scene(args)
     command = " ".join(["csweep", *sys.argv[1:]])
+    # the data goes beside --out until the recording too is complete: a failed run leaves no
+    # new data file and the old one as it was
+    data_tmp = args.out.with_name(f".{args.out.name}.{os.getpid()}.tmp")
     with contextlib.ExitStack() as stack:
+        stack.callback(data_tmp.unlink, missing_ok=True)  # after a failure (else renamed)
+        stack.enter_context(_collected(data_tmp, args.out))
         observer = None
         if args.record is not None:
             from csweep_mj.record.house_recording import open_house_recording
@@ -816,7 +829,7 @@ def _cmd_house_collect(args: argparse.Namespace) -> int:
             args.cubicle_poses,
             duration_s=args.duration_s,
             seed=args.seed,
-            out=args.out,
+            out=data_tmp,
             move_every_s=args.move_every_s,
             config=_house_config(args),
             command=command,

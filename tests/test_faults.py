@@ -18,11 +18,12 @@ from child_process import default_signals, recorded_poses, wait_until
 from mcap.reader import make_reader
 
 from csweep_mj.agents.checkpoint import load_policy
-from csweep_mj.paths import SCENES_DIR
+from csweep_mj.paths import ASSETS_DIR, SCENES_DIR
 from csweep_mj.record.reader import read_recording
 from csweep_mj.record.writer import AppendOnlyFile, RecorderError
 
 SCENE = SCENES_DIR / "house_default.xml"
+ROUTE = ASSETS_DIR / "routes" / "house_open_room_lawnmower.json"
 CLI = [sys.executable, "-m", "csweep_mj.cli"]
 TRAIN = ["grid", "train", "--events", "periodic", "--bound", "1", "--instance", "0",
          "--max-steps", "300", "--eval-interval", "100", "--patience", "10", "--threads", "1"]
@@ -244,6 +245,17 @@ def test_a_full_disk_while_replacing_an_image_leaves_the_old_one_as_it_was(tmp_p
     ):
         one_line_error(run(command, limit_bytes=1000), fragment)
         assert snapshot(tmp_path) == before
+
+
+def test_a_full_disk_while_collecting_over_earlier_files_leaves_both_as_they_were(tmp_path):
+    data, record = tmp_path / "d.npz", tmp_path / "d.mcap"
+    data.write_bytes(b"earlier data")
+    record.write_bytes(b"an earlier recording")
+    before = snapshot(tmp_path)
+    full = run(["house", "collect", "--scene", SCENE, "--route", ROUTE, "--duration-s", "3600",
+                "--out", data, "--record", record, "--force"], limit_bytes=20_000)
+    one_line_error(full, "too large")
+    assert snapshot(tmp_path) == before
 
 
 # -- outputs the command line does not name -----------------------------------------------------
