@@ -101,7 +101,12 @@ def test_workers_give_the_rows_one_process_gives_in_the_grid_order(tmp_path: Pat
         "pose0_adt-greedy_seed0.mcap", "pose1_adt-greedy_seed0.mcap"
     ]
 
+    earlier = tmp_path / "a" / "runs" / "pose7_random_seed3.mcap"  # an earlier grid's run
+    earlier.write_bytes(b"an earlier grid's recording")
     paths = write_outputs(grid(tmp_path / "a"), serial)
+    assert sorted(p.name for p in (tmp_path / "a" / "runs").iterdir()) == [
+        "pose0_adt-greedy_seed0.mcap", "pose1_adt-greedy_seed0.mcap"
+    ]
     document = json.loads(paths["results.json"].read_text())
     assert len(document["runs"]) == 8 and len(document["summary"]) == 4
     first = document["summary"][0]

@@ -386,7 +386,8 @@ def figure4(grid: FurnitureGrid, rows: Sequence[dict[str, Any]], panel_px: int =
 
 def write_outputs(grid: FurnitureGrid, rows: Sequence[dict[str, Any]]) -> dict[str, Path]:
     """Writes ``results.json``, ``results.md`` and ``figure4.png`` in ``grid.out_dir``
-    (each atomically); returns their paths by name."""
+    (each atomically), then removes the run recordings an earlier grid left in ``runs/`` that
+    this one did not make (``--force``); returns the outputs' paths by name."""
     import cv2
 
     out = Path(grid.out_dir)
@@ -406,4 +407,8 @@ def write_outputs(grid: FurnitureGrid, rows: Sequence[dict[str, Any]]) -> dict[s
     if not ok:
         raise FurnitureError("cannot encode figure4.png")
     atomic_write(paths["figure4.png"], lambda f: f.write(png.tobytes()))
+    made = {Path(run.record).name for run in grid.runs() if run.record is not None}
+    for earlier in (out / "runs").glob("pose*_seed*.mcap"):
+        if earlier.name not in made:
+            earlier.unlink()
     return paths
