@@ -392,6 +392,9 @@ def _cmd_grid_train(args: argparse.Namespace) -> int:
     resume = Path(f"{outs[0]}.resume")
     for out in outs if not resume.exists() else []:  # a group resumes from beside its first
         _check_policy_output(out, args.force)
+    for out in outs if resume.exists() else []:
+        if out.exists():
+            _check_resumable(out, resume)
     progress = ConsoleProgress(total_steps=configs[0].max_steps)
     command = " ".join(["csweep", *sys.argv[1:]])
     try:
@@ -729,6 +732,23 @@ def _check_policy_path(out: Path) -> None:
         raise UsageError(f"{out}: the policy must be a .pt file in an existing folder")
 
 
+def _check_resumable(out: Path, resume: Path) -> None:
+    """A policy beside a resume state must be readable before the training resumes (a damaged
+    one would fail at the first better evaluation, after the work).
+
+    Raises:
+        UsageError: it cannot be read.
+    """
+    from csweep_mj.agents.checkpoint import CheckpointError, load_policy
+
+    try:
+        load_policy(out)
+    except CheckpointError as err:
+        raise UsageError(
+            f"{err}; the training state {resume} is kept: move {out} away to resume from it"
+        ) from None
+
+
 def _check_policy_output(out: Path, force: bool) -> None:
     """A training's ``--out``: a resume state beside it resumes the training; an unfinished
     policy with none (a training killed before its first resume state) trains again; a finished
@@ -744,6 +764,8 @@ def _check_policy_output(out: Path, force: bool) -> None:
         raise UsageError(f"{out} is a folder")
     if not out.exists():
         return
+    if resume.exists():
+        _check_resumable(out, resume)
     try:
         finished = load_policy(out).metadata.finished
     except CheckpointError:

@@ -149,6 +149,34 @@ def test_two_house_runs_recording_to_one_path_leave_the_first_run_readable(tmp_p
     assert not recording.truncated and (recording.pose_t_s[1:] > recording.pose_t_s[:-1]).all()
 
 
+def test_a_second_training_on_one_out_is_refused_while_the_first_runs(tmp_path):
+    out = tmp_path / "p.pt"
+    long = [*TRAIN[:TRAIN.index("--max-steps")], "--max-steps", "100000", "--out", out]
+    first = subprocess.Popen([*CLI, *map(str, long)], stdout=subprocess.DEVNULL,
+                             stderr=subprocess.PIPE, text=True, preexec_fn=default_signals)
+    try:
+        wait_until(Path(f"{out}.resume").exists, what="the first training's resume state")
+        one_line_error(run([*TRAIN, "--out", out]), "is being trained by another process")
+        one_line_error(run([*TRAIN, "--out", out, "--force"]), "being trained by another")
+    finally:
+        first.send_signal(signal.SIGINT)
+        first.communicate(timeout=60)
+    assert first.returncode == 130 and Path(f"{out}.resume").exists()
+    assert not Path(f"{out}.lock").exists()
+
+
+def test_a_damaged_policy_beside_its_resume_state_is_refused_before_any_work(tmp_path):
+    out = tmp_path / "p.pt"
+    assert run([*TRAIN, "--out", out], script=DIE_AFTER_RESUME).returncode == 9
+    out.write_bytes(out.read_bytes()[:100])
+    before = snapshot(tmp_path)
+    one_line_error(run([*TRAIN, "--out", out]), "move")
+    assert snapshot(tmp_path) == before  # the resume state as it was
+    out.unlink()  # as the line advises
+    resumed = run([*TRAIN, "--out", out])
+    assert resumed.returncode == 0, resumed.stderr
+
+
 # -- a kill between two writes ------------------------------------------------------------------
 
 

@@ -69,6 +69,7 @@ from csweep_mj.agents.trainer import (
     policy_metadata,
 )
 from csweep_mj.core.evaluation import evaluate
+from csweep_mj.core.files import exclusive_lock
 
 ONLINE_EXPLORE: tuple[str, ...] = ("free", "data")
 """Where the online phase's random actions come from (``OfflineTrainer``'s ``online_explore``)."""
@@ -242,7 +243,15 @@ class OfflineTrainer:
         return int(cells[self.explore_rng.integers(cells.size)])
 
     def run(self) -> TrainResult:
-        """Trains to the stopping rule (resuming a killed run first); returns how it ended."""
+        """Trains to the stopping rule (resuming a killed run first); returns how it ended.
+
+        Raises:
+            FileBusyError: another process is training the same policy.
+        """
+        with exclusive_lock(self.policy_path, "trained"):
+            return self._run()
+
+    def _run(self) -> TrainResult:
         cfg = self.config
         previous_threads = torch.get_num_threads()
         torch.set_num_threads(1 if self.net.backend_for(self.device) == "im2col" else cfg.threads)

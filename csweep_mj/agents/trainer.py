@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -67,6 +67,7 @@ from csweep_mj.agents.resume import (
 )
 from csweep_mj.agents.unet import make_network
 from csweep_mj.core.evaluation import evaluate
+from csweep_mj.core.files import exclusive_lock
 from csweep_mj.core.gridworld import GridWorldSpec
 from csweep_mj.core.world import WorldFactory
 
@@ -654,9 +655,14 @@ class GroupTrainer:
 
         Returns:
             One result per instance, in the order given.
+
+        Raises:
+            FileBusyError: another process is training one of the policies.
         """
         cfg = self.config
-        with self.cpu_threads():
+        with ExitStack() as locks, self.cpu_threads():
+            for inst in self.instances:  # a second training of one of them fails here
+                locks.enter_context(exclusive_lock(inst.policy_path, "trained"))
             if self.resume_path.exists():
                 self._load_resume_state()
             last_time, last_step = time.perf_counter(), self.step
