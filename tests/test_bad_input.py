@@ -47,6 +47,9 @@ def folder(tmp_path, monkeypatch):
     torch.save({**record, "params": torch.full_like(record["params"], 1e38)}, "huge.pt")
     banana = {**json.loads(record["metadata"]), "reward_mode": "banana"}
     torch.save({**record, "metadata": json.dumps(banana)}, "banana.pt")
+    wide = json.loads(record["metadata"])
+    wide["network"]["fc_units"] = 1_000_000_000
+    torch.save({**record, "metadata": json.dumps(wide)}, "wide.pt")
     meta = json.loads(record["metadata"])
     meta["network"]["fc_units"] = -5
     torch.save({**record, "metadata": json.dumps(meta)}, "fc.pt")
@@ -113,7 +116,10 @@ CASES = {
     "recording exists": ([*HOUSE_EVAL, "--record", "old.mcap"], "exists: pass --force"),
     "image exists": ([*HOUSE_EVAL, "--image", "old.png"], "exists: pass --force"),
     "a house too large": (["house", "eval", "--agent", "random", "--scene", "huge.xml",
-                           "--duration-s", "5"], "free cells are supported"),
+                           "--duration-s", "5"], "3,000 x 3,000 cells"),
+    "a house too large for the decision grid": (
+        ["house", "eval", "--agent", "random", "--scene", "huge.xml", "--duration-s", "5",
+         "--resolution-m", "0.2"], "free cells are supported"),
     "a source inside a wall": (["house", "eval", "--agent", "random", "--scene", "in_wall.xml",
                                 "--duration-s", "5"], "inside geom wall_e"),
     "costmap png named .jpg": (["costmap", "--scene", HOUSE, "--out", "c.npy", "--png", "c.jpg"],
@@ -153,6 +159,12 @@ CASES = {
     "a scene with a free-jointed body": (
         ["house", "eval", "--scene", "free_body.xml", "--agent", "adt-greedy", "--duration-s",
          "5"], "lets body 'ball' move; a scene is static"),
+    "a policy of a billion-unit layer": ([*DPS_MAX, "wide.pt"], "over the budget of 50,000,000"),
+    "house eval at 1 mm cells": (
+        ["house", "eval", "--scene", HOUSE, "--agent", "adt-greedy", "--duration-s", "5",
+         "--resolution-m", "0.001"], "30,000 x 30,000 cells"),
+    "a costmap at 1e-9 m cells": (["costmap", "--scene", HOUSE, "--out", "c.npy",
+                                   "--resolution-m", "1e-9"], "over the budget of 4,000,000"),
     "a flag given twice": (["grid", "eval", "--agent", "coverage", "--events", "periodic",
                             "--events", "binomial", "--bound", "1", "--instance", "0",
                             "--steps", "10"], "argument --events: given twice"),

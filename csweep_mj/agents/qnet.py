@@ -309,6 +309,12 @@ class ParamSlot:
         return math.prod(self.shape)
 
 
+MAX_PARAMETERS = 50_000_000
+"""The most parameters a network may have (200 MiB a member, before Adam's two moments); the
+project's networks have 62,000 to 274,000, and a layer size beyond it is a typo or a damaged
+file that would take the machine's memory."""
+
+
 class ParamLayout:
     """The flat parameter vector of one member: its weights and biases one after the other.
 
@@ -324,6 +330,11 @@ class ParamLayout:
             offset += math.prod(shape)
         self.slots: tuple[ParamSlot, ...] = tuple(slots)
         self.size = offset
+        if self.size > MAX_PARAMETERS:
+            raise QNetError(
+                f"layers of {self.size:,} parameters are over the budget of {MAX_PARAMETERS:,} "
+                f"({MAX_PARAMETERS * 4 / 2**20:,.0f} MiB a member)"
+            )
 
     @classmethod
     def encoder_decoder(cls, config: QNetConfig, geo: Geometry) -> ParamLayout:

@@ -65,6 +65,12 @@ _MAX_PAIRWISE_VERTICES = 512
 _GT = mujoco.mjtGeom
 
 
+MAX_COSTMAP_CELLS = 4_000_000
+"""The most cells a costmap may have (2,000 x 2,000, e.g. 100 m at 5 cm; the house has 90,000
+at 0.1 m): the world, its planner and distance fields keep about a hundred bytes a cell, so this
+bounds them near half a GiB, and a finer cell or a larger floor is refused before allocating."""
+
+
 class CostmapError(ValueError):
     """A model, pose or argument from which no costmap can be made."""
 
@@ -343,6 +349,13 @@ class CostmapRasterizer:
             _cell_count(extent[3] - extent[2], resolution_m),
             _cell_count(extent[1] - extent[0], resolution_m),
         )
+        cells = self._shape[0] * self._shape[1]
+        if cells > MAX_COSTMAP_CELLS:
+            raise CostmapError(
+                f"a costmap of {self._shape[0]:,} x {self._shape[1]:,} cells ({resolution_m:g} m "
+                f"cells on {extent[1] - extent[0]:g} x {extent[3] - extent[2]:g} m) is over the "
+                f"budget of {MAX_COSTMAP_CELLS:,} cells: use a coarser --resolution-m"
+            )
 
     @property
     def extent_m(self) -> tuple[float, float, float, float]:
