@@ -324,9 +324,15 @@ def _cmd_grid_compare(args: argparse.Namespace) -> int:
 
 
 def _path(text: str) -> Path:
-    """A path argument; an empty one (which would name the current folder) is refused."""
+    """A path argument; an empty one (which would name the current folder) is refused, and so is
+    one that is not UTF-8 (MuJoCo and the recordings take names as UTF-8 text)."""
     if not text.strip():
         raise argparse.ArgumentTypeError("an empty path")
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        shown = text.encode("utf-8", "backslashreplace").decode()
+        raise argparse.ArgumentTypeError(f"{shown} is not a UTF-8 name") from None
     return Path(text)
 
 

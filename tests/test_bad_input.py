@@ -165,6 +165,11 @@ CASES = {
          "--resolution-m", "0.001"], "30,000 x 30,000 cells"),
     "a costmap at 1e-9 m cells": (["costmap", "--scene", HOUSE, "--out", "c.npy",
                                    "--resolution-m", "1e-9"], "over the budget of 4,000,000"),
+    "a scene name that is not UTF-8": (
+        ["house", "eval", "--scene", "h\udcff.xml", "--agent", "adt-greedy", "--duration-s", "5"],
+        "h\\udcff.xml is not a UTF-8 name"),
+    "a recording name that is not UTF-8": ([*HOUSE_EVAL, "--record", "r\udcfe.mcap"],
+                                           "is not a UTF-8 name"),
     "a flag given twice": (["grid", "eval", "--agent", "coverage", "--events", "periodic",
                             "--events", "binomial", "--bound", "1", "--instance", "0",
                             "--steps", "10"], "argument --events: given twice"),
