@@ -137,3 +137,35 @@ def test_a_report_of_a_folder_without_results_is_one_line(tmp_path, capsys):
     assert main(["sweep", "report", str(tmp_path), "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "no finished task" in err
+
+
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie, dead but not yet reaped, does not)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return False
+    return "\nState:\tZ" not in status
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal")
+def test_a_killed_sweeps_workers_die_with_it_and_a_rerun_finishes(unbroken, tmp_path):
+    folder, _ = unbroken
+    broken = tmp_path / "orphans"
+    workers = [*TINY[: TINY.index("--workers")], "--workers", "2"]
+    proc = sweep_cli(*workers, "--dir", broken)
+    try:
+        resumes = [broken / task / "i0.pt.resume" for task in TASKS]
+        wait_until(lambda: all(r.exists() for r in resumes), timeout_s=600,
+                   what="both tasks training at once")
+        children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+        assert len(children) >= 2  # the two workers (and the spawn context's helper)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.communicate(timeout=60)
+    wait_until(lambda: not any(_alive(int(pid)) for pid in children), timeout_s=60,
+               what="the workers' death")
+    rerun = sweep_cli(*workers, "--dir", broken)
+    _, err = rerun.communicate(timeout=600)
+    assert rerun.returncode == 0, err
+    assert files(broken) == files(folder)

@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from csweep_mj.agents.checkpoint import CheckpointError, load_policy
-from csweep_mj.core.files import atomic_write
+from csweep_mj.core.files import atomic_write, exclusive_lock
 from csweep_mj.core.gridworld import GridWorldSpec
 
 EXECUTORS = ("local", "ray")
@@ -165,17 +165,26 @@ def run_task(task: SweepTask, directory: str) -> dict[str, Any]:
 
     Returns:
         The result (as written to ``result.json``).
+
+    Raises:
+        FileBusyError: another process is running the task (a lock on its ``task.json``).
     """
-    import torch
-
-    from csweep_mj.agents.trainer import RLearningConfig, train_many
-    from csweep_mj.experiments.grid_compare import Comparison, run_comparison
-
     sweep = Sweep(directory=directory)
     folder, result_path = sweep.task_dir(task), sweep.result_path(task)
     if result_path.exists():
         return json.loads(result_path.read_text())
     _claim(folder, task)
+    with exclusive_lock(folder / "task.json", "run"):
+        return _train_and_compare(task, folder, result_path)
+
+
+def _train_and_compare(task: SweepTask, folder: Path, result_path: Path) -> dict[str, Any]:
+    """``run_task``'s work, in the task's claimed and locked folder."""
+    import torch
+
+    from csweep_mj.agents.trainer import RLearningConfig, train_many
+    from csweep_mj.experiments.grid_compare import Comparison, run_comparison
+
     torch.set_num_threads(1)  # one task a core: the executors run as many tasks as cores
     paths = _policy_paths(folder, task)
     resume = paths[0].with_name(paths[0].name + ".resume")
