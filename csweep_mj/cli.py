@@ -1229,6 +1229,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     from csweep_mj.experiments.sweep import (
         Sweep,
         SweepTask,
+        check_ray_address,
         check_settings,
         grid_tasks,
         pending,
@@ -1257,6 +1258,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     tasks = grid_tasks(args.events, args.bounds, args.reward, template)
     sweep = Sweep(directory=str(args.dir), tasks=tasks)
     check_settings(sweep)
+    if args.executor == "ray" and args.ray_address is not None:
+        check_ray_address(args.ray_address)  # before any folder or line: Ray would retry forever
     todo = pending(sweep)
     print(
         f"sweep {args.dir}: {len(tasks)} tasks, {len(tasks) - len(todo)} done, {len(todo)} to "

@@ -170,6 +170,9 @@ CASES = {
         "h\\udcff.xml is not a UTF-8 name"),
     "a recording name that is not UTF-8": ([*HOUSE_EVAL, "--record", "r\udcfe.mcap"],
                                            "is not a UTF-8 name"),
+    "a Ray address where nothing listens": (
+        ["sweep", "--executor", "ray", "--ray-address", "127.0.0.1:1", "--dir", "s"],
+        "no Ray cluster answers at 127.0.0.1:1"),
     "a flag given twice": (["grid", "eval", "--agent", "coverage", "--events", "periodic",
                             "--events", "binomial", "--bound", "1", "--instance", "0",
                             "--steps", "10"], "argument --events: given twice"),

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -314,6 +315,30 @@ def _run_local(
     map_in_workers(_run_task_item, items, min(workers, len(items)), on_result=report)
 
 
+RAY_CONNECT_TIMEOUT_S = 10.0
+"""How long ``--ray-address`` may take to accept a connection (Ray itself retries for ever)."""
+
+
+def check_ray_address(address: str) -> None:
+    """Refuses a ``host:port`` (or ``ray://host:port``) Ray address that does not accept a TCP
+    connection within ``RAY_CONNECT_TIMEOUT_S``; other forms ("auto") are left to Ray.
+
+    Raises:
+        SweepError: nothing listens there.
+    """
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host, int(port)), timeout=RAY_CONNECT_TIMEOUT_S).close()
+    except OSError as err:
+        reason = err.strerror or type(err).__name__
+        raise SweepError(
+            f"no Ray cluster answers at {address} ({reason} within {RAY_CONNECT_TIMEOUT_S:g} s): "
+            "start one (ray start --head) or leave out --ray-address"
+        ) from None
+
+
 def _run_ray(
     todo: Sequence[SweepTask],
     directory: str,
@@ -329,6 +354,8 @@ def _run_ray(
         options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
         if address is None:
             options["num_cpus"] = os.cpu_count() or 1
+        else:
+            check_ray_address(address)
         ray.init(address=address, **options)
     try:
         remote = ray.remote(num_cpus=1)(run_task)
