@@ -6,6 +6,7 @@ written before it is intact and that the command said so in one line.
 """
 
 import json
+import os
 import resource
 import signal
 import subprocess
@@ -15,10 +16,13 @@ from pathlib import Path
 
 import pytest
 from child_process import default_signals, recorded_poses, wait_until
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from mcap.reader import make_reader
 
 from csweep_mj.agents.checkpoint import load_policy
 from csweep_mj.paths import ASSETS_DIR, SCENES_DIR
+from csweep_mj.record import writer as writer_module
 from csweep_mj.record.reader import read_recording
 from csweep_mj.record.writer import AppendOnlyFile, RecorderError
 
@@ -306,3 +310,66 @@ def test_an_image_path_that_is_not_png_is_refused_before_the_run(tmp_path):
                 "--image", img, "--force"])
     one_line_error(done, "must end in .png")
     assert img.read_bytes() == b"somebody's recording"
+
+
+# -- a fault at any write -----------------------------------------------------------------------
+
+
+class _InjectedError(OSError):
+    """The injected fault (a full disk at the k-th system call)."""
+
+
+def _failing_at(k: int, real):
+    calls = iter(range(10**9))
+
+    def call(*args, **kwargs):
+        if next(calls) == k:
+            raise _InjectedError(28, "No space left on device")
+        return real(*args, **kwargs)
+
+    return call
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    chunks=st.lists(st.binary(min_size=1, max_size=64), min_size=1, max_size=6),
+    fail_at=st.integers(0, 8),
+    target=st.sampled_from(["write", "fsync", "replace"]),
+    writer=st.sampled_from(["atomic_write", "recording"]),
+)
+def test_a_fault_at_any_write_leaves_the_previous_file_byte_identical(
+    tmp_path_factory, chunks, fail_at, target, writer
+):
+    from unittest import mock
+
+    from csweep_mj.core import files
+
+    folder = tmp_path_factory.mktemp("force")
+    path = folder / "out.bin"
+    path.write_bytes(b"the previous file")
+    module = files if writer == "atomic_write" else writer_module
+    try:
+        if writer == "atomic_write":
+            def write(handle):
+                for chunk in chunks:
+                    handle.write(chunk)
+                    handle.flush()  # a chunk reaches the OS (os.write) at once
+
+            with mock.patch.object(files.os, target, _failing_at(fail_at, getattr(os, target))):
+                files.atomic_write(path, write)
+        else:
+            with mock.patch.object(module.os, target, _failing_at(fail_at, getattr(os, target))):
+                sink = AppendOnlyFile(path)
+                try:
+                    for chunk in chunks:
+                        sink.write(chunk)
+                    sink.close()
+                finally:
+                    sink.discard()  # what every owner does after a failure (RunRecorder.close)
+    except _InjectedError:
+        assert path.read_bytes() == b"the previous file"
+    except OSError as err:  # atomic_write names the file in a plain OSError
+        assert "cannot write" in str(err) and path.read_bytes() == b"the previous file"
+    else:
+        assert path.read_bytes() == b"".join(chunks)
+    assert sorted(p.name for p in folder.iterdir()) == ["out.bin"]  # no temporary left
