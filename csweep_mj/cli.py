@@ -897,6 +897,7 @@ _MODEL_ONLY_FLAGS = (
     "exclude_poses",
     "buffer_size",
     "epsilon_decay_steps",
+    "branch_near_sources",
     "eval_same_starts",
     "physics_check_s",
 )
@@ -989,6 +990,7 @@ def _train_in_model(args: argparse.Namespace) -> int:
         for key, value in (
             ("network", args.network),
             ("branches", args.branches),
+            ("branch_near_sources", args.branch_near_sources),
             ("aux_weight", args.aux_weight),
             ("buffer_size", args.buffer_size),
             ("epsilon_decay_steps", args.epsilon_decay_steps),
@@ -1666,6 +1668,14 @@ def build_parser() -> argparse.ArgumentParser:
         type=_non_negative_int,
         default=None,
         help="other goals simulated from each decision's state, stored as transitions",
+    )
+    model.add_argument(
+        "--branch-near-sources",
+        type=_unit_fraction,
+        default=None,
+        metavar="FRAC",
+        help="share of the branch goals drawn near the event sources (the simulator's "
+        "knowledge, in training only)",
     )
     model.add_argument(
         "--aux-weight",

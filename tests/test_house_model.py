@@ -284,3 +284,20 @@ def test_branching_needs_a_world_that_can_branch_and_the_auxiliary_loss_its_head
         train(RLearningConfig(branches=2), tmp_path / "grid.pt")
     with pytest.raises(RLearningError, match="unet-aux"):
         _model_config(network="unet")
+
+
+def test_branches_near_the_sources_drive_to_cells_where_events_are_seen() -> None:
+    from csweep_mj.agents.trainer import _Instance
+
+    stored: list[int] = []
+    for share, expected_near in ((1.0, 4), (0.5, 2)):
+        inst = _Instance(_model_config(branches=4, branch_near_sources=share), Path("p.pt"))
+        inst.begin_segment()
+        rates = inst.world.event_rate_map()
+        stored.clear()
+        inst.store = lambda add, action, *rest: stored.append(action)  # type: ignore[method-assign]
+        inst.branch(4)
+        assert len(stored) == 4
+        assert sum(rates[a] > 0 for a in stored[-expected_near:]) == expected_near
+    with pytest.raises(Exception, match="needs branches"):
+        _model_config(branches=0, branch_near_sources=0.5)

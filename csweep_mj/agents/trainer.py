@@ -138,6 +138,11 @@ class RLearningConfig:
             the house model): before each decision, this many other goals, drawn uniformly
             among the valid cells, are driven from the same state and put back, and their real
             outcomes stored as transitions too (0: Algorithm 1's one transition per step).
+        branch_near_sources: beyond the paper, with ``branches`` in a world with
+            ``event_rate_map`` (the house): the share of each step's branch goals drawn among
+            the valid cells where events are seen instead of among all valid cells (0: none).
+            The simulator knows where the sources are; this uses it in training only, to give
+            the cells that matter real outcomes from many states (a policy never sees it).
         aux_weight: beyond the paper, for a network with an auxiliary head ("unet-aux") in a
             world with ``event_rate_map`` (the house): the weight of that head's loss on each
             state's rate map in line 10's pass (``r_learning``; 0: none). 1 makes its mean
@@ -173,6 +178,7 @@ class RLearningConfig:
     replay_dtype: str = "float32"
     report_every_steps: int = 500
     branches: int = 0
+    branch_near_sources: float = 0.0
     aux_weight: float = 0.0
 
     def __post_init__(self) -> None:
@@ -208,6 +214,12 @@ class RLearningConfig:
         )
         if self.branches < 0:
             raise RLearningError(f"branches must be >= 0, got {self.branches}")
+        if not 0.0 <= self.branch_near_sources <= 1.0:
+            raise RLearningError(
+                f"branch_near_sources must lie in [0, 1], got {self.branch_near_sources}"
+            )
+        if self.branch_near_sources > 0 and self.branches == 0:
+            raise RLearningError("branch_near_sources needs branches")
         if not self.aux_weight >= 0:
             raise RLearningError(f"aux_weight must be >= 0, got {self.aux_weight}")
         if self.aux_weight > 0 and self.network != "unet-aux":
@@ -337,7 +349,8 @@ class _Instance:
             dtype=REPLAY_DTYPES[config.replay_dtype],
             rate_maps=config.aux_weight > 0,
         )
-        if config.aux_weight > 0 and not hasattr(self.world, "event_rate_map"):
+        uses_rates = config.aux_weight > 0 or config.branch_near_sources > 0
+        if uses_rates and not hasattr(self.world, "event_rate_map"):
             raise RLearningError(f"a {type(self.world).__name__} has no event_rate_map")
         self.free_cells = np.asarray(self.world.free_cells)
         self.segments = 0
@@ -383,11 +396,19 @@ class _Instance:
             self.segment_step = 0
 
     def branch(self, n_goals: int) -> None:
-        """Drives ``n_goals`` uniformly drawn valid goals from the current state, each put back
-        afterwards, and stores their outcomes as transitions from that state."""
+        """Drives ``n_goals`` valid goals from the current state, each put back afterwards, and
+        stores their outcomes as transitions from that state: uniformly drawn, but for the share
+        ``branch_near_sources`` of them drawn among the valid cells where events are seen
+        (``event_rate_map``)."""
         valid = np.flatnonzero(self.info["action_mask"])
+        n_near = round(n_goals * self.config.branch_near_sources)
+        goals = valid[self.rng.integers(valid.size, size=n_goals - n_near)]
+        if n_near:
+            near = valid[self.world.event_rate_map()[valid] > 0]
+            if near.size:
+                goals = np.concatenate([goals, near[self.rng.integers(near.size, size=n_near)]])
         state = self.world.snapshot()
-        for goal in valid[self.rng.integers(valid.size, size=n_goals)]:
+        for goal in goals:
             obs, reward, _, _, info = self.world.step(int(goal))
             self.store(self.buffer.add_branch, int(goal), reward, obs, info)
             self.world.restore(state)
