@@ -106,6 +106,7 @@ def test_every_house_policy_has_a_card_with_its_commands_and_fits_its_scene_only
         house = HouseConfig(
             wheel_speed_noise=metadata.world_details["house"]["wheel_speed_noise"],
             wait_action=trained.wait_action,
+            furniture_channel=trained.furniture_channel,
             costmap=CostmapConfig(resolution_m=trained.resolution_m),
         )
     else:
