@@ -1347,7 +1347,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 DEMO_POSES = "-7.5,7.5,0;-11,11,0;-11,4,-90"
-"""The demo's cubicle poses: two of house_dependent.pt's training poses, then one it never saw."""
+"""The demo's cubicle poses: two in the range house_dependent.pt's training drew the cubicle
+from, then one its draws left out (never seen)."""
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:

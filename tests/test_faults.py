@@ -226,14 +226,17 @@ def test_force_trains_a_finished_policy_again(tmp_path):
 def test_a_full_disk_during_training_keeps_the_last_policy_and_resume_state(tmp_path):
     out = tmp_path / "p.pt"
     assert run([*TRAIN, "--out", out], script=DIE_AFTER_RESUME).returncode == 9
+    lock = Path(f"{out}.lock")  # a killed training leaves its (empty, unlocked) lock file
+    assert lock.read_bytes() == b""
+    lock.unlink()
     before = snapshot(tmp_path)
     assert set(before) == {"p.pt", "p.pt.resume"}
     full = run([*TRAIN, "--out", out], limit_bytes=4096)
     one_line_error(full, "too large")
-    assert snapshot(tmp_path) == before  # no half-written file, no temporary left behind
+    assert snapshot(tmp_path) == before  # no half-written file, no temporary, no lock left
     resumed = run([*TRAIN, "--out", out])
     assert resumed.returncode == 0, resumed.stderr
-    assert load_policy(out).metadata.finished
+    assert load_policy(out).metadata.finished and not lock.exists()
 
 
 def test_a_full_disk_during_recording_keeps_what_was_recorded(tmp_path):
