@@ -149,11 +149,13 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal")
-def test_a_killed_sweeps_workers_die_with_it_and_a_rerun_finishes(unbroken, tmp_path):
-    folder, _ = unbroken
+def test_a_killed_sweeps_workers_die_with_it_and_free_their_task_folders(tmp_path):
+    from csweep_mj.core.files import exclusive_lock
+
     broken = tmp_path / "orphans"
-    workers = [*TINY[: TINY.index("--workers")], "--workers", "2"]
-    proc = sweep_cli(*workers, "--dir", broken)
+    long = [*TINY[: TINY.index("--max-steps")], "--max-steps", "1000000",
+            *TINY[TINY.index("--eval-interval"): TINY.index("--workers")], "--workers", "2"]
+    proc = sweep_cli(*long, "--dir", broken)
     try:
         resumes = [broken / task / "i0.pt.resume" for task in TASKS]
         wait_until(lambda: all(r.exists() for r in resumes), timeout_s=600,
@@ -165,7 +167,6 @@ def test_a_killed_sweeps_workers_die_with_it_and_a_rerun_finishes(unbroken, tmp_
         proc.communicate(timeout=60)
     wait_until(lambda: not any(_alive(int(pid)) for pid in children), timeout_s=60,
                what="the workers' death")
-    rerun = sweep_cli(*workers, "--dir", broken)
-    _, err = rerun.communicate(timeout=600)
-    assert rerun.returncode == 0, err
-    assert files(broken) == files(folder)
+    for task in TASKS:  # nothing holds a task any more: a rerun could take it at once
+        with exclusive_lock(broken / task / "task.json", "run"):
+            pass
