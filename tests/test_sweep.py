@@ -170,3 +170,24 @@ def test_a_killed_sweeps_workers_die_with_it_and_free_their_task_folders(tmp_pat
     for task in TASKS:  # nothing holds a task any more: a rerun could take it at once
         with exclusive_lock(broken / task / "task.json", "run"):
             pass
+
+
+def test_figure_3_draws_outliers_on_a_symmetric_log_axis_and_the_rest_linear(tmp_path, monkeypatch):
+    from matplotlib import pyplot as plt
+
+    from csweep_mj.experiments import sweep_report
+
+    scales = []
+    close = plt.close
+    monkeypatch.setattr(plt, "close", lambda fig: (scales.append(fig.axes[0].get_yscale()),
+                                                   close(fig)))
+
+    def rows(mean):
+        cell = {"mean": mean, "std": 10.0}
+        return [{"events": "periodic", "reward": "telescoping", "bound": b,
+                 "differences": {"dps-max.adt.adt-greedy": cell}} for b in (1, 2)]
+
+    sweep_report.figure(rows(-50.0), "adt", tmp_path / "plain.png")
+    sweep_report.figure(rows(30_000.0), "adt", tmp_path / "outliers.png")
+    assert scales == ["linear", "symlog"]
+    assert (tmp_path / "outliers.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -148,6 +148,13 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+SYMLOG_ABOVE_PCT = 1_000.0
+"""A panel whose bars (with their error bars) reach beyond this many percent is drawn on a
+symmetric-log axis, so that every bar reads beside the outliers."""
+SYMLOG_LINEAR_PCT = 100
+"""The symmetric-log axis is linear within this many percent of 0."""
+
+
 def figure(rows: list[dict[str, Any]], metric: str, path: Path) -> None:
     """Draws the paper's Figure 3 panel for ``metric`` ("dps" or "adt") into the PNG ``path``."""
     import matplotlib
@@ -165,6 +172,7 @@ def figure(rows: list[dict[str, Any]], metric: str, path: Path) -> None:
     bounds = sorted({r["bound"] for r in rows})
     width = 0.8 / max(1, len(series))
     fig, ax = plt.subplots(figsize=(7, 4), dpi=120)
+    reach = 0.0
     for k, (events, reward) in enumerate(series):
         xs, means, stds = [], [], []
         for row in rows:
@@ -176,10 +184,15 @@ def figure(rows: list[dict[str, Any]], metric: str, path: Path) -> None:
                 stds.append(cell["std"] or 0.0)
         label = events if len({r for _, r in series}) == 1 else f"{events}, {reward}"
         ax.bar(xs, means, width, yerr=stds, capsize=3, label=label)
+        reach = max([reach, *(abs(m) + s for m, s in zip(means, stds, strict=True))])
     ax.axhline(0.0, color="black", linewidth=0.8)
     ax.set_xticks(range(len(bounds)), [str(b) for b in bounds])
     ax.set_xlabel("bound on events per cell")
-    ax.set_ylabel(f"average % difference in {metric.upper()}")
+    ylabel = f"average % difference in {metric.upper()}"
+    if reach > SYMLOG_ABOVE_PCT:  # outliers would flatten every other bar on a linear axis
+        ax.set_yscale("symlog", linthresh=SYMLOG_LINEAR_PCT)
+        ylabel += f"\n(linear within +-{SYMLOG_LINEAR_PCT}%, logarithmic beyond)"
+    ax.set_ylabel(ylabel)
     ax.set_title(f"DPS-max against ADT-greedy: {metric.upper()}")
     ax.legend()
     fig.tight_layout()
