@@ -1130,7 +1130,7 @@ def _cmd_import_map(args: argparse.Namespace) -> int:
     try:  # cubicle's relative path holds, and a scene that does not load is never written
         trial.write_text(text)
         try:
-            scene = load_scene(trial)
+            load_scene(trial)  # a scene that does not load is never written
         except ValueError as exc:
             raise UsageError(str(exc).replace(trial.name, args.out.name)) from None
         os.replace(trial, args.out)
@@ -1139,7 +1139,8 @@ def _cmd_import_map(args: argparse.Namespace) -> int:
     height, width = ros_map.occupancy.shape
     print(
         f"{args.out}: {width} x {height} cells of {ros_map.resolution_m:g} m, "
-        f"{scene.model.ngeom} geoms; costmap: csweep costmap --scene {args.out} "
+        f"{text.count('<geom ')} geoms (the floor and the walls' boxes; the robot is added "
+        f"at load); costmap: csweep costmap --scene {args.out} "
         f"--resolution-m {ros_map.resolution_m:g} --out costmap.npy"
     )
     return 0

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -84,3 +85,22 @@ def test_the_robot_drives_an_imported_building_with_a_cubicle(tmp_path):
     agent = make_house_agent("adt-greedy", world, seed=0)
     measure = evaluate(world, agent, seed=0, steps_s=120)
     assert measure.decisions > 0 and world.metrics.n_occurred > 0
+
+
+def test_a_scale_mode_map_is_refused_in_one_line_and_the_message_counts_the_written_geoms(
+    tmp_path, capsys
+):
+    import shutil
+
+    from csweep_mj.sim.ros_map import RosMapError
+
+    image = OFFICE.parent / str(yaml.safe_load(OFFICE.read_text())["image"])
+    shutil.copy(image, tmp_path / image.name)
+    scale = tmp_path / "scale.yaml"
+    scale.write_text(OFFICE.read_text().replace("mode: trinary", "") + "mode: scale\n")
+    with pytest.raises(RosMapError, match="mode scale is not supported"):
+        read_ros_map(scale)
+    out = imported(tmp_path)
+    printed = capsys.readouterr().out
+    geoms = int(printed.split(" geoms")[0].rsplit(" ", 1)[1])
+    assert geoms == out.read_text().count("<geom ") and geoms < load_scene(out).model.ngeom

@@ -5,6 +5,8 @@ mode``) beside a PGM or PNG image, read as ``map_server`` reads it:
 
 - a pixel's occupancy is ``p = (255 - v) / 255`` (``v / 255`` with ``negate: 1``; the mean of
   the colour channels for a colour image); ``mode: raw`` takes ``v`` as the occupancy in percent;
+  ``mode: scale`` is refused (map_server keeps its in-between occupancies as graded costs, which
+  a scene of static boxes has no counterpart for);
 - ``p > occupied_thresh`` is occupied, ``p < free_thresh`` free, anything between unknown;
 - the image's top row is the map's maximum y: ``origin`` is the pose of the lower-left pixel's
   lower-left corner, x to the right, y up (a rotated origin, ``yaw != 0``, is refused).
@@ -98,6 +100,12 @@ def read_ros_map(path: str | Path) -> RosMap:
     mode = str(meta.get("mode", "trinary"))
     if mode not in MODES:
         raise RosMapError(f"{path}: mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if mode == "scale":
+        raise RosMapError(
+            f"{path}: mode scale is not supported: its occupancies between the thresholds are "
+            "costs, not free or blocked cells, which a scene of static boxes cannot hold; save "
+            "the map in trinary or raw mode"
+        )
     occupied = _number(meta, "occupied_thresh", 0.65, path)
     free = _number(meta, "free_thresh", 0.196, path)
     if not 0 <= free <= occupied <= 1:
