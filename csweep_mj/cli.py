@@ -1130,7 +1130,7 @@ def _cmd_import_map(args: argparse.Namespace) -> int:
     try:  # cubicle's relative path holds, and a scene that does not load is never written
         trial.write_text(text)
         try:
-            load_scene(trial)  # a scene that does not load is never written
+            load_scene(trial)
         except ValueError as exc:
             raise UsageError(str(exc).replace(trial.name, args.out.name)) from None
         os.replace(trial, args.out)
