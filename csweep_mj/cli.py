@@ -117,8 +117,28 @@ def _print_result(result: dict[str, Any], as_json: bool) -> None:
         return
     width = max(len(k) for k in result)
     for key, value in result.items():
+        if isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+            print(key)  # a list of records (the house's sources): a table under its name
+            print(_records_table(value), end="")
+            continue
         shown = f"{value:.6g}" if isinstance(value, float) else value
         print(f"{key:<{width}}  {shown}")
+
+
+def _records_table(records: list[dict[str, Any]]) -> str:
+    """``records`` as an aligned, indented text table (one column per key, in first-seen order;
+    an empty cell where a record lacks the key)."""
+    keys = list(dict.fromkeys(k for record in records for k in record))
+
+    def cell(value: Any) -> str:
+        return "" if value is None else f"{value:.6g}" if isinstance(value, float) else str(value)
+
+    rows = [keys] + [[cell(record.get(k)) for k in keys] for record in records]
+    widths = [max(len(row[i]) for row in rows) for i in range(len(keys))]
+    return "".join(
+        "  " + "  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip() + "\n"
+        for row in rows
+    )
 
 
 # -- grid -------------------------------------------------------------------------------------
@@ -629,12 +649,21 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
         "agent": args.agent,
         "world": args.world,
         "scene": args.scene.name,
-        "cubicle": None if args.cubicle is None else list(args.cubicle),
+        "cubicle": _scene_cubicle(world.scene),
         "seed": args.seed,
         **run_fields(world, agent, measure),
     }
     _print_result(result, args.json)
     return 0
+
+
+def _scene_cubicle(scene: Any) -> list[float] | None:
+    """The cubicle's pose ``[x_m, y_m, yaw_rad]`` where the scene has one (its own or moved by
+    ``--cubicle``), else None."""
+    from csweep_mj.sim.scene import cubicle_pose
+
+    pose = cubicle_pose(scene)
+    return None if pose is None else [round(v, 6) for v in pose]
 
 
 def _cmd_costmap(args: argparse.Namespace) -> int:

@@ -190,3 +190,18 @@ def test_a_trace_that_is_not_jsonl_is_refused_before_the_run(tmp_path, capsys):
     assert main([*EVAL, "--trace", str(tmp_path / "run.json")]) == 2
     err = capsys.readouterr().err
     assert "must end in .jsonl" in err and len(err.strip().splitlines()) == 1
+
+
+def test_house_eval_names_the_cubicles_pose_and_prints_its_sources_as_a_table(capsys):
+    from csweep_mj.paths import SCENES_DIR
+
+    args = ["house", "eval", "--agent", "coverage", "--scene",
+            str(SCENES_DIR / "house_default.xml"), "--duration-s", "5"]
+    assert main([*args, "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["cubicle"] == [-7.5, 7.5, 0.0]  # the scene's own, with no --cubicle
+    assert main([*args, "--cubicle=-4,4,90"]) == 0
+    text = capsys.readouterr().out
+    assert "cubicle             [-4.0, 4.0, 1.570796]" in text
+    assert "\nsources\n  name " in text and "{'name'" not in text
+    assert "  event_source_desk   -4.85  4  " in text  # the desk's source moved with it
