@@ -61,10 +61,29 @@ def _given_once(action_class: type[argparse.Action]) -> type[argparse.Action]:
     return Once
 
 
+class _HelpFormatter(argparse.HelpFormatter):
+    """argparse's help, with each option's default where it has one worth showing (not None,
+    False or already named in its help)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        default = action.default
+        if (
+            action.option_strings
+            and not any(default is hidden for hidden in (None, False, argparse.SUPPRESS))
+            and "default" not in text
+        ):
+            shown = ",".join(map(str, default)) if isinstance(default, list) else default
+            text += f" (default: {str(shown).replace('%', '%%')})"
+        return text
+
+
 class _Parser(argparse.ArgumentParser):
-    """argparse, but a usage error is one line on stderr, and an option given twice is one."""
+    """argparse, but a usage error is one line on stderr, an option given twice is one, and the
+    help shows the defaults."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", _HelpFormatter)
         super().__init__(*args, **kwargs)
         for name in (None, "store", "store_const", "store_true", "store_false"):
             self.register("action", name, _given_once(self._registry_get("action", name)))
@@ -149,7 +168,9 @@ def _add_grid_world_args(
 ) -> None:
     from csweep_mj.core.events import EventKind
 
-    p.add_argument("--events", required=True, choices=[k.value for k in EventKind])
+    p.add_argument(
+        "--events", required=True, choices=[k.value for k in EventKind], help="event model"
+    )
     p.add_argument(
         "--bound",
         required=True,
@@ -1433,7 +1454,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``csweep`` argument parser."""
-    parser = _Parser(prog="csweep", description=__doc__.splitlines()[0])
+    parser = _Parser(
+        prog="csweep",
+        description="Continual area sweeping: DPS-max, ADT-greedy and coverage in a gridworld "
+        "and a MuJoCo house.",
+    )
     parser.add_argument("--version", action="version", version=f"csweep {__version__}")
     commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -1556,7 +1581,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_grid_world_args(tr, _instances, "instance seed, or seeds a,b,c trained together")
     tr.add_argument("--seed", type=_non_negative_int, default=0, help="training seed")
     tr.add_argument("--out", required=True, help="policy file ({instance} for several)")
-    tr.add_argument("--reward", choices=["telescoping", "smdp-rate"], default="telescoping")
+    tr.add_argument(
+        "--reward",
+        choices=["telescoping", "smdp-rate"],
+        default="telescoping",
+        help="reward: the paper's telescoping one, or detections less rho per second",
+    )
     _add_rho_rule_arg(tr)
     tr.add_argument("--max-steps", type=_training_steps, default=None, help="training-step cap")
     tr.add_argument("--eval-interval", type=_training_steps, default=None, help="steps per eval")
@@ -1597,7 +1627,12 @@ def build_parser() -> argparse.ArgumentParser:
     htr.add_argument("--data", type=_path, default=None, help="data file from house collect")
     htr.add_argument("--scene", type=_path, default=None, help="scene (default: the data's)")
     htr.add_argument("--out", type=_path, required=True, help="policy file (.pt)")
-    htr.add_argument("--reward", choices=["telescoping", "smdp-rate"], default="telescoping")
+    htr.add_argument(
+        "--reward",
+        choices=["telescoping", "smdp-rate"],
+        default="telescoping",
+        help="reward: the paper's telescoping one, or detections less rho per second",
+    )
     _add_rho_rule_arg(htr)
     htr.add_argument(
         "--relabel-every-s",
@@ -1777,13 +1812,26 @@ def build_parser() -> argparse.ArgumentParser:
         "sweep", help="the paper's grid: train and compare every events x bound x reward"
     )
     sw.add_argument(
-        "--events", type=_names(("binomial", "periodic")), default=["binomial", "periodic"]
+        "--events",
+        type=_names(("binomial", "periodic")),
+        default=["binomial", "periodic"],
+        help="event models a,b",
     )
     sw.add_argument("--bounds", type=_int_list, default=[1, 2, 3, 4, 5, 6], help="e.g. 1-6")
     sw.add_argument("--instances", type=_int_list, default=list(range(8)), help="e.g. 0-7")
-    sw.add_argument("--reward", type=_names(("telescoping", "smdp-rate")), default=["telescoping"])
+    sw.add_argument(
+        "--reward",
+        type=_names(("telescoping", "smdp-rate")),
+        default=["telescoping"],
+        help="rewards a,b (telescoping, smdp-rate)",
+    )
     sw.add_argument("--dir", type=_path, default=None, help="the sweep's folder (SWEEP_DIR)")
-    sw.add_argument("--executor", choices=["local", "ray"], default="local")
+    sw.add_argument(
+        "--executor",
+        choices=["local", "ray"],
+        default="local",
+        help="local worker processes, or Ray tasks",
+    )
     sw.add_argument(
         "--ray-address", default=None, help="a running Ray cluster (default: start one)"
     )
@@ -1809,7 +1857,7 @@ def build_parser() -> argparse.ArgumentParser:
     srep.set_defaults(func=_cmd_sweep_report)
 
     bench = commands.add_parser("bench", help="benchmarks (ratios against in-run references)")
-    bench.add_argument("--json", action="store_true")
+    bench.add_argument("--json", action="store_true", help="print the rows as JSON")
     bench.add_argument("--quick", action="store_true", help="fewer repeats")
     bench.add_argument("--only", nargs="*", default=[], help="row-name prefixes to run")
     bench.set_defaults(func=_cmd_bench)

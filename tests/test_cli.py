@@ -205,3 +205,22 @@ def test_house_eval_names_the_cubicles_pose_and_prints_its_sources_as_a_table(ca
     assert "cubicle             [-4.0, 4.0, 1.570796]" in text
     assert "\nsources\n  name " in text and "{'name'" not in text
     assert "  event_source_desk   -4.85  4  " in text  # the desk's source moved with it
+
+
+def test_every_option_has_a_help_line_and_the_help_shows_its_default():
+    import argparse
+
+    from csweep_mj.cli import build_parser
+
+    parser = build_parser()
+    assert "``" not in parser.format_help()
+    parsers = [parser]
+    for known in parsers:
+        for action in known._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                parsers += action.choices.values()
+            elif action.option_strings:
+                assert action.help, (known.prog, action.option_strings)
+    sweep = next(p for p in parsers if p.prog == "csweep sweep")
+    assert "training-step cap (default: 200000)" in sweep.format_help()
+    assert "training seed (default: 0)" in sweep.format_help()
