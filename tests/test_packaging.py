@@ -65,3 +65,19 @@ def test_grid_eval_house_eval_and_the_demo_run_from_any_folder(installed):
     assert demo.returncode == 0, demo.stderr
     out = elsewhere / "recordings" / "demo"
     assert (out / "results.md").exists() and (out / "figure4.png").exists()
+
+
+def test_the_wheel_ships_the_sample_map_and_imports_it_from_any_folder(installed):
+    venv, elsewhere = installed
+    done = subprocess.run([str(venv / "bin" / "python"), "-c",
+                           "import csweep_mj.paths as p; print(p.ASSETS_DIR / 'maps')"],
+                          capture_output=True, text=True, check=True, cwd=elsewhere)
+    maps = Path(done.stdout.strip())
+    assert (maps / "office.yaml").is_file() and (maps / "office.pgm").is_file()
+    scene = elsewhere / "office.xml"
+    csweep = str(venv / "bin" / "csweep")
+    imported = subprocess.run([csweep, "import-map", str(maps / "office.yaml"), "--out",
+                               str(scene)], capture_output=True, text=True, check=False,
+                              cwd=elsewhere)
+    assert imported.returncode == 0, imported.stderr
+    assert scene.is_file()
