@@ -836,6 +836,15 @@ def _check_policy_output(out: Path, force: bool) -> None:
         print(f"{out}: unfinished and no resume state beside it: training again", file=sys.stderr)
 
 
+def _add_reward_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--reward",
+        choices=["telescoping", "smdp-rate"],
+        default="telescoping",
+        help="reward: the paper's telescoping one, or detections less rho per second",
+    )
+
+
 def _add_rho_rule_arg(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--rho-rule",
@@ -861,14 +870,6 @@ def _add_force_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="replace output files that exist")
 
 
-@contextlib.contextmanager
-def _collected(data_tmp: Path, out: Path) -> Any:
-    """Renames the collected data onto ``out`` once everything entered after it (the recording)
-    closed without an error."""
-    yield
-    os.replace(data_tmp, out)
-
-
 def _cmd_house_collect(args: argparse.Namespace) -> int:
     from csweep_mj.sim.house_data import collect
     from csweep_mj.sim.routes import load_route
@@ -882,38 +883,40 @@ def _cmd_house_collect(args: argparse.Namespace) -> int:
     # the data goes beside --out until the recording too is complete: a failed run leaves no
     # new data file and the old one as it was
     data_tmp = args.out.with_name(f".{args.out.name}.{os.getpid()}.tmp")
-    with contextlib.ExitStack() as stack:
-        stack.callback(data_tmp.unlink, missing_ok=True)  # after a failure (else renamed)
-        stack.enter_context(_collected(data_tmp, args.out))
-        observer = None
-        if args.record is not None:
-            from csweep_mj.record.house_recording import open_house_recording
+    try:
+        with contextlib.ExitStack() as stack:
+            observer = None
+            if args.record is not None:
+                from csweep_mj.record.house_recording import open_house_recording
 
-            observer = stack.enter_context(
-                open_house_recording(
-                    args.record,
-                    scene,
-                    scene_file=args.scene,
-                    agent=f"route:{args.route.name}",
-                    policy=None,
-                    seed=args.seed,
-                    command=command,
+                observer = stack.enter_context(
+                    open_house_recording(
+                        args.record,
+                        scene,
+                        scene_file=args.scene,
+                        agent=f"route:{args.route.name}",
+                        policy=None,
+                        seed=args.seed,
+                        command=command,
+                    )
                 )
+            advance = stack.enter_context(_progress_bar(args.duration_s, "sim s", "collect"))
+            summary = collect(
+                scene,
+                route,
+                args.cubicle_poses,
+                duration_s=args.duration_s,
+                seed=args.seed,
+                out=data_tmp,
+                move_every_s=args.move_every_s,
+                config=_house_config(args),
+                command=command,
+                progress=advance,
+                observer=observer,
             )
-        advance = stack.enter_context(_progress_bar(args.duration_s, "sim s", "collect"))
-        summary = collect(
-            scene,
-            route,
-            args.cubicle_poses,
-            duration_s=args.duration_s,
-            seed=args.seed,
-            out=data_tmp,
-            move_every_s=args.move_every_s,
-            config=_house_config(args),
-            command=command,
-            progress=advance,
-            observer=observer,
-        )
+        os.replace(data_tmp, args.out)  # the recording closed without an error
+    finally:
+        data_tmp.unlink(missing_ok=True)  # after a failure (else already renamed)
     if args.record is not None:
         print(f"recorded {args.record}", file=sys.stderr)
     print(f"wrote {args.out}", file=sys.stderr)
@@ -1581,12 +1584,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_grid_world_args(tr, _instances, "instance seed, or seeds a,b,c trained together")
     tr.add_argument("--seed", type=_non_negative_int, default=0, help="training seed")
     tr.add_argument("--out", required=True, help="policy file ({instance} for several)")
-    tr.add_argument(
-        "--reward",
-        choices=["telescoping", "smdp-rate"],
-        default="telescoping",
-        help="reward: the paper's telescoping one, or detections less rho per second",
-    )
+    _add_reward_arg(tr)
     _add_rho_rule_arg(tr)
     tr.add_argument("--max-steps", type=_training_steps, default=None, help="training-step cap")
     tr.add_argument("--eval-interval", type=_training_steps, default=None, help="steps per eval")
@@ -1627,12 +1625,7 @@ def build_parser() -> argparse.ArgumentParser:
     htr.add_argument("--data", type=_path, default=None, help="data file from house collect")
     htr.add_argument("--scene", type=_path, default=None, help="scene (default: the data's)")
     htr.add_argument("--out", type=_path, required=True, help="policy file (.pt)")
-    htr.add_argument(
-        "--reward",
-        choices=["telescoping", "smdp-rate"],
-        default="telescoping",
-        help="reward: the paper's telescoping one, or detections less rho per second",
-    )
+    _add_reward_arg(htr)
     _add_rho_rule_arg(htr)
     htr.add_argument(
         "--relabel-every-s",

@@ -104,6 +104,7 @@ MAX_ABS_WEIGHT = 1e4
 """The largest weight a policy file may hold: trained weights stay far below it (the shipped
 policies' largest is 2.2), while a larger one overflows the Q-values to infinity or NaN."""
 
+
 @dataclass(frozen=True)
 class PolicyMetadata:
     """Everything a policy file says about its weights.

@@ -654,16 +654,13 @@ class RunRecorder:
             self._writer, self._sink, self._closed = None, None, True
             self._pose_gate.reopen()
             assert sink is not None
-            if not complete and sink.replaces:
-                sink.discard()
-                self._restore_signal_handlers()
-                return
             try:
-                writer.finish()
-                sink.flush()
-                sink.close()
+                if complete or not sink.replaces:  # else the earlier file stays (discard)
+                    writer.finish()
+                    sink.flush()
+                    sink.close()
             finally:
-                sink.discard()  # after a failed close: nothing half-written replaces the old
+                sink.discard()  # after a failure: nothing half-written replaces the old
                 self._restore_signal_handlers()
 
     def camera_due(self, t_s: float) -> bool:
