@@ -214,6 +214,10 @@ def _grid_spec(args: argparse.Namespace, instance: int | None = None) -> Any:
     )
 
 
+RHO_RULE_NAMES = ("auto", "td-error", "observed", "differential")
+"""``agents.r_learning.RHO_RULES``, named here so that parsing a command imports no torch."""
+
+
 TRAINING_FIELDS = ("events", "bound", "instance", "lifetime_s", "person_step", "person_may_stay")
 """The event settings a gridworld policy's metadata is compared with (it fits any of them)."""
 
@@ -848,7 +852,7 @@ def _add_reward_arg(parser: argparse.ArgumentParser) -> None:
 def _add_rho_rule_arg(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--rho-rule",
-        choices=["auto", "td-error", "observed", "differential"],
+        choices=RHO_RULE_NAMES,
         default="auto",
         help="what moves rho: auto (the reward's own), td-error (the paper's), observed "
         "(beyond the paper; eval/rho_drift.md), differential (beyond the paper: every "
@@ -1311,7 +1315,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         steps_s=args.steps,
         device=args.device,
     )
-    tasks = grid_tasks(args.events, args.bounds, args.reward, template)
+    tasks = grid_tasks(args.events, args.bounds, args.reward, template, args.rho_rule)
     sweep = Sweep(directory=str(args.dir), tasks=tasks)
     check_settings(sweep)
     if args.executor == "ray" and args.ray_address is not None:
@@ -1817,6 +1821,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=_names(("telescoping", "smdp-rate")),
         default=["telescoping"],
         help="rewards a,b (telescoping, smdp-rate)",
+    )
+    sw.add_argument(
+        "--rho-rule",
+        type=_names(RHO_RULE_NAMES),
+        default=["auto"],
+        help="rho rules a,b (see train's --rho-rule); a rule other than auto names its task "
+        "folder EVENTS_bB_REWARD_rho-RULE",
     )
     sw.add_argument("--dir", type=_path, default=None, help="the sweep's folder (SWEEP_DIR)")
     sw.add_argument(

@@ -54,6 +54,7 @@ class SweepTask:
         events: "binomial" or "periodic".
         bound: the per-cell bound.
         reward: "telescoping" or "smdp-rate".
+        rho_rule: what moves rho (``r_learning.RHO_RULES``); "auto" is the reward's own rule.
         instances: the instance seeds, trained together.
         max_steps: the training-step cap (the report names it).
         eval_interval_steps: training steps between greedy evaluations.
@@ -79,11 +80,14 @@ class SweepTask:
     steps_s: int
     baselines: tuple[str, ...] = BASELINES
     device: str = "cpu"
+    rho_rule: str = "auto"
 
     @property
     def name(self) -> str:
-        """The task's folder name, e.g. ``periodic_b1_telescoping``."""
-        return f"{self.events}_b{self.bound}_{self.reward}"
+        """The task's folder name, e.g. ``periodic_b1_telescoping`` (``..._rho-observed`` for
+        another rho rule than the reward's own)."""
+        rule = "" if self.rho_rule == "auto" else f"_rho-{self.rho_rule}"
+        return f"{self.events}_b{self.bound}_{self.reward}{rule}"
 
     def settings(self) -> dict[str, Any]:
         """The settings as JSON values (``task.json`` and the result's ``task``)."""
@@ -92,6 +96,13 @@ class SweepTask:
     def world(self, instance: int) -> GridWorldSpec:
         """The world of one instance."""
         return GridWorldSpec(events=self.events, bound=self.bound, instance=instance)
+
+
+def task_settings(document: dict[str, Any]) -> dict[str, Any]:
+    """A task's settings as read from ``task.json`` or a result, with the fields added since
+    their format's first version at their defaults (a task written before ``rho_rule`` existed
+    ran the reward's own rule)."""
+    return {"rho_rule": "auto", **document}
 
 
 @dataclass(frozen=True)
@@ -120,13 +131,15 @@ def grid_tasks(
     bounds: Sequence[int],
     rewards: Sequence[str],
     template: SweepTask,
+    rho_rules: Sequence[str] = ("auto",),
 ) -> tuple[SweepTask, ...]:
-    """Every events x bound x reward, each a copy of ``template`` with those three set."""
+    """Every events x bound x reward x rho rule, each a copy of ``template`` with those set."""
     return tuple(
-        replace(template, events=e, bound=b, reward=r)
+        replace(template, events=e, bound=b, reward=r, rho_rule=rule)
         for e in events
         for b in bounds
         for r in rewards
+        for rule in rho_rules
     )
 
 
@@ -146,7 +159,13 @@ def _claim(folder: Path, task: SweepTask) -> None:
     path = folder / "task.json"
     settings = json.dumps(task.settings(), indent=1, sort_keys=True) + "\n"
     if path.exists():
-        if path.read_text() != settings:
+        try:
+            written = task_settings(json.loads(path.read_text()))
+        except (OSError, ValueError, TypeError) as exc:
+            raise SweepError(
+                f"{path} cannot be read ({exc}): delete the folder to start the task over"
+            ) from None
+        if written != task.settings():
             raise SweepError(
                 f"{folder} was started with other settings ({path}): rerun that sweep, or delete "
                 "the folder to start the task over"
@@ -200,6 +219,7 @@ def _train_and_compare(task: SweepTask, folder: Path, result_path: Path) -> dict
                 eval_interval_steps=task.eval_interval_steps,
                 eval_duration_s=task.eval_duration_s,
                 patience=task.patience,
+                rho_rule=task.rho_rule,
                 threads=1,
             )
             for instance in task.instances

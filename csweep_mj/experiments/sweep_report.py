@@ -1,8 +1,9 @@
 """The report of a sweep (``experiments.sweep``): the paper's Figure 3 and its table.
 
-``paper_grid.json`` holds one row per events x bound x reward: the mean +- standard deviation
-over instances of DPS-max's percentage differences in DPS and ADT against each baseline, the
-coverage patrol's against ADT-greedy, and the paper's figure where its text states one.
+``paper_grid.json`` holds one row per events x bound x reward x rho rule: the mean +- standard
+deviation over instances of DPS-max's percentage differences in DPS and ADT against each
+baseline, the coverage patrol's against ADT-greedy, and the paper's figure where its text states
+one.
 ``paper_grid.md`` is that table; ``figure3_dps.png`` and ``figure3_adt.png`` draw it as the
 paper's Figure 3 does (bars by bound, one series per event kind, standard-deviation error bars).
 """
@@ -16,7 +17,7 @@ from typing import Any
 from csweep_mj.core.files import atomic_write
 from csweep_mj.core.gridworld import GridWorldSpec
 from csweep_mj.experiments.grid_compare import Comparison, summarise
-from csweep_mj.experiments.sweep import RESULT_FORMAT, SweepError
+from csweep_mj.experiments.sweep import RESULT_FORMAT, SweepError, task_settings
 
 PAPER = {
     ("periodic", 1, "dps-max", "dps"): 43.7,
@@ -28,7 +29,7 @@ PAPER = {
 
 
 def read_results(directory: str | Path) -> list[dict[str, Any]]:
-    """Every task result under ``directory``, ordered by events, bound and reward.
+    """Every task result under ``directory``, ordered by events, bound, reward and rho rule.
 
     Raises:
         SweepError: no result, or a file that is not a task result.
@@ -41,12 +42,17 @@ def read_results(directory: str | Path) -> list[dict[str, Any]]:
             raise SweepError(f"{path} cannot be read ({exc})") from None
         if not isinstance(result, dict) or result.get("format") != RESULT_FORMAT:
             raise SweepError(f"{path} is not a sweep task result")
+        result["task"] = task_settings(result["task"])
         results.append(result)
     if not results:
         raise SweepError(f"{directory} holds no finished task (no */result.json)")
-    return sorted(
-        results, key=lambda r: (r["task"]["events"], r["task"]["bound"], r["task"]["reward"])
-    )
+    return sorted(results, key=lambda r: tuple(r["task"][k] for k in ROW_ORDER))
+
+
+ROW_ORDER = ("events", "bound", "reward", "rho_rule")
+"""The report's rows are ordered by these task settings."""
+SERIES_KEYS = ("events", "reward", "rho_rule")
+"""Each figure series is one value of these (its bars are the bounds)."""
 
 
 def _coverage_overall(document: dict[str, Any]) -> dict[str, Any]:
@@ -94,6 +100,7 @@ def report_rows(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "events": task["events"],
                 "bound": task["bound"],
                 "reward": task["reward"],
+                "rho_rule": task["rho_rule"],
                 "instances": len(task["instances"]),
                 "max_steps": task["max_steps"],
                 "best_steps": steps,
@@ -121,8 +128,14 @@ COLUMNS = (
 )
 
 
+def _reward_label(row: dict[str, Any]) -> str:
+    """The reward, with the rho rule when it is not the reward's own (``auto``)."""
+    rule = row["rho_rule"]
+    return row["reward"] if rule == "auto" else f"{row['reward']}, rho {rule}"
+
+
 def markdown(rows: list[dict[str, Any]]) -> str:
-    """The report's table: a row per events x bound x reward."""
+    """The report's table: a row per events x bound x reward (x rho rule, beside the reward)."""
     head = ["events", "bound", "reward", *(title for _, title in COLUMNS), "paper", "steps"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for row in rows:
@@ -135,7 +148,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
         )
         best = row["best_steps"]
         steps = f"best at {min(best):,}-{max(best):,} of cap {row['max_steps']:,}"
-        cells = [row["events"], str(row["bound"]), row["reward"]]
+        cells = [row["events"], str(row["bound"]), _reward_label(row)]
         cells += [_pm(row["differences"].get(key)) for key, _ in COLUMNS]
         lines.append("| " + " | ".join([*cells, paper, steps]) + " |")
     lines += [
@@ -166,23 +179,25 @@ def figure(rows: list[dict[str, Any]], metric: str, path: Path) -> None:
 
     # The paper's reward first, so its series keep their colours when other rewards join.
     series = sorted(
-        {(r["events"], r["reward"]) for r in rows},
-        key=lambda s: (s[1] != "telescoping", s[1], s[0]),
+        {tuple(r[k] for k in SERIES_KEYS) for r in rows},
+        key=lambda s: (s[1] != "telescoping", s[1], s[2] != "auto", s[2], s[0]),
     )
     bounds = sorted({r["bound"] for r in rows})
     width = 0.8 / max(1, len(series))
     fig, ax = plt.subplots(figsize=(7, 4), dpi=120)
     reach = 0.0
-    for k, (events, reward) in enumerate(series):
+    for k, one in enumerate(series):
         xs, means, stds = [], [], []
         for row in rows:
             cell = row["differences"].get(f"dps-max.{metric}.adt-greedy")
-            mine = (row["events"], row["reward"]) == (events, reward)
+            mine = tuple(row[key] for key in SERIES_KEYS) == one
             if mine and cell is not None and cell["mean"] is not None:
                 xs.append(bounds.index(row["bound"]) + (k - (len(series) - 1) / 2) * width)
                 means.append(cell["mean"])
                 stds.append(cell["std"] or 0.0)
-        label = events if len({r for _, r in series}) == 1 else f"{events}, {reward}"
+        named = dict(zip(SERIES_KEYS, one, strict=True))
+        only_events = len({s[1:] for s in series}) == 1
+        label = one[0] if only_events else f"{one[0]}, {_reward_label(named)}"
         ax.bar(xs, means, width, yerr=stds, capsize=3, label=label)
         reach = max([reach, *(abs(m) + s for m, s in zip(means, stds, strict=True))])
     ax.axhline(0.0, color="black", linewidth=0.8)
