@@ -178,7 +178,9 @@ def _add_grid_world_args(
         help="per-cell bound (the paper's 1-6, any n >= 1, or inf)",
     )
     p.add_argument("--instance", required=True, type=instance, help=instance_help)
-    p.add_argument("--map", type=_path, default=None, help="map file (default: house20)")
+    p.add_argument(
+        "--map", type=_shipped("maps"), default=None, help="map file or name (default: house20)"
+    )
     p.add_argument(
         "--alpha", type=_positive_float, default=None, help="uncertainty rate alpha (1/s)"
     )
@@ -213,6 +215,8 @@ def _grid_spec(args: argparse.Namespace, instance: int | None = None) -> Any:
         person_may_stay=args.person_may_stay,
     )
 
+
+POLICY_HELP = "DPS-max checkpoint, or a shipped policy's name (csweep list policies)"
 
 RHO_RULE_NAMES = ("auto", "td-error", "observed", "differential")
 """``agents.r_learning.RHO_RULES``, named here so that parsing a command imports no torch."""
@@ -324,6 +328,7 @@ def _cmd_grid_compare(args: argparse.Namespace) -> int:
     from csweep_mj.agents import LEARNED
     from csweep_mj.core.files import atomic_write
     from csweep_mj.experiments.grid_compare import Comparison, markdown_table, run_comparison
+    from csweep_mj.paths import resolve_shipped
 
     learned = args.agent in LEARNED
     if learned and args.policy is None:
@@ -335,7 +340,9 @@ def _cmd_grid_compare(args: argparse.Namespace) -> int:
     if args.markdown is not None:
         _check_new_output(args.markdown, ".md", args.force)
     policies = tuple(
-        None if args.policy is None else str(_policy_path(args.policy, args, instance))
+        None
+        if args.policy is None
+        else str(resolve_shipped("policies", str(_policy_path(args.policy, args, instance))))
         for instance in args.instance
     )
     comparison = Comparison(
@@ -379,6 +386,19 @@ def _path(text: str) -> Path:
         shown = text.encode("utf-8", "backslashreplace").decode()
         raise argparse.ArgumentTypeError(f"{shown} is not a UTF-8 name") from None
     return Path(text)
+
+
+def _shipped(kind: str) -> Callable[[str], Path]:
+    """A path argument that may also name a shipped file of ``kind`` (``csweep list KIND``): a
+    path that exists is taken as it is, else a shipped name (``paths.resolve_shipped``)."""
+
+    def parse(text: str) -> Path:
+        from csweep_mj.paths import resolve_shipped
+
+        return resolve_shipped(kind, str(_path(text)))
+
+    parse.__name__ = f"{kind.removesuffix('s').replace('polic', 'policy')} path"
+    return parse
 
 
 def _distinct(values: list[Any], text: str) -> list[Any]:
@@ -579,13 +599,11 @@ def _add_trace_arg(p: argparse.ArgumentParser) -> None:
 
 
 def _add_scene_args(p: argparse.ArgumentParser) -> None:
-    from csweep_mj.paths import SCENES_DIR
-
     p.add_argument(
         "--scene",
-        type=_path,
-        default=SCENES_DIR / "house_default.xml",
-        help="house or scene MJCF file (default: assets/scenes/house_default.xml)",
+        type=_shipped("scenes"),
+        default="house_default",  # a string default goes through the type: the shipped scene
+        help="scene MJCF file, or a shipped scene's name (csweep list scenes)",
     )
     p.add_argument("--cubicle", type=_pose, default=None, help="X,Y,YAW (m, m, degrees)")
 
@@ -1363,6 +1381,14 @@ def _cmd_sweep_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_list(args: argparse.Namespace) -> int:
+    """What ships, one line each (``csweep_mj.catalog``)."""
+    from csweep_mj.catalog import catalog_lines
+
+    print("\n".join(catalog_lines(args.kind)))
+    return 0
+
+
 # -- bench, demo ------------------------------------------------------------------------------
 
 
@@ -1477,7 +1503,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=_non_negative_int, default=0, help="run seed")
     ev.add_argument("--steps", type=_sim_s, required=True, help="simulated seconds")
     ev.add_argument("--warmup", type=_warmup_s, default=0, help="seconds run first")
-    ev.add_argument("--policy", type=_path, default=None, help="checkpoint (dps-max)")
+    ev.add_argument("--policy", type=_shipped("policies"), default=None, help=POLICY_HELP)
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     _add_trace_arg(ev)
     _add_force_arg(ev)
@@ -1493,7 +1519,7 @@ def build_parser() -> argparse.ArgumentParser:
     hev.add_argument("--warmup-s", type=_warmup_s, default=0, help="seconds run first")
     hev.add_argument("--seed", type=_non_negative_int, default=0, help="run seed")
     hev.add_argument("--start", type=_xy, default=None, help="robot start X,Y (m)")
-    hev.add_argument("--policy", type=_path, default=None, help="checkpoint (dps-max)")
+    hev.add_argument("--policy", type=_shipped("policies"), default=None, help=POLICY_HELP)
     _add_world_arg(hev)
     _add_house_config_args(hev)
     hev.add_argument("--json", action="store_true", help="print one JSON object")
@@ -1530,7 +1556,9 @@ def build_parser() -> argparse.ArgumentParser:
     cost.set_defaults(func=_cmd_costmap)
 
     imp = commands.add_parser("import-map", help="a ROS map_server map as a house scene (MJCF)")
-    imp.add_argument("map", type=_path, help="the map's YAML file (its image beside it)")
+    imp.add_argument(
+        "map", type=_shipped("maps"), help="the map's YAML file (its image beside it), or a name"
+    )
     imp.add_argument("--out", type=_path, required=True, help="the scene to write (.xml)")
     imp.add_argument(
         "--wall-height-m", type=_positive_float, default=1.0, help="obstacle height (1 m)"
@@ -1563,7 +1591,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cmp_.add_argument("--agent", default="dps-max", help="the compared agent (dps-max)")
     cmp_.add_argument(
-        "--policy", type=_path, default=None, help="DPS-max checkpoint ({instance} for several)"
+        "--policy",
+        type=_shipped("policies"),
+        default=None,
+        help="DPS-max checkpoint or shipped name ({instance} for several)",
     )
     cmp_.add_argument(
         "--baselines",
@@ -1602,7 +1633,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     col = house_commands.add_parser("collect", help="drive a route, log off-policy data")
     _add_scene_args(col)
-    col.add_argument("--route", type=_path, required=True, help="route file (assets/routes)")
+    col.add_argument(
+        "--route", type=_shipped("routes"), required=True, help="route file or shipped name"
+    )
     col.add_argument(
         "--cubicle-poses", type=_poses, default=[], help="X,Y,YAW;X,Y,YAW;... visited in turn"
     )
@@ -1627,7 +1660,9 @@ def build_parser() -> argparse.ArgumentParser:
         "with the cubicle randomised (beyond the paper; needs --scene)",
     )
     htr.add_argument("--data", type=_path, default=None, help="data file from house collect")
-    htr.add_argument("--scene", type=_path, default=None, help="scene (default: the data's)")
+    htr.add_argument(
+        "--scene", type=_shipped("scenes"), default=None, help="scene (default: the data's)"
+    )
     htr.add_argument("--out", type=_path, required=True, help="policy file (.pt)")
     _add_reward_arg(htr)
     _add_rho_rule_arg(htr)
@@ -1788,10 +1823,12 @@ def build_parser() -> argparse.ArgumentParser:
     fur = house_commands.add_parser(
         "furniture", help="the furniture experiment: every pose x agent x seed, table, figure"
     )
-    fur.add_argument("--scene", type=_path, required=True, help="scene MJCF file")
+    fur.add_argument(
+        "--scene", type=_shipped("scenes"), required=True, help="scene MJCF file or shipped name"
+    )
     fur.add_argument("--poses", type=_poses, required=True, help="X,Y,YAW;X,Y,YAW;... (degrees)")
     fur.add_argument("--agents", default="dps-max,adt-greedy,coverage", help="names a,b,c")
-    fur.add_argument("--policy", type=_path, default=None, help="checkpoint (dps-max)")
+    fur.add_argument("--policy", type=_shipped("policies"), default=None, help=POLICY_HELP)
     _add_world_arg(fur)
     fur.add_argument("--seeds", type=_seeds, default=[0, 1, 2], help="run seeds a,b,c")
     fur.add_argument("--duration-s", type=_sim_s, required=True, help="simulated s")
@@ -1859,6 +1896,12 @@ def build_parser() -> argparse.ArgumentParser:
     srep.add_argument("--out", type=_path, required=True, help="folder of the report")
     _add_force_arg(srep)
     srep.set_defaults(func=_cmd_sweep_report)
+
+    lst = commands.add_parser(
+        "list", help="the shipped scenes, policies, routes or maps, by the names commands take"
+    )
+    lst.add_argument("kind", choices=["scenes", "policies", "routes", "maps"], help="what to list")
+    lst.set_defaults(func=_cmd_list)
 
     bench = commands.add_parser("bench", help="benchmarks (ratios against in-run references)")
     bench.add_argument("--json", action="store_true", help="print the rows as JSON")

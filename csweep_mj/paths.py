@@ -28,3 +28,36 @@ GRIDS_DIR = ASSETS_DIR / "grids"
 POLICIES_DIR = _shipped("policies")
 RECORDINGS_DIR = REPO_ROOT / "recordings" if IN_CHECKOUT else Path("recordings")
 SCENES_DIR = ASSETS_DIR / "scenes"
+ROUTES_DIR = ASSETS_DIR / "routes"
+ROS_MAPS_DIR = ASSETS_DIR / "maps"
+
+SHIPPED_KINDS: dict[str, tuple[tuple[Path, str], ...]] = {
+    "scenes": ((SCENES_DIR, ".xml"),),
+    "policies": ((POLICIES_DIR, ".pt"),),
+    "routes": ((ROUTES_DIR, ".json"),),
+    "maps": ((GRIDS_DIR, ".txt"), (ROS_MAPS_DIR, ".yaml")),
+}
+"""What ships, by kind: the folders and file suffix of each kind's files. A shipped file's name
+is its path under its folder without the suffix (``house/house_dependent``, ``house20``)."""
+
+
+def shipped_files(kind: str) -> dict[str, Path]:
+    """The shipped files of ``kind`` (a key of ``SHIPPED_KINDS``), by name, sorted by name."""
+    found = {}
+    for folder, suffix in SHIPPED_KINDS[kind]:
+        for path in sorted(folder.rglob(f"*{suffix}")):
+            found.setdefault(path.relative_to(folder).with_suffix("").as_posix(), path)
+    return dict(sorted(found.items()))
+
+
+def resolve_shipped(kind: str, text: str) -> Path:
+    """The file a command-line value names: the path itself where it exists (a path always
+    wins), else the shipped file of ``kind`` of that name (``house_default``,
+    ``house/house_dependent``, with or without its suffix), else the path as given (whose
+    reader then says it cannot be read)."""
+    path = Path(text)
+    if path.exists():
+        return path
+    files = shipped_files(kind)
+    name = text.removesuffix(path.suffix) if path.suffix else text
+    return files.get(name, path)

@@ -224,3 +224,34 @@ def test_every_option_has_a_help_line_and_the_help_shows_its_default():
     sweep = next(p for p in parsers if p.prog == "csweep sweep")
     assert "training-step cap (default: 200000)" in sweep.format_help()
     assert "training seed (default: 0)" in sweep.format_help()
+
+
+@pytest.mark.parametrize("kind", ["scenes", "policies", "routes", "maps"])
+def test_list_prints_one_line_for_every_shipped_file_of_a_kind(kind, capsys):
+    from csweep_mj.paths import shipped_files
+
+    assert main(["list", kind]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    names = [line.split()[0] for line in lines]
+    assert names == list(shipped_files(kind)) and len(names) >= 2
+    if kind == "policies":
+        line = lines[names.index("house/house_dependent")]
+        assert "house scene house_default" in line and "house_dependent.md" in line
+
+
+def test_a_shipped_name_stands_for_its_file_and_an_existing_path_wins(tmp_path, monkeypatch):
+    from csweep_mj.cli import build_parser
+    from csweep_mj.paths import POLICIES_DIR, SCENES_DIR
+
+    parse = build_parser().parse_args
+    args = parse(["house", "eval", "--agent", "dps-max", "--duration-s", "10",
+                  "--scene", "house_cubicle_a", "--policy", "house/house_dependent"])
+    assert args.scene == SCENES_DIR / "house_cubicle_a.xml"
+    assert args.policy == POLICIES_DIR / "house" / "house_dependent.pt"
+    assert parse(["house", "eval", "--agent", "coverage", "--duration-s", "10"]).scene == (
+        SCENES_DIR / "house_default.xml")
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "house_cubicle_a").write_text("<mujoco/>")  # a file of that name, here
+    args = parse(["house", "eval", "--agent", "coverage", "--duration-s", "10",
+                  "--scene", "house_cubicle_a"])
+    assert args.scene == tmp_path.joinpath("house_cubicle_a").relative_to(tmp_path)
