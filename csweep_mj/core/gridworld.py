@@ -19,11 +19,13 @@ from csweep_mj.core.events import (
     draw_locations,
 )
 from csweep_mj.core.grid_map import MOVES_4, GridMap, GridPathTable, ShortestPaths, load_grid_map
-from csweep_mj.core.sweep_env import SweepEnv
+from csweep_mj.core.sweep_env import SweepEnv, uncertainty_channel
 from csweep_mj.paths import GRIDS_DIR
 
 DEFAULT_MAP = GRIDS_DIR / "house20.txt"
 PERSON_CHANNEL = 3
+RGB_CELL_PX = 16
+"""Edge of a cell in pixels in the ``rgb_array`` rendering."""
 
 
 @dataclass(frozen=True)
@@ -68,10 +70,10 @@ class GridWorld(SweepEnv):
         grid_map: the static map.
         events: the event instance.
         config: other settings (fresh defaults when None).
-        render_mode: "ansi" or None.
+        render_mode: "ansi", "rgb_array" or None (``render``).
     """
 
-    metadata = {"render_modes": ["ansi"]}  # noqa: RUF012 (Gymnasium's convention)
+    metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4}  # noqa: RUF012
 
     def __init__(
         self,
@@ -215,17 +217,34 @@ class GridWorld(SweepEnv):
             invalid=invalid,
         )
 
-    def render(self) -> str | None:
-        """ASCII picture: ``#`` wall, ``R`` robot, ``P`` person, digits = pending events."""
-        if self.render_mode != "ansi":
-            return None
-        chars = np.where(self.grid_map.blocked, "#", ".").astype("<U1")
-        for cell, count in self.events.pending_cells().items():
-            chars.flat[cell] = str(min(count, 9))
-        if self.events.person_cell >= 0:
-            chars.flat[self.events.person_cell] = "P"
-        chars.flat[self._robot] = "R"
-        return "\n".join("".join(row) for row in chars) + "\n"
+    def render(self) -> str | np.ndarray | None:
+        """The grid now, as ``render_mode`` asks.
+
+        ``ansi``: ``#`` wall, ``R`` robot, ``P`` person, digits = pending events. ``rgb_array``:
+        (H * RGB_CELL_PX, W * RGB_CELL_PX, 3) uint8, walls dark, free cells white, shaded grey
+        by how long ago they were seen (black: never), pending events orange, the person blue
+        and the robot red.
+        """
+        if self.render_mode == "ansi":
+            chars = np.where(self.grid_map.blocked, "#", ".").astype("<U1")
+            for cell, count in self.events.pending_cells().items():
+                chars.flat[cell] = str(min(count, 9))
+            if self.events.person_cell >= 0:
+                chars.flat[self.events.person_cell] = "P"
+            chars.flat[self._robot] = "R"
+            return "\n".join("".join(row) for row in chars) + "\n"
+        if self.render_mode == "rgb_array":
+            seen = uncertainty_channel(self._last_seen, self.time_s, self.alpha_per_s)
+            shade = (80 + 175 * seen).astype(np.uint8)
+            image = np.repeat(shade[..., None], 3, axis=2)
+            image[self.grid_map.blocked] = (40, 40, 40)
+            for cell in self.events.pending_cells():
+                image.reshape(-1, 3)[cell] = (255, 140, 0)
+            if self.events.person_cell >= 0:
+                image.reshape(-1, 3)[self.events.person_cell] = (30, 90, 255)
+            image.reshape(-1, 3)[self._robot] = (220, 20, 20)
+            return np.kron(image, np.ones((RGB_CELL_PX, RGB_CELL_PX, 1), np.uint8))
+        return None
 
 
 def _neighbour_table(blocked: np.ndarray) -> np.ndarray:

@@ -102,6 +102,12 @@ class SweepEnv(gym.Env, abc.ABC):
     def alpha_per_s(self) -> float:
         """Rate of the uncertainty channel ``exp(-alpha * t_d)``."""
 
+    @property
+    def last_seen_s(self) -> np.ndarray:
+        """(H, W) float64: seconds since reset when each cell was last seen (``-inf``: never),
+        a copy."""
+        return self._last_seen.copy()
+
     def _draw_extra_channels(self, obs: np.ndarray) -> None:
         """Fills the observation's channels after the uncertainty channel (none by default)."""
 
