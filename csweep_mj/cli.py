@@ -469,7 +469,7 @@ def _cmd_grid_train(args: argparse.Namespace) -> int:
     progress = ConsoleProgress(total_steps=configs[0].max_steps)
     command = " ".join(["csweep", *sys.argv[1:]])
     try:
-        results = train_many(configs, outs, command=command, progress=progress)
+        results = train_many(configs, outs, command, progress, _log_dir(args))
     finally:
         progress.close()
     for result in results:
@@ -888,6 +888,23 @@ def _add_world_arg(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_log_dir_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--log-dir",
+        type=_path,
+        default=None,
+        help="TensorBoard event files of the evaluations, a run per policy (needs the "
+        "tensorboard extra); the curve CSV is written beside each policy either way",
+    )
+
+
+def _log_dir(args: argparse.Namespace) -> Path | None:
+    """``--log-dir``, checked before any work."""
+    if args.log_dir is not None:
+        _check_output_dir(args.log_dir)
+    return args.log_dir
+
+
 def _add_force_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="replace output files that exist")
 
@@ -1077,7 +1094,7 @@ def _train_in_model(args: argparse.Namespace) -> int:
     progress = ConsoleProgress()
     try:
         command = " ".join(["csweep", *sys.argv[1:]])
-        result = train(config, args.out, command=command, progress=progress)
+        result = train(config, args.out, command, progress, _log_dir(args))
     finally:
         progress.close()
     print(
@@ -1126,6 +1143,7 @@ def _train_from_data(args: argparse.Namespace) -> int:
             online_explore=args.online_explore,
             command=" ".join(["csweep", *sys.argv[1:]]),
             progress=progress,
+            log_dir=_log_dir(args),
         )
     finally:
         progress.close()
@@ -1357,7 +1375,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         )
 
     args.dir.mkdir(exist_ok=True)
-    run_sweep(sweep, args.executor, args.workers, args.ray_address, report)
+    run_sweep(sweep, args.executor, args.workers, args.ray_address, report, _log_dir(args))
     print(
         f"all {len(tasks)} tasks done; the report: csweep sweep report {args.dir} --out DIR",
         file=sys.stderr,
@@ -1378,6 +1396,17 @@ def _cmd_sweep_report(args: argparse.Namespace) -> int:
     print(paths["paper_grid.md"].read_text(), end="")
     for path in paths.values():
         print(f"wrote {path}", file=sys.stderr)
+    return 0
+
+
+def _cmd_curve(args: argparse.Namespace) -> int:
+    """A policy's evaluation curve (``agents.curves``)."""
+    from csweep_mj.agents.curves import plot_curve, policy_curve
+
+    _check_new_output(args.out, ".png", args.force)
+    points, kept_step = policy_curve(args.policy)
+    plot_curve(points, args.out, f"{args.policy.name}: greedy evaluations", kept_step)
+    print(f"wrote {args.out} ({len(points)} evaluations)", file=sys.stderr)
     return 0
 
 
@@ -1618,7 +1647,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr = grid_commands.add_parser("train", help="train DPS-max (Deep R-learning) on instances")
     _add_grid_world_args(tr, _instances, "instance seed, or seeds a,b,c trained together")
     tr.add_argument("--seed", type=_non_negative_int, default=0, help="training seed")
-    tr.add_argument("--out", required=True, help="policy file ({instance} for several)")
+    tr.add_argument(
+        "--out", required=True, help="policy file ({instance} for several); X.csv: its curve"
+    )
+    _add_log_dir_arg(tr)
     _add_reward_arg(tr)
     _add_rho_rule_arg(tr)
     tr.add_argument("--max-steps", type=_training_steps, default=None, help="training-step cap")
@@ -1663,7 +1695,8 @@ def build_parser() -> argparse.ArgumentParser:
     htr.add_argument(
         "--scene", type=_shipped("scenes"), default=None, help="scene (default: the data's)"
     )
-    htr.add_argument("--out", type=_path, required=True, help="policy file (.pt)")
+    htr.add_argument("--out", type=_path, required=True, help="policy file (.pt); X.csv: its curve")
+    _add_log_dir_arg(htr)
     _add_reward_arg(htr)
     _add_rho_rule_arg(htr)
     htr.add_argument(
@@ -1867,6 +1900,7 @@ def build_parser() -> argparse.ArgumentParser:
         "folder EVENTS_bB_REWARD_rho-RULE",
     )
     sw.add_argument("--dir", type=_path, default=None, help="the sweep's folder (SWEEP_DIR)")
+    _add_log_dir_arg(sw)
     sw.add_argument(
         "--executor",
         choices=["local", "ray"],
@@ -1896,6 +1930,14 @@ def build_parser() -> argparse.ArgumentParser:
     srep.add_argument("--out", type=_path, required=True, help="folder of the report")
     _add_force_arg(srep)
     srep.set_defaults(func=_cmd_sweep_report)
+
+    crv = commands.add_parser(
+        "curve", help="a policy's training curve as a PNG: greedy DPS and rho against steps"
+    )
+    crv.add_argument("policy", type=_shipped("policies"), help="policy file or shipped name")
+    crv.add_argument("--out", type=_path, required=True, help="the picture to write (.png)")
+    _add_force_arg(crv)
+    crv.set_defaults(func=_cmd_curve)
 
     lst = commands.add_parser(
         "list", help="the shipped scenes, policies, routes or maps, by the names commands take"

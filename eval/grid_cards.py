@@ -1,9 +1,10 @@
 """Ships a finished sweep task's policies under ``policies/grid/`` with their model cards.
 
-Each instance's policy file is copied to ``OUT/<events>_b<bound>_i<instance>.pt`` and its card
-(``.md`` beside it) is written from what the sweep recorded: the policy's metadata and training
-history (every evaluation's DPS and rho) and the task's ``result.json`` (the comparison of the
-kept weights with every baseline, on the task's seeds).
+Each instance's policy file is copied to ``OUT/<events>_b<bound>_i<instance>.pt``, its curve
+drawn beside it (``_curve.png``, as ``csweep curve`` draws it) and its card (``.md``) written
+from what the sweep recorded: the policy's metadata and training history (every evaluation's
+DPS and rho) and the task's ``result.json`` (the comparison of the kept weights with every
+baseline, on the task's seeds).
 
 Usage::
 
@@ -23,6 +24,7 @@ from typing import Any
 from rho_rules import history_summary  # eval/ is the script's folder, first on sys.path
 
 from csweep_mj.agents.checkpoint import CheckpointError, atomic_write, load_policy
+from csweep_mj.agents.curves import plot_curve, policy_curve
 
 BASELINES = ("adt-greedy", "adt-greedy-total")
 
@@ -133,6 +135,11 @@ def card(
         "",
         "## Evaluation curve, and rho against the true DPS",
         "",
+        f"![Greedy evaluation DPS and rho against training steps]({shipped.stem}_curve.png)",
+        "",
+        f"(`csweep curve {shipped.parent.name}/{shipped.stem} --out "
+        f"{shipped.with_name(shipped.stem + '_curve.png').as_posix()}`)",
+        "",
         "Each evaluation is one greedy run of the weights at that step (its DPS is the true DPS "
         "of that greedy policy over the run); rho is the trainer's average-reward estimate "
         "then, which should equal that DPS by the telescoping identity:",
@@ -210,6 +217,9 @@ def main(argv: list[str] | None = None) -> int:
             (args.out / f"{name}.md", text.encode()),
         ):
             atomic_write(target, lambda handle, data=data: handle.write(data))
+        points, kept_step = policy_curve(shipped)
+        curve_png = args.out / f"{name}_curve.png"
+        plot_curve(points, curve_png, f"{shipped.name}: greedy evaluations", kept_step)
     return 0
 
 

@@ -81,3 +81,81 @@ def test_the_wheel_ships_the_sample_map_and_imports_it_from_any_folder(installed
                               cwd=elsewhere)
     assert imported.returncode == 0, imported.stderr
     assert scene.is_file()
+
+
+README_SHORTER = (  # (pattern, replacement): only run lengths change; names and flags stay
+    (r"--steps 20000\b", "--steps 300"),
+    (r"--duration-s (1800|600)\b", "--duration-s 20"),
+    (r"--duration-s 7200 --move-every-s 600\b", "--duration-s 240 --move-every-s 80"),
+    (r"--max-steps 25000\b", "--max-steps 50 --eval-interval 50 --eval-duration-s 20"),
+    (r"--instances 0-7\b", "--instances 0 --max-steps 50 --eval-interval 50 --eval-duration-s "
+                           "100 --steps 100 --workers 1"),
+    (r"--bounds 1-6\b", "--bounds 1"),
+    (r"--seeds 0,1,2\b", "--seeds 0"),
+    (r"(grid train .*--out \S+)", r"\1 --max-steps 50 --eval-interval 50"),
+    (r"(house train --data .*)", r"\1 --max-steps 50 --eval-interval 50 --eval-duration-s 20"),
+)
+README_SKIPPED = ("make ", "csweep bench")
+"""Commands the test does not run: make (the checkout's), the benchmarks (minutes each)."""
+
+
+def readme_blocks():
+    """Every ``sh`` block of the README, continuation lines joined, in order."""
+    import re
+
+    text = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"^ *```sh\n(.*?)^ *```", text, flags=re.DOTALL | re.MULTILINE)
+    return [[line.strip() for line in block.replace("\\\n", " ").splitlines() if line.strip()]
+            for block in blocks]
+
+
+def test_every_readme_command_runs_as_written_from_an_empty_folder(installed, tmp_path):
+    import re
+
+    venv, _ = installed
+    here = tmp_path / "empty"
+    here.mkdir()
+    ran = 0
+    for block in readme_blocks():
+        for command in block:
+            if any(skip in command for skip in README_SKIPPED):
+                continue
+            for pattern, replacement in README_SHORTER:
+                command = re.sub(pattern, replacement, command)
+            command = command.replace(".venv/bin/csweep", str(venv / "bin" / "csweep"))
+            done = subprocess.run(["bash", "-euo", "pipefail", "-c", command], cwd=here,
+                                  capture_output=True, text=True, check=False)
+            assert done.returncode == 0, f"{command}\n{done.stderr[-3000:]}"
+            ran += 1
+    assert ran >= 15
+    for made in ("runs/periodic_b1_i0.pt", "runs/periodic_b1_i0.csv", "run.mcap", "run.png",
+                 "runs/furniture", "runs/empty_room_dependent.pt", "runs/house_model.pt",
+                 "runs/paper_grid_report/paper_grid.md", "recordings/sample_house.png"):
+        assert (here / made).exists(), made
+
+
+def test_list_and_gymnasium_ids_work_from_an_empty_folder(installed):
+    venv, elsewhere = installed
+    listed = subprocess.run([str(venv / "bin" / "csweep"), "list", "policies"], cwd=elsewhere,
+                            capture_output=True, text=True, check=False)
+    assert listed.returncode == 0 and "house/house_dependent" in listed.stdout, listed.stderr
+    code = """
+import gymnasium as gym, numpy as np
+import csweep_mj
+grid = gym.make("csweep/Grid-v0", events="periodic", bound=1, instance=0)
+house = gym.make("csweep/House-v0", scene="house_default", time_limit_s=60)
+for env in (grid, house):
+    obs, info = env.reset(seed=0)
+    env.step(env.action_space.sample(mask=info["action_mask"]))
+for mode in ("sync", "async"):
+    envs = gym.make_vec("csweep/Grid-v0", num_envs=2, vectorization_mode=mode, events="binomial")
+    obs, info = envs.reset(seed=0)
+    for _ in range(100):
+        obs, *_, info = envs.step(np.array([envs.single_action_space.sample(mask=m)
+                                            for m in info["action_mask"]]))
+    envs.close()
+print("ok")
+"""
+    done = subprocess.run([str(venv / "bin" / "python"), "-c", code], cwd=elsewhere,
+                          capture_output=True, text=True, check=False)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-3000:]

@@ -68,6 +68,8 @@ def unbroken(tmp_path_factory):
     proc = sweep_cli(*TINY, "--dir", folder)
     _, err = proc.communicate(timeout=600)
     assert proc.returncode == 0, err
+    for task in TASKS:  # a line per evaluation inside each task, named after it
+        assert f"{task}: step 200 |" in err and f"{task}: step 400 |" in err
     report = folder.parent / "report"
     assert main(["sweep", "report", str(folder), "--out", str(report)]) == 0
     return folder, report

@@ -40,7 +40,7 @@ import json
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import asdict
+from dataclasses import asdict, astuple
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +54,7 @@ from csweep_mj.agents.checkpoint import (
     save_policy,
     world_identity,
 )
+from csweep_mj.agents.curves import CurveLog
 from csweep_mj.agents.dps_max import DpsMaxAgent
 from csweep_mj.agents.errors import RLearningError
 from csweep_mj.agents.progress import Progress, ProgressStats
@@ -99,6 +100,7 @@ class OfflineTrainer:
         data_details: how the data was made (recorded in the policy metadata).
         command: the exact command line.
         progress: where progress goes, or None.
+        log_dir: TensorBoard's folder (None: none; the curve CSV is written beside the policy).
         online_worlds: the worlds driven in the online phase (needed when ``online_steps``).
         online_steps: steps of the online phase (0: none); ``buffer`` needs room for them
             (``ReplayBuffer.from_arrays``'s spare transitions and states).
@@ -120,6 +122,7 @@ class OfflineTrainer:
         data_details: dict[str, Any] | None = None,
         command: str = "",
         progress: Progress | None = None,
+        log_dir: str | Path | None = None,
         online_worlds: Sequence[Any] = (),
         online_steps: int = 0,
         conservative_weight: float = 0.0,
@@ -152,6 +155,7 @@ class OfflineTrainer:
         self.data_details = data_details or {}
         self.command = command
         self.progress = progress
+        self.curves = CurveLog(log_dir)
         self.device = torch.device(config.device)
         self.net = QNet(
             self.identity.grid_shape,
@@ -249,7 +253,10 @@ class OfflineTrainer:
             FileBusyError: another process is training the same policy.
         """
         with exclusive_lock(self.policy_path, "trained"):
-            return self._run()
+            try:
+                return self._run()
+            finally:
+                self.curves.close()
 
     def _run(self) -> TrainResult:
         cfg = self.config
@@ -327,6 +334,7 @@ class OfflineTrainer:
         dps = self.greedy_dps(len(self.evaluations))
         rho = float(self.rho[0])
         self.evaluations.append(Evaluation(step=self.step, dps=dps, rho=rho))
+        self.curves.evaluated(self.policy_path, [astuple(e) for e in self.evaluations])
         if dps > self.best_dps:
             self.best_dps, self.best_step, self.evals_since_best = dps, self.step, 0
             save_policy(self.policy_path, self.net.params.detach()[0], self._metadata(dps, rho))

@@ -62,6 +62,8 @@ class ConsoleProgress:
         stream: where to write (default: standard error).
         total_steps: the step cap, for the bar.
         line_interval_s: least seconds between plain lines that follow no evaluation.
+        prefix: put before every plain line (e.g. a sweep task's name); with one, plain lines
+            are written on a terminal too (several tasks would garble one bar).
     """
 
     def __init__(
@@ -69,11 +71,13 @@ class ConsoleProgress:
         stream: TextIO | None = None,
         total_steps: int | None = None,
         line_interval_s: float = 60.0,
+        prefix: str = "",
     ) -> None:
         self.stream = stream if stream is not None else sys.stderr
         self.line_interval_s = line_interval_s
+        self.prefix = prefix
         self._last_line = -math.inf
-        is_tty = hasattr(self.stream, "isatty") and self.stream.isatty()
+        is_tty = hasattr(self.stream, "isatty") and self.stream.isatty() and not prefix
         self._bar = tqdm(total=total_steps, file=self.stream, unit="step") if is_tty else None
 
     def report(self, stats: ProgressStats) -> None:
@@ -87,7 +91,7 @@ class ConsoleProgress:
         now = time.monotonic()
         if stats.evaluated or now - self._last_line >= self.line_interval_s:
             self._last_line = now
-            print(format_stats(stats), file=self.stream, flush=True)
+            print(self.prefix + format_stats(stats), file=self.stream, flush=True)
 
     def close(self) -> None:
         """Closes the bar."""

@@ -34,7 +34,7 @@ import math
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import ExitStack, contextmanager
-from dataclasses import dataclass, field, replace
+from dataclasses import astuple, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +51,7 @@ from csweep_mj.agents.checkpoint import (
     save_policy,
     world_identity,
 )
+from csweep_mj.agents.curves import CurveLog
 from csweep_mj.agents.dps_max import DpsMaxAgent
 from csweep_mj.agents.errors import RLearningError
 from csweep_mj.agents.overlap import overlapped_steps
@@ -507,6 +508,8 @@ class GroupTrainer:
         policy_paths: one policy file per instance (the resume state goes beside the first).
         command: the exact command line, recorded in the policy files.
         progress: where progress goes (None: nowhere).
+        log_dir: TensorBoard's folder (None: none); every policy's curve CSV is written beside
+            it either way (``curves.CurveLog``).
 
     Raises:
         RLearningError: mismatched settings, worlds of different shapes, or repeated paths.
@@ -518,6 +521,7 @@ class GroupTrainer:
         policy_paths: Sequence[str | Path],
         command: str = "",
         progress: Progress | None = None,
+        log_dir: str | Path | None = None,
     ) -> None:
         if not configs or len(configs) != len(policy_paths):
             raise RLearningError(
@@ -534,6 +538,7 @@ class GroupTrainer:
         self.config = configs[0]
         self.command = command
         self.progress = progress
+        self.curves = CurveLog(log_dir)
         self.device = torch.device(self.config.device)
         self.instances = [_Instance(c, p) for c, p in zip(configs, paths, strict=True)]
         identity = self.instances[0].identity
@@ -684,6 +689,7 @@ class GroupTrainer:
         with ExitStack() as locks, self.cpu_threads():
             for inst in self.instances:  # a second training of one of them fails here
                 locks.enter_context(exclusive_lock(inst.policy_path, "trained"))
+            locks.callback(self.curves.close)
             if self.resume_path.exists():
                 self._load_resume_state()
             last_time, last_step = time.perf_counter(), self.step
@@ -746,6 +752,7 @@ class GroupTrainer:
             )
             rho = float(self.rho[k])
             inst.evaluations.append(Evaluation(step=self.step, dps=dps, rho=rho))
+            self.curves.evaluated(inst.policy_path, [astuple(e) for e in inst.evaluations])
             if dps > inst.best_dps:
                 inst.best_dps, inst.best_step, inst.evals_since_best = dps, self.step, 0
                 save_policy(inst.policy_path, params[0], self._metadata(inst, dps, rho))
@@ -871,9 +878,11 @@ def train_many(
     policy_paths: Sequence[str | Path],
     command: str = "",
     progress: Progress | None = None,
+    log_dir: str | Path | None = None,
 ) -> list[TrainResult]:
     """Trains several instances together in one batched network (see ``GroupTrainer``)."""
-    return GroupTrainer(configs, policy_paths, command=command, progress=progress).run()
+    trainer = GroupTrainer(configs, policy_paths, command, progress, log_dir)
+    return trainer.run()
 
 
 def train(
@@ -881,6 +890,7 @@ def train(
     out_path: str | Path,
     command: str = "",
     progress: Progress | None = None,
+    log_dir: str | Path | None = None,
 ) -> TrainResult:
     """Trains one DPS-max policy by the protocol of the module docstring.
 
@@ -889,8 +899,9 @@ def train(
         out_path: the policy file to write (the best evaluation's weights).
         command: the exact command line, recorded in the policy file.
         progress: where progress goes (``ConsoleProgress()`` for a terminal; None: nowhere).
+        log_dir: TensorBoard's folder (None: none; the curve CSV is written beside the policy).
 
     Returns:
         How training ended.
     """
-    return train_many([config], [out_path], command=command, progress=progress)[0]
+    return train_many([config], [out_path], command, progress, log_dir)[0]

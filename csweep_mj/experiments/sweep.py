@@ -175,13 +175,17 @@ def _claim(folder: Path, task: SweepTask) -> None:
     atomic_write(path, lambda handle: handle.write(settings.encode()))
 
 
-def run_task(task: SweepTask, directory: str) -> dict[str, Any]:
+def run_task(task: SweepTask, directory: str, log_dir: str | None = None) -> dict[str, Any]:
     """Trains ``task``'s instances (resuming a killed training), compares each policy with the
-    baselines, and writes the result file; a task with a result is only read back.
+    baselines, and writes the result file; a task with a result is only read back. The training
+    writes a line to standard error at each evaluation (and every few minutes), prefixed with
+    the task's name.
 
     Args:
         task: the configuration.
         directory: the sweep's directory.
+        log_dir: TensorBoard's folder, the task's runs under ``<log_dir>/<task name>`` (None:
+            none).
 
     Returns:
         The result (as written to ``result.json``).
@@ -195,13 +199,21 @@ def run_task(task: SweepTask, directory: str) -> dict[str, Any]:
         return json.loads(result_path.read_text())
     _claim(folder, task)
     with exclusive_lock(folder / "task.json", "run"):
-        return _train_and_compare(task, folder, result_path)
+        task_log = None if log_dir is None else Path(log_dir) / task.name
+        return _train_and_compare(task, folder, result_path, task_log)
 
 
-def _train_and_compare(task: SweepTask, folder: Path, result_path: Path) -> dict[str, Any]:
+TASK_LINE_INTERVAL_S = 300.0
+"""Least seconds between a task's progress lines that follow no evaluation."""
+
+
+def _train_and_compare(
+    task: SweepTask, folder: Path, result_path: Path, log_dir: Path | None
+) -> dict[str, Any]:
     """``run_task``'s work, in the task's claimed and locked folder."""
     import torch
 
+    from csweep_mj.agents.progress import ConsoleProgress
     from csweep_mj.agents.trainer import RLearningConfig, train_many
     from csweep_mj.experiments.grid_compare import Comparison, run_comparison
 
@@ -224,7 +236,10 @@ def _train_and_compare(task: SweepTask, folder: Path, result_path: Path) -> dict
             )
             for instance in task.instances
         ]
-        train_many(configs, paths, command=f"csweep sweep (task {task.name})")
+        progress = ConsoleProgress(
+            line_interval_s=TASK_LINE_INTERVAL_S, prefix=f"{task.name}: ", total_steps=None
+        )
+        train_many(configs, paths, f"csweep sweep (task {task.name})", progress, log_dir)
     comparison = Comparison(
         world=task.world(task.instances[0]),
         agent="dps-max",
@@ -264,7 +279,7 @@ def _train_and_compare(task: SweepTask, folder: Path, result_path: Path) -> dict
     return result
 
 
-def _run_task_item(item: tuple[SweepTask, str]) -> dict[str, Any]:
+def _run_task_item(item: tuple[SweepTask, str, str | None]) -> dict[str, Any]:
     return run_task(*item)
 
 
@@ -290,6 +305,7 @@ def run_sweep(
     workers: int = 1,
     ray_address: str | None = None,
     progress: Callable[[SweepTask, int, int], None] | None = None,
+    log_dir: str | Path | None = None,
 ) -> list[dict[str, Any]]:
     """Runs every task of ``sweep`` that has no result yet; returns every task's result.
 
@@ -299,6 +315,7 @@ def run_sweep(
         workers: worker processes of the local executor (tasks run at once).
         ray_address: the Ray cluster to join (None: start a local one).
         progress: called with (task, tasks done, tasks to run) as each task ends.
+        log_dir: TensorBoard's folder (``run_task``; None: none).
 
     Raises:
         SweepError: an unknown executor, Ray not installed, or a task's settings changed.
@@ -308,16 +325,18 @@ def run_sweep(
     check_settings(sweep)
     todo = pending(sweep)
     directory = str(Path(sweep.directory).resolve())
+    logs = None if log_dir is None else str(Path(log_dir).resolve())
     if todo and executor == "local":
-        _run_local(todo, directory, workers, progress)
+        _run_local(todo, directory, logs, workers, progress)
     elif todo:
-        _run_ray(todo, directory, ray_address, progress)
+        _run_ray(todo, directory, logs, ray_address, progress)
     return [json.loads(sweep.result_path(task).read_text()) for task in sweep.tasks]
 
 
 def _run_local(
     todo: Sequence[SweepTask],
     directory: str,
+    log_dir: str | None,
     workers: int,
     progress: Callable[[SweepTask, int, int], None] | None,
 ) -> None:
@@ -331,7 +350,7 @@ def _run_local(
         if progress is not None:
             progress(todo[k], finished, len(todo))
 
-    items = [(task, directory) for task in todo]
+    items = [(task, directory, log_dir) for task in todo]
     map_in_workers(_run_task_item, items, min(workers, len(items)), on_result=report)
 
 
@@ -362,6 +381,7 @@ def check_ray_address(address: str) -> None:
 def _run_ray(
     todo: Sequence[SweepTask],
     directory: str,
+    log_dir: str | None,
     address: str | None,
     progress: Callable[[SweepTask, int, int], None] | None,
 ) -> None:
@@ -371,7 +391,8 @@ def _run_ray(
         raise SweepError("the ray executor needs Ray: pip install -e '.[ray]'") from None
     started = not ray.is_initialized()
     if started:
-        options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
+        # The tasks' progress lines reach the driver's standard error (Ray prefixes them).
+        options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": True}
         if address is None:
             options["num_cpus"] = os.cpu_count() or 1
         else:
@@ -379,7 +400,7 @@ def _run_ray(
         ray.init(address=address, **options)
     try:
         remote = ray.remote(num_cpus=1)(run_task)
-        refs = {remote.remote(task, directory): task for task in todo}
+        refs = {remote.remote(task, directory, log_dir): task for task in todo}
         waiting = list(refs)
         done = 0
         while waiting:

@@ -111,6 +111,7 @@ def train_house(
     online_explore: str = "free",
     command: str = "",
     progress: Progress | None = None,
+    log_dir: str | Path | None = None,
 ) -> TrainResult:
     """Trains a house policy off-policy from ``data`` (``csweep_mj.agents.offline``).
 
@@ -133,6 +134,7 @@ def train_house(
             Algorithm 1's) or "data" (among the cells the data chose; beyond the paper).
         command: the exact command line.
         progress: where progress goes, or None.
+        log_dir: TensorBoard's folder (None: none; the curve CSV is written beside the policy).
     """
     spec = config.world
     poses = [tuple(float(v) for v in p) for p in data.meta["cubicle_poses"]] or [spec.cubicle]
@@ -168,6 +170,7 @@ def train_house(
         data_details=details,
         command=command,
         progress=progress,
+        log_dir=log_dir,
         online_worlds=online_worlds,
         online_steps=online_steps,
         conservative_weight=conservative_weight,
