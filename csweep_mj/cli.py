@@ -712,18 +712,32 @@ def _scene_cubicle(scene: Any) -> list[float] | None:
 def _cmd_costmap(args: argparse.Namespace) -> int:
     from csweep_mj.sim.costmap import CostmapConfig, CostmapRasterizer, write_costmap
 
-    _check_new_output(args.out, ".npy", args.force)
+    if args.out is None and args.ros_map is None:
+        raise UsageError("costmap needs --out COSTMAP.npy, --ros-map MAP.yaml, or both")
+    if args.out is not None:
+        _check_new_output(args.out, ".npy", args.force)
     if args.png is not None:
+        if args.out is None:
+            raise UsageError("--png goes with --out")
         _check_new_output(args.png, ".png", args.force)
+    if args.ros_map is not None:
+        _check_new_output(args.ros_map, ".yaml", args.force)
+        _check_new_output(args.ros_map.with_suffix(".pgm"), ".pgm", args.force)
     scene = _load_scene(args)
     config = CostmapConfig(resolution_m=args.resolution_m)
     costmap = CostmapRasterizer(scene.model, scene.data, config).rasterize(scene.data)
-    write_costmap(costmap, args.out, args.png)
+    if args.out is not None:
+        write_costmap(costmap, args.out, args.png)
+    if args.ros_map is not None:
+        from csweep_mj.sim.ros_map import write_ros_map
+
+        write_ros_map(args.ros_map, costmap.grid, costmap.resolution_m, costmap.origin_xy_m)
     height, width = costmap.shape
     blocked = int(costmap.grid.sum())
     print(
-        f"{args.out}: {height}x{width} cells of {costmap.resolution_m:g} m, origin "
-        f"({costmap.origin_xy_m[0]:g}, {costmap.origin_xy_m[1]:g}) m, {blocked} obstacle cells"
+        f"{args.out or args.ros_map}: {height}x{width} cells of {costmap.resolution_m:g} m, "
+        f"origin ({costmap.origin_xy_m[0]:g}, {costmap.origin_xy_m[1]:g}) m, {blocked} obstacle "
+        "cells"
     )
     return 0
 
@@ -1576,7 +1590,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     cost = commands.add_parser("costmap", help="rasterise a scene to an occupancy grid")
     _add_scene_args(cost)
-    cost.add_argument("--out", type=_path, required=True, help="output .npy (uint8, 1 = obstacle)")
+    cost.add_argument("--out", type=_path, default=None, help="output .npy (uint8, 1 = obstacle)")
+    cost.add_argument(
+        "--ros-map",
+        type=_path,
+        default=None,
+        help="also (or only) a map_server map: this YAML and a PGM beside it, for Nav2",
+    )
     cost.add_argument("--png", type=_path, default=None, help="also write a picture (north up)")
     cost.add_argument(
         "--resolution-m", type=_positive_float, default=0.1, help="cell size in m (0.1)"

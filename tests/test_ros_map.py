@@ -104,3 +104,39 @@ def test_a_scale_mode_map_is_refused_in_one_line_and_the_message_counts_the_writ
     printed = capsys.readouterr().out
     geoms = int(printed.split(" geoms")[0].rsplit(" ", 1)[1])
     assert geoms == out.read_text().count("<geom ") and geoms < load_scene(out).model.ngeom
+
+
+@pytest.mark.parametrize("scene", ["house_default", "empty_room_cubicle"])
+def test_a_scenes_costmap_saved_as_a_ros_map_comes_back_cell_for_cell(scene, tmp_path):
+    out = tmp_path / f"{scene}.yaml"
+    assert main(["costmap", "--scene", scene, "--ros-map", str(out),
+                 "--out", str(tmp_path / "c.npy")]) == 0
+    original = np.load(tmp_path / "c.npy")
+    saved = yaml.safe_load(out.read_text())
+    assert saved["image"] == f"{scene}.pgm" and saved["mode"] == "trinary"
+    pixels = cv2_read(tmp_path / f"{scene}.pgm")
+    assert set(np.unique(pixels)) <= {0, 254}
+    np.testing.assert_array_equal(np.flipud(pixels) == 0, original == 1)  # top row: max y
+    ros = read_ros_map(out)
+    np.testing.assert_array_equal(ros.occupancy, original.astype(np.int8))
+    imported = tmp_path / "imported.xml"  # and on through import-map to a scene again
+    assert main(["import-map", str(out), "--out", str(imported)]) == 0
+    assert main(["costmap", "--scene", str(imported), "--out", str(tmp_path / "again.npy"),
+                 "--resolution-m", str(saved["resolution"])]) == 0
+    np.testing.assert_array_equal(np.load(tmp_path / "again.npy"), original)
+
+
+def cv2_read(path):
+    import cv2
+
+    return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+
+
+def test_costmap_needs_an_output_and_refuses_a_ros_map_that_exists(tmp_path, capsys):
+    assert main(["costmap", "--scene", "empty_room_cubicle"]) == 2
+    (tmp_path / "m.pgm").write_bytes(b"someone's map")
+    assert main(["costmap", "--scene", "empty_room_cubicle", "--ros-map",
+                 str(tmp_path / "m.yaml")]) == 2
+    err = capsys.readouterr().err
+    assert "--out COSTMAP.npy, --ros-map" in err and "m.pgm exists" in err
+    assert (tmp_path / "m.pgm").read_bytes() == b"someone's map"

@@ -16,6 +16,11 @@ of cells in a row, merged with the identical runs of the rows above: a few boxes
 one per cell), a ``robot_start`` site on the free cell farthest from any obstacle, and, when
 asked, the project's cubicle at a pose. Unknown cells block unless ``unknown_free``. Its costmap
 at the map's resolution (``csweep costmap --resolution-m``) is the map's occupancy, cell for cell.
+
+The other way, ``write_ros_map`` saves a costmap as ``map_server``'s ``map_saver`` does
+(``csweep costmap --ros-map OUT.yaml``): a trinary PGM, occupied 0, free 254 (unknown 205, which
+a costmap has none of), top row at the maximum y, and its YAML beside it, so that Nav2's map
+server loads a scene's map.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ import cv2
 import numpy as np
 import yaml
 
+from csweep_mj.core.files import atomic_write
 from csweep_mj.paths import ASSETS_DIR
 
 CUBICLE_XML = ASSETS_DIR / "cubicle" / "cubicle.xml"
@@ -127,6 +133,52 @@ def read_ros_map(path: str | Path) -> RosMap:
     occupancy[(p > occupied) & ~unknown] = 1
     occupancy[(p < free) & ~unknown] = 0
     return RosMap(np.flipud(occupancy).copy(), resolution, (x0, y0), path.stem)
+
+
+SAVED_OCCUPIED, SAVED_FREE, SAVED_UNKNOWN = 0, 254, 205
+"""The pixel values of ``map_saver``'s trinary images."""
+
+
+def write_ros_map(
+    yaml_path: str | Path,
+    occupancy: np.ndarray,
+    resolution_m: float,
+    origin_xy_m: tuple[float, float],
+) -> Path:
+    """Writes an occupancy grid as a ``map_server`` map: the YAML at ``yaml_path`` and the PGM
+    beside it (same name, ``.pgm``), each replaced atomically, the image first.
+
+    Args:
+        yaml_path: the YAML file to write.
+        occupancy: (H, W): 1 occupied, 0 free, -1 unknown; row 0 at the minimum y.
+        resolution_m: the side of a cell.
+        origin_xy_m: the world x, y of cell (0, 0)'s lower-left corner.
+
+    Returns:
+        The image's path.
+    """
+    yaml_path = Path(yaml_path)
+    image_path = yaml_path.with_suffix(".pgm")
+    cells = np.asarray(occupancy)
+    pixels = np.full(cells.shape, SAVED_UNKNOWN, dtype=np.uint8)
+    pixels[cells == 1] = SAVED_OCCUPIED
+    pixels[cells == 0] = SAVED_FREE
+    ok, encoded = cv2.imencode(".pgm", np.flipud(pixels))  # the top row is the maximum y
+    if not ok:
+        raise RosMapError(f"{image_path}: cannot encode the image")
+    meta = {
+        "image": image_path.name,
+        "mode": "trinary",
+        "resolution": float(resolution_m),
+        "origin": [float(origin_xy_m[0]), float(origin_xy_m[1]), 0.0],
+        "negate": 0,
+        "occupied_thresh": 0.65,
+        "free_thresh": 0.25,
+    }
+    text = yaml.safe_dump(meta, sort_keys=False)
+    atomic_write(image_path, lambda handle: handle.write(encoded.tobytes()))
+    atomic_write(yaml_path, lambda handle: handle.write(text.encode()))
+    return image_path
 
 
 def merge_boxes(blocked: np.ndarray) -> list[tuple[int, int, int, int]]:
