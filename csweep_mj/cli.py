@@ -648,8 +648,9 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
     trace = RunTrace() if args.trace is not None else None
     pose_rate_hz = POSE_RATE_HZ if args.pose_rate_hz is None else args.pose_rate_hz
     with contextlib.ExitStack() as scratch:
+        live = scratch.enter_context(_live_view(args))
         record = args.record
-        if record is None and args.image is not None:  # the image needs a recording: a scratch one
+        if record is None and (args.image is not None or live is not None):  # a scratch one
             record = Path(scratch.enter_context(tempfile.TemporaryDirectory())) / "run.mcap"
         with contextlib.ExitStack() as stack:
             if record is not None:
@@ -665,6 +666,7 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
                         pose_rate_hz=pose_rate_hz,
                         camera_hz=camera_hz,
                         camera_px=camera_px,
+                        live=live,
                     )
                 )
             total_s = args.warmup_s + args.duration_s
@@ -939,18 +941,23 @@ def _cmd_house_collect(args: argparse.Namespace) -> int:
     try:
         with contextlib.ExitStack() as stack:
             observer = None
-            if args.record is not None:
+            live = stack.enter_context(_live_view(args))
+            record = args.record
+            if record is None and live is not None:  # the live view mirrors a scratch one
+                record = Path(stack.enter_context(tempfile.TemporaryDirectory())) / "run.mcap"
+            if record is not None:
                 from csweep_mj.record.house_recording import open_house_recording
 
                 observer = stack.enter_context(
                     open_house_recording(
-                        args.record,
+                        record,
                         scene,
                         scene_file=args.scene,
                         agent=f"route:{args.route.name}",
                         policy=None,
                         seed=args.seed,
                         command=command,
+                        live=live,
                     )
                 )
             advance = stack.enter_context(_progress_bar(args.duration_s, "sim s", "collect"))
@@ -975,6 +982,66 @@ def _cmd_house_collect(args: argparse.Namespace) -> int:
     print(f"wrote {args.out}", file=sys.stderr)
     _print_result({"data": str(args.out), **dataclasses.asdict(summary)}, args.json)
     return 0
+
+
+def _live_address(text: str) -> tuple[str, int]:
+    from csweep_mj.record.live import LiveError, parse_address
+
+    try:
+        return parse_address(text)
+    except LiveError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def _live_speed(text: str) -> float:
+    """A positive factor, or ``max`` (``inf``: unpaced)."""
+    return math.inf if text == "max" else _positive_float(text)
+
+
+def _add_live_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--live",
+        type=_live_address,
+        default=None,
+        help="[HOST:]PORT: serve the run to Foxglove over its WebSocket protocol (the live "
+        "extra); the run starts when a client subscribes",
+    )
+    p.add_argument(
+        "--live-speed",
+        type=_live_speed,
+        default=None,
+        help="simulated seconds per real second of the live view, or max (default 1)",
+    )
+
+
+def _speed_text(speed: float) -> str:
+    """``--live-speed`` as the command line gives it."""
+    return "max" if math.isinf(speed) else repr(speed)
+
+
+@contextlib.contextmanager
+def _live_view(args: argparse.Namespace) -> Any:
+    """The ``--live`` server for the command's runs (None without ``--live``), waiting for a
+    client before the first run; stopped at the end."""
+    if args.live is None:
+        if args.live_speed is not None:
+            raise UsageError("--live-speed paces --live: add --live [HOST:]PORT")
+        yield None
+        return
+    from csweep_mj.record.live import LiveView
+
+    speed = 1.0 if args.live_speed is None else args.live_speed
+    view = LiveView(*args.live, speed=None if math.isinf(speed) else speed)
+    try:
+        print(
+            f"live: open Foxglove and connect to {view.url}; the run starts when it subscribes",
+            file=sys.stderr,
+            flush=True,
+        )
+        view.wait_for_client()
+        yield view
+    finally:
+        view.close()
 
 
 @contextlib.contextmanager
@@ -1195,7 +1262,10 @@ def _cmd_house_furniture(args: argparse.Namespace) -> int:
         world=args.world,
     )
     _check_agents(grid)
-    rows = run_grid(grid, args.workers or os.cpu_count() or 1, _runs_progress())
+    if args.live is not None and args.workers not in (None, 1):
+        raise UsageError("--live shows one run at a time: leave out --workers or give 1")
+    with _live_view(args) as live:
+        rows = run_grid(grid, args.workers or os.cpu_count() or 1, _runs_progress(), live)
     paths = write_outputs(grid, rows)
     print(paths["results.md"].read_text())
     for path in paths.values():
@@ -1509,6 +1579,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             "--force",  # the demo's own folder: each demo replaces the last one's
         ]
         + ([] if args.workers is None else ["--workers", str(args.workers)])
+        + ([] if args.live is None else [f"--live={args.live[0]}:{args.live[1]}"])
+        + ([] if args.live_speed is None else [f"--live-speed={_speed_text(args.live_speed)}"])
     )
     print(
         f"house: DPS-max (policies/house/house_dependent.pt), ADT-greedy and coverage on "
@@ -1586,6 +1658,7 @@ def build_parser() -> argparse.ArgumentParser:
     hev.add_argument(
         "--camera-px", type=_image_px, default=None, help="/camera/top size (320; with --record)"
     )
+    _add_live_args(hev)
     hev.set_defaults(func=_cmd_house_eval)
 
     cost = commands.add_parser("costmap", help="rasterise a scene to an occupancy grid")
@@ -1699,6 +1772,7 @@ def build_parser() -> argparse.ArgumentParser:
     col.add_argument("--record", type=_path, default=None, help="also write the drive as MCAP")
     col.add_argument("--json", action="store_true", help="print one JSON object")
     _add_force_arg(col)
+    _add_live_args(col)
     col.set_defaults(func=_cmd_house_collect)
 
     htr = house_commands.add_parser(
@@ -1893,6 +1967,7 @@ def build_parser() -> argparse.ArgumentParser:
     fur.add_argument(
         "--workers", type=_positive_int, default=None, help="worker processes (default: CPUs)"
     )
+    _add_live_args(fur)
     fur.set_defaults(func=_cmd_house_furniture)
 
     sw = commands.add_parser(
@@ -1974,6 +2049,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo = commands.add_parser("demo", help="the main job: the house policy on moved furniture")
     demo.add_argument("--house-s", type=_sim_s, default=600, help="run length (sim s)")
     demo.add_argument("--workers", type=_positive_int, default=None, help="worker processes")
+    _add_live_args(demo)
     demo.set_defaults(func=_cmd_demo)
     return parser
 

@@ -95,8 +95,9 @@ README_SHORTER = (  # (pattern, replacement): only run lengths change; names and
     (r"(grid train .*--out \S+)", r"\1 --max-steps 50 --eval-interval 50"),
     (r"(house train --data .*)", r"\1 --max-steps 50 --eval-interval 50 --eval-duration-s 20"),
 )
-README_SKIPPED = ("make ", "csweep bench")
-"""Commands the test does not run: make (the checkout's), the benchmarks (minutes each)."""
+README_SKIPPED = ("make ", "csweep bench", "--live")
+"""Commands the test does not run: make (the checkout's), the benchmarks (minutes each), a live
+run (it waits for a Foxglove client: tests/test_live.py connects one)."""
 
 
 def readme_blocks():

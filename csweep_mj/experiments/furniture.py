@@ -17,8 +17,10 @@ from recordings; ``record`` records the others too.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import math
+import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -31,6 +33,7 @@ from csweep_mj.core.evaluation import evaluate
 from csweep_mj.core.files import atomic_write
 from csweep_mj.experiments.pool import map_in_workers
 from csweep_mj.record.house_recording import open_house_recording
+from csweep_mj.record.live import LiveView
 from csweep_mj.sim.house_agents import make_house_agent
 from csweep_mj.sim.house_env import HouseConfig, HouseWorld
 from csweep_mj.sim.house_measures import GoalTally, run_fields
@@ -106,23 +109,35 @@ def make_house_world(kind: str, scene: Scene, house: HouseConfig, seed: int) -> 
     raise FurnitureError(f"unknown world {kind!r} (choose {', '.join(WORLDS)})")
 
 
-def run_house(run: HouseRun) -> dict[str, Any]:
-    """Runs ``run`` and returns its row: the run's settings and ``run_fields``."""
+def run_house(run: HouseRun, live: LiveView | None = None) -> dict[str, Any]:
+    """Runs ``run`` and returns its row: the run's settings and ``run_fields``.
+
+    Args:
+        run: the run.
+        live: a live view that shows it (recorded to a scratch file when ``run.record`` is
+            None), or None.
+    """
     scene = load_scene(run.scene, cubicle_pose=run.pose)
     world = make_house_world(run.world, scene, run.house, run.seed)
     policy = None if run.policy is None else Path(run.policy)
     agent = GoalTally(make_house_agent(run.agent, world, seed=run.seed, policy=policy), world)
     with contextlib.ExitStack() as stack:
-        if run.record is not None:
+        record = run.record
+        if record is None and live is not None:
+            record = str(Path(stack.enter_context(tempfile.TemporaryDirectory())) / "run.mcap")
+        if live is not None:
+            live.restart_clock()
+        if record is not None:
             world.observer = stack.enter_context(
                 open_house_recording(
-                    run.record,
+                    record,
                     scene,
                     scene_file=run.scene,
                     agent=run.agent,
                     policy=run.policy,
                     seed=run.seed,
                     command=run.command,
+                    live=live,
                 )
             )
         measure = evaluate(
@@ -247,6 +262,7 @@ def run_grid(
     grid: FurnitureGrid,
     workers: int,
     progress: Callable[[int, int], None] | None = None,
+    live: LiveView | None = None,
 ) -> list[dict[str, Any]]:
     """Runs every run of ``grid`` on ``workers`` processes (1: in this process).
 
@@ -254,6 +270,7 @@ def run_grid(
         grid: the grid.
         workers: worker processes.
         progress: called with (runs done, runs in all) as runs finish.
+        live: a live view: then the runs go one at a time in this process, each shown.
 
     Returns:
         One row per run (``run_house``), in ``grid.runs()``'s order.
@@ -264,6 +281,8 @@ def run_grid(
     for pose in grid.poses:  # every pose is checked before the first run and the first file
         load_scene(grid.scene, cubicle_pose=pose)
     (Path(grid.out_dir) / "runs").mkdir(parents=True, exist_ok=True)
+    if live is not None:  # one run at a time, in this process, where the server is
+        return map_in_workers(functools.partial(run_house, live=live), grid.runs(), 1, progress)
     return map_in_workers(run_house, grid.runs(), workers, progress)
 
 

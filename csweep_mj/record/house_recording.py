@@ -13,6 +13,7 @@ import numpy as np
 
 from csweep_mj.record.writer import (
     EventSource,
+    MessageMirror,
     RecorderConfig,
     RunMetadata,
     RunRecorder,
@@ -180,6 +181,7 @@ def open_house_recording(
     pose_rate_hz: float = POSE_RATE_HZ,
     camera_hz: float = 0.0,
     camera_px: int = 320,
+    live: MessageMirror | None = None,
 ) -> Iterator[HouseRecorder]:
     """An open recording of one house run (the world's observer), closed with its index however
     the run ends.
@@ -195,6 +197,7 @@ def open_house_recording(
         pose_rate_hz: recorded robot poses per simulated second.
         camera_hz: ``/camera/top`` images per simulated second (0: none).
         camera_px: their size.
+        live: a live view that gets every message too (``record.live.LiveView``), or None.
     """
     pose = cubicle_pose(scene)
     metadata = RunMetadata(
@@ -207,7 +210,7 @@ def open_house_recording(
         command_line=command,
     )
     config = RecorderConfig(pose_rate_hz=pose_rate_hz, camera_rate_hz=camera_hz)
-    with RunRecorder(path, metadata, config) as recorder:
+    with RunRecorder(path, metadata, config, mirror=live) as recorder:
         observer = HouseRecorder(recorder, camera_px=camera_px)
         try:
             yield observer

@@ -40,7 +40,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 import numpy as np
 from foxglove_schemas_protobuf.Color_pb2 import Color
@@ -157,6 +157,44 @@ TOPIC_SCHEMAS: dict[str, str] = {
     TOPIC_CAMERA: CompressedImage.DESCRIPTOR.full_name,
 }
 """The schema name every topic of a recording carries."""
+TOPIC_PROTOS: dict[str, type[ProtoMessage]] = {
+    TOPIC_TF: FrameTransforms,
+    TOPIC_POSE: PoseInFrame,
+    TOPIC_PLAN: PosesInFrame,
+    TOPIC_COSTMAP: Grid,
+    TOPIC_SCENE: SceneUpdate,
+    TOPIC_CAMERA: CompressedImage,
+}
+"""The protobuf class of each protobuf topic (the others are JSON, ``JSON_SCHEMAS``)."""
+
+
+@dataclass(frozen=True)
+class TopicSchema:
+    """How a topic's messages are encoded, as an MCAP channel and a Foxglove channel say it."""
+
+    message_encoding: str
+    schema_name: str
+    schema_encoding: str
+    schema_data: bytes
+
+
+def topic_schema(topic: str) -> TopicSchema:
+    """The encoding and schema of ``topic`` (one of ``TOPIC_SCHEMAS``)."""
+    if topic in TOPIC_PROTOS:
+        data = build_file_descriptor_set(TOPIC_PROTOS[topic]).SerializeToString()
+        return TopicSchema(
+            MessageEncoding.Protobuf, TOPIC_SCHEMAS[topic], SchemaEncoding.Protobuf, data
+        )
+    data = _json_bytes(JSON_SCHEMAS[TOPIC_SCHEMAS[topic]])
+    return TopicSchema(MessageEncoding.JSON, TOPIC_SCHEMAS[topic], SchemaEncoding.JSONSchema, data)
+
+
+class MessageMirror(Protocol):
+    """Receives every message a recorder writes, as it writes it (``record.live.LiveView``)."""
+
+    def log(self, topic: str, data: bytes, t_ns: int) -> None:
+        """One message of ``topic`` (encoded as ``topic_schema(topic)`` says) at ``t_ns``."""
+        ...
 
 _COMPRESSION = {
     "zstd": CompressionType.ZSTD,
@@ -562,7 +600,11 @@ class RunRecorder:
     """
 
     def __init__(
-        self, path: str | Path, metadata: RunMetadata, config: RecorderConfig | None = None
+        self,
+        path: str | Path,
+        metadata: RunMetadata,
+        config: RecorderConfig | None = None,
+        mirror: MessageMirror | None = None,
     ) -> None:
         """Prepares a recording; nothing is written before ``open``.
 
@@ -570,8 +612,10 @@ class RunRecorder:
             path: the MCAP file to write (replaced if it exists).
             metadata: what the recording says about its run.
             config: how to record; the defaults when None.
+            mirror: also gets every message as it is written (a live view), or None.
         """
         self._path = Path(path)
+        self._mirror = mirror
         self._metadata = metadata
         self._config = config if config is not None else RecorderConfig()
         self._sink: AppendOnlyFile | None = None
@@ -949,29 +993,26 @@ class RunRecorder:
             )
         return t_ns
 
-    def _register(
-        self, topic: str, message_encoding: str, schema_encoding: str, schema_data: bytes
-    ) -> None:
+    def _register(self, topic: str) -> None:
+        schema = topic_schema(topic)
         schema_id = self._writer.register_schema(
-            name=TOPIC_SCHEMAS[topic], encoding=schema_encoding, data=schema_data
+            name=schema.schema_name, encoding=schema.schema_encoding, data=schema.schema_data
         )
         self._channels[topic] = self._writer.register_channel(
-            topic=topic, message_encoding=message_encoding, schema_id=schema_id
+            topic=topic, message_encoding=schema.message_encoding, schema_id=schema_id
         )
 
     def _write_proto(self, topic: str, t_ns: int, message: ProtoMessage) -> None:
-        if topic not in self._channels:
-            schema_data = build_file_descriptor_set(type(message)).SerializeToString()
-            self._register(topic, MessageEncoding.Protobuf, SchemaEncoding.Protobuf, schema_data)
         self._write(topic, t_ns, message.SerializeToString())
 
     def _write_json(self, topic: str, t_ns: int, body: Mapping[str, Any]) -> None:
-        if topic not in self._channels:
-            schema_data = _json_bytes(JSON_SCHEMAS[TOPIC_SCHEMAS[topic]])
-            self._register(topic, MessageEncoding.JSON, SchemaEncoding.JSONSchema, schema_data)
         self._write(topic, t_ns, _json_bytes(body))
 
     def _write(self, topic: str, t_ns: int, data: bytes) -> None:
+        if topic not in self._channels:
+            self._register(topic)
+        if self._mirror is not None:
+            self._mirror.log(topic, data, t_ns)
         sequence = self._counts.get(topic, 0)
         self._writer.add_message(
             channel_id=self._channels[topic],
