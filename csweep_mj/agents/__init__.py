@@ -9,6 +9,7 @@ from csweep_mj.agents.adt_greedy import AdtGreedyAgent, AdtGreedyTotalAgent
 from csweep_mj.agents.coverage import CoverageAgent
 from csweep_mj.agents.person_follower import PersonFollowerAgent
 from csweep_mj.agents.random_agent import RandomAgent
+from csweep_mj.agents.rates_oracle import RatesOracleAgent
 from csweep_mj.core.world import Agent, SweepWorld
 
 BASELINES = {
@@ -18,7 +19,7 @@ BASELINES = {
     RandomAgent.name: RandomAgent,
 }
 AGENT_NAMES = tuple(BASELINES)
-ORACLES = {PersonFollowerAgent.name: PersonFollowerAgent}
+ORACLES = {PersonFollowerAgent.name: PersonFollowerAgent, RatesOracleAgent.name: RatesOracleAgent}
 """Agents that read what no agent may know (the world's event process): ceilings only."""
 LEARNED = ("dps-max",)
 
