@@ -187,6 +187,13 @@ def _add_grid_world_args(
     p.add_argument(
         "--lifetime-s", type=_positive_float, default=None, help="events vanish after this"
     )
+    p.add_argument(
+        "--adt-missed",
+        choices=["now", "vanished"],
+        default="now",
+        help="ADT of an event that vanished undetected: up to now (the paper's definition) or "
+        "up to its vanishing (beyond the paper)",
+    )
     p.add_argument("--person-channel", action="store_true", help="observe the person's cell")
     p.add_argument(
         "--person-step",
@@ -213,6 +220,7 @@ def _grid_spec(args: argparse.Namespace, instance: int | None = None) -> Any:
         map_path=None if args.map is None else str(args.map),
         person_step=args.person_step,
         person_may_stay=args.person_may_stay,
+        adt_missed=args.adt_missed,
     )
 
 

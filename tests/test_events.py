@@ -23,12 +23,13 @@ FREE = GRID.free_cells
 NEIGHBOURS = _neighbour_table(GRID.blocked)
 
 
-def make_field(kind, bound, instance=0, lifetime_s=None, seed=0, n_locations=5):
+def make_field(kind, bound, instance=0, lifetime_s=None, seed=0, n_locations=5,
+               missed_rule="now"):
     spec = EventSpec(
         kind=kind, bound=bound, instance=instance, lifetime_s=lifetime_s, n_locations=n_locations
     )
     locations = draw_locations(spec, FREE)
-    ledger = MetricsLedger()
+    ledger = MetricsLedger(missed_rule)
     rng = np.random.default_rng(seed)
     return EventField(spec, locations, NEIGHBOURS, FREE, rng, ledger), ledger
 
@@ -124,12 +125,15 @@ def test_person_walks_to_neighbouring_free_cells():
 
 
 def test_events_with_a_lifetime_vanish_unseen():
-    field, ledger = make_field("periodic", bound=None, lifetime_s=5)
+    field, ledger = make_field("periodic", bound=None, lifetime_s=5, missed_rule="vanished")
     field.advance(np.full(500, far_cell(field)), 0)
     assert ledger.n_detected == 0 and ledger.n_vanished > 0
     assert ledger.n_vanished + field.pending_count == ledger.n_occurred
     assert all(t > 495 for loc in field.locations for t in field.pending_times(loc.cell))
-    assert ledger.adt(500) <= 5
+    assert ledger.adt(500) <= 5  # each missed event counted over its 5 s life
+    paper, paper_ledger = make_field("periodic", bound=None, lifetime_s=5)
+    paper.advance(np.full(500, far_cell(paper)), 0)
+    assert paper_ledger.adt(500) > 100  # the paper's rule: still waiting at 500 s
 
 
 @pytest.mark.parametrize(

@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from csweep_mj.core.metrics import MetricsLedger, adt, dps
+from csweep_mj.core.metrics import MISSED_RULES, MetricsLedger, adt, dps
 
 events = st.lists(
     st.tuples(
@@ -32,11 +32,15 @@ def _timeline(evts, lifetime_s=None):
     return sorted(calls, key=lambda c: (c[0], c[1]))
 
 
+@pytest.mark.parametrize("rule", MISSED_RULES)
 @given(events, st.one_of(st.none(), st.integers(1, 600)), st.one_of(st.none(), st.integers(1, 80)))
-def test_ledger_matches_the_definitions_with_or_without_a_warmup(evts, window_start, lifetime):
-    """The paper's ADT and DPS (no window), or a window's, equal the ledger's for any trace."""
+def test_ledger_matches_the_definitions_with_or_without_a_warmup(
+    rule, evts, window_start, lifetime
+):
+    """The paper's ADT and DPS (no window), or a window's, equal the ledger's for any trace,
+    under either rule for vanished events (``now``: the definition sees them never closed)."""
     now = 2000
-    ledger = MetricsLedger()
+    ledger = MetricsLedger(missed_rule=rule)
     if window_start is not None:
         ledger.start_window(window_start)
     occurred, closed = [], []
@@ -47,7 +51,8 @@ def test_ledger_matches_the_definitions_with_or_without_a_warmup(evts, window_st
             closed.append(None)
         else:
             getattr(ledger, kind)(o, end_s, cell=o)
-            closed[occurred.index(o)] = end_s
+            if kind == "detected" or rule == "vanished":
+                closed[occurred.index(o)] = end_s
     expected = adt(occurred, closed, now, window_start)
     got = ledger.adt(now)
     assert (math.isnan(expected) and math.isnan(got)) or math.isclose(got, expected, abs_tol=1e-9)
@@ -69,11 +74,15 @@ def test_undetected_event_counts_up_to_now():
     assert ledger.adt(200) == (5 + 180) / 2
 
 
-def test_vanished_event_counts_its_lifetime():
-    ledger = MetricsLedger()
-    ledger.occurred(0)
-    ledger.vanished(0, 30)
-    assert ledger.adt(1000) == 30 and ledger.n_detected == 0 and ledger.n_vanished == 1
+def test_a_vanished_event_counts_up_to_now_by_default_and_its_lifetime_by_option():
+    paper, vanished = MetricsLedger(), MetricsLedger(missed_rule="vanished")
+    for ledger in (paper, vanished):
+        ledger.occurred(0)
+        ledger.vanished(0, 30)
+        assert ledger.n_detected == 0 and ledger.n_vanished == 1 and ledger.n_pending == 0
+    assert paper.adt(1000) == 1000 and vanished.adt(1000) == 30
+    with pytest.raises(ValueError, match="missed-event rule"):
+        MetricsLedger(missed_rule="never")
 
 
 def test_no_events_gives_nan_adt_and_zero_dps():

@@ -25,7 +25,7 @@ def test_binomial_expectation_is_the_capped_binomial_mean(u, bound):
     p = agent._sources[0].probability
     pmf = [1.0]  # the count's distribution after each second, by convolution
     for _ in range(u):
-        pmf = [a * (1 - p) + b * p for a, b in itertools.zip_longest(pmf + [0.0], [0.0] + pmf,
+        pmf = [a * (1 - p) + b * p for a, b in itertools.zip_longest([*pmf, 0.0], [0.0, *pmf],
                                                                       fillvalue=0.0)]
     cap = len(pmf) if bound is None else bound
     exact = sum(min(k, cap) * q for k, q in enumerate(pmf))

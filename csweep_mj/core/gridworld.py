@@ -36,10 +36,13 @@ class GridWorldConfig:
         alpha_per_s: rate in ``exp(-alpha * t_d)`` of the uncertainty channel (a typical
             location's event rate: the paper's 1/10 to 1/50 per second average about 1/20).
         person_channel: add the person's cell as a fourth observation channel (person events).
+        adt_missed: how ADT counts an event that vanished undetected: "now" (the paper's
+            definition) or "vanished" (up to its vanishing; ``core.metrics``).
     """
 
     alpha_per_s: float = 0.05
     person_channel: bool = False
+    adt_missed: str = "now"
 
 
 class GridWorld(SweepEnv):
@@ -88,6 +91,7 @@ class GridWorld(SweepEnv):
         if events.kind is not EventKind.PERSON and self.config.person_channel:
             raise ValueError("the person channel needs person events")
         self.render_mode = render_mode
+        self.adt_missed = self.config.adt_missed
         height, width = grid_map.shape
         self._free = grid_map.free_cells
         self._free.setflags(write=False)
@@ -279,6 +283,7 @@ class GridWorldSpec:
         binomial_p_range: range of a binomial location's per-second probability (1/50 to 1/10).
         person_step: "second" or "decision": when the person steps (``EventSpec``).
         person_may_stay: the person may stand still (``EventSpec``).
+        adt_missed: how ADT counts a vanished event ("now", the paper's, or "vanished").
     """
 
     events: str = "periodic"
@@ -293,6 +298,7 @@ class GridWorldSpec:
     binomial_p_range: tuple[float, float] = EventSpec.binomial_p_range
     person_step: str = PersonStep.SECOND.value
     person_may_stay: bool = False
+    adt_missed: str = "now"
 
     def make(self) -> GridWorld:
         """A fresh world."""
@@ -308,7 +314,11 @@ class GridWorldSpec:
             person_step=PersonStep(self.person_step),
             person_may_stay=self.person_may_stay,
         )
-        config = GridWorldConfig(alpha_per_s=self.alpha_per_s, person_channel=self.person_channel)
+        config = GridWorldConfig(
+            alpha_per_s=self.alpha_per_s,
+            person_channel=self.person_channel,
+            adt_missed=self.adt_missed,
+        )
         return GridWorld(grid_map, events, config)
 
     def make_eval_worlds(self) -> list[GridWorld]:

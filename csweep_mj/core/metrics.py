@@ -2,8 +2,16 @@
 
 ADT (average detection time): ``(1/m) * sum_i (s(e_i) - o(e_i))`` over the ``m`` events that
 occurred since the start, where ``o`` is when an event occurred and ``s`` when it was seen; an
-event never seen counts up to the current time. An event that vanished (finite lifetime) before
-being seen counts up to the time it vanished: it was missed for its whole life.
+event never seen counts up to the current time. With a finite lifetime, an event can vanish
+before it is seen, and two rules are offered (``MISSED_RULES``):
+
+* ``"now"`` (the default, the paper's definition read literally): a vanished event was never
+  detected, so it counts up to the current time, as a pending one does;
+* ``"vanished"`` (beyond the paper): it counts up to the time it vanished (it was missed for its
+  whole life, and no longer waits to be found). This project's tables with lifetimes before
+  this option existed used this rule.
+
+Without a lifetime the two are the same.
 
 DPS (detections per second): total detections divided by the elapsed seconds.
 
@@ -23,6 +31,9 @@ import math
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
+
+MISSED_RULES = ("now", "vanished")
+"""How ADT counts an event that vanished undetected (module docstring)."""
 
 
 def adt(
@@ -83,7 +94,11 @@ class MetricsLedger:
     (for a trace); ``events`` then lists them.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, missed_rule: str = "now") -> None:
+        if missed_rule not in MISSED_RULES:
+            raise ValueError(f"unknown missed-event rule {missed_rule!r}: one of {MISSED_RULES}")
+        self.missed_rule = missed_rule
+        """How ADT counts a vanished event (``MISSED_RULES``)."""
         self.start_s = 0.0
         """Where the measurement window opens (0: the paper's metrics, counted from the start)."""
         self._windowed = False
@@ -103,6 +118,9 @@ class MetricsLedger:
         self._sum_closed_delay_s = 0.0
         self._n_pending = 0
         self._sum_pending_occurred_s = 0.0
+        self._n_missed = 0
+        """Vanished events that count up to now (rule ``"now"``)."""
+        self._sum_missed_occurred_s = 0.0
         self._records: list[EventRecord] | None = None
         self._open_records: dict[tuple[int, float], list[EventRecord]] = {}
         """The pending events' records by (cell, occurrence time), oldest first."""
@@ -127,7 +145,7 @@ class MetricsLedger:
         self.n_occurred = self.n_detected = self.n_vanished = 0
         self.occurred_at.clear()
         self.detected_at.clear()
-        self.n_adt_events = self._n_pending
+        self.n_adt_events = self._n_pending + self._n_missed  # a missed event is never closed
         self._sum_closed_delay_s = 0.0
 
     def record_events(self) -> None:
@@ -178,7 +196,14 @@ class MetricsLedger:
         """Records that an undetected event (in ``cell``) vanished at ``vanished_s``."""
         if self._in_window(vanished_s):
             self.n_vanished += 1
-        self._close(occurred_s, vanished_s)
+        if self.missed_rule == "now":  # no longer pending, but its wait goes on in ADT
+            self._latest_s = max(self._latest_s, vanished_s)
+            self._n_pending -= 1
+            self._sum_pending_occurred_s -= occurred_s
+            self._n_missed += 1
+            self._sum_missed_occurred_s += occurred_s
+        else:
+            self._close(occurred_s, vanished_s)
         if self._records is not None:
             self._closed_record(cell, occurred_s).vanished_s = vanished_s
 
@@ -208,7 +233,9 @@ class MetricsLedger:
         """ADT at ``now_s`` (NaN when no event counts)."""
         if self.n_adt_events == 0:
             return math.nan
-        open_delay = self._n_pending * now_s - self._sum_pending_occurred_s
+        open_delay = (self._n_pending + self._n_missed) * now_s - (
+            self._sum_pending_occurred_s + self._sum_missed_occurred_s
+        )
         return (self._sum_closed_delay_s + open_delay) / self.n_adt_events
 
     def dps(self, now_s: float) -> float:

@@ -74,6 +74,8 @@ class SweepEnv(gym.Env, abc.ABC):
     """
 
     time_limit_s: float = np.inf
+    adt_missed: str = "now"
+    """How ADT counts an event that vanished undetected (``metrics.MISSED_RULES``)."""
     metrics: MetricsLedger
     _mask: np.ndarray
     """(H*W,) bool: the valid goals now (kept by the subclass)."""
@@ -126,7 +128,7 @@ class SweepEnv(gym.Env, abc.ABC):
         """Starts the contract's state of a run: the time limit, a new metrics ledger, no
         decision taken and no cell seen."""
         self.time_limit_s = float(time_limit_s)
-        self.metrics = MetricsLedger()
+        self.metrics = MetricsLedger(self.adt_missed)
         self._n = 0
         self._phi = 0
         self._prev_phi = 0
