@@ -196,6 +196,17 @@ def _add_grid_world_args(
     )
     p.add_argument("--person-channel", action="store_true", help="observe the person's cell")
     p.add_argument(
+        "--robots",
+        type=_positive_int,
+        default=1,
+        help="robots sweeping together (beyond the paper; core/team_gridworld.py)",
+    )
+    p.add_argument(
+        "--team-channel",
+        action="store_true",
+        help="a team's observation channel of the other robots' cells and goals",
+    )
+    p.add_argument(
         "--person-step",
         choices=["second", "decision"],
         default="second",
@@ -221,6 +232,8 @@ def _grid_spec(args: argparse.Namespace, instance: int | None = None) -> Any:
         person_step=args.person_step,
         person_may_stay=args.person_may_stay,
         adt_missed=args.adt_missed,
+        robots=args.robots,
+        team_channel=args.team_channel,
     )
 
 
@@ -308,13 +321,26 @@ def _cmd_grid_eval(args: argparse.Namespace) -> int:
     if args.trace is not None:
         _check_new_output(args.trace, ".jsonl", args.force)
     _set_inference_threads(args)
+    if args.start_cells is not None and len(args.start_cells) != args.robots:
+        given = len(args.start_cells)
+        raise UsageError(f"--start-cells gives {given} cells for {args.robots} robots")
     world = _grid_world(args)
     agent = make_agent(args.agent, world, seed=args.seed, policy=args.policy)
     if args.policy is not None:
         _warn_if_trained_elsewhere(args.policy, _grid_spec(args))
     trace = RunTrace() if args.trace is not None else None
+    options = None
+    if args.start_cells is not None:
+        key = "start_cells" if args.robots > 1 else "start_cell"
+        options = {key: args.start_cells if args.robots > 1 else args.start_cells[0]}
     measure = evaluate(
-        world, agent, seed=args.seed, steps_s=args.steps, warmup_s=args.warmup, trace=trace
+        world,
+        agent,
+        seed=args.seed,
+        steps_s=args.steps,
+        warmup_s=args.warmup,
+        trace=trace,
+        options=options,
     )
     _write_trace(args.trace, trace)
     result = {
@@ -326,6 +352,19 @@ def _cmd_grid_eval(args: argparse.Namespace) -> int:
         "map": world.grid_map.name,
         **measure.as_dict(),
     }
+    if args.robots > 1:  # the team's DPS and ADT above; each robot's share here
+        result["robots"] = args.robots
+        result["per_robot"] = [
+            {"robot": k, "detections": d, "distance_cells": m, "decisions": n}
+            for k, (d, m, n) in enumerate(
+                zip(
+                    world.robot_detections,
+                    world.robot_distance_cells,
+                    world.robot_decisions,
+                    strict=True,
+                )
+            )
+        ]
     _print_result(result, args.json)
     return 0
 
@@ -430,6 +469,14 @@ def _seeds(text: str) -> list[int]:
     return _distinct([_non_negative_int(part) for part in text.split(",")], text)
 
 
+def _start_cells(text: str) -> list[int]:
+    """Distinct start cells ``C1,C2,...`` (flat indices)."""
+    cells = [_non_negative_int(part) for part in text.split(",")]
+    if len(set(cells)) != len(cells):
+        raise argparse.ArgumentTypeError(f"a start cell is given twice: {text!r}")
+    return cells
+
+
 def _instances(text: str) -> list[int]:
     """One instance seed, or several separated by commas (trained together)."""
     return _distinct([_non_negative_int(part) for part in text.split(",")], text)
@@ -441,6 +488,8 @@ def _cmd_grid_train(args: argparse.Namespace) -> int:
 
     if len(args.instance) > 1 and "{instance}" not in args.out:
         raise UsageError("several instances need an --out containing {instance}")
+    if args.robots > 1:
+        raise UsageError("grid train trains one robot: a team policy cannot be trained yet")
     configs, outs = [], []
     for instance in args.instance:
         world = _grid_spec(args, instance)
@@ -1627,6 +1676,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--steps", type=_sim_s, required=True, help="simulated seconds")
     ev.add_argument("--warmup", type=_warmup_s, default=0, help="seconds run first")
     ev.add_argument("--policy", type=_shipped("policies"), default=None, help=POLICY_HELP)
+    ev.add_argument(
+        "--start-cells",
+        type=_start_cells,
+        default=None,
+        help="C1,C2,...: each robot's start cell, distinct (default: drawn from the seed)",
+    )
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     _add_trace_arg(ev)
     _add_force_arg(ev)

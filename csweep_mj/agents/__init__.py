@@ -36,6 +36,8 @@ def make_agent(name: str, world: SweepWorld, seed: int, policy: Path | None = No
     Raises:
         ValueError: unknown name, or a policy given to an agent that takes none.
     """
+    if getattr(world, "n_robots", 1) > 1:
+        return _team_agent(name, world, seed, policy)
     if name == "dps-max":
         if policy is None:
             raise ValueError("agent dps-max needs --policy (a trained checkpoint)")
@@ -50,3 +52,20 @@ def make_agent(name: str, world: SweepWorld, seed: int, policy: Path | None = No
     if policy is not None:
         raise ValueError(f"agent {name} takes no --policy")
     return agents[name](world, seed)
+
+
+def _team_agent(name: str, world: SweepWorld, seed: int, policy: Path | None) -> Agent:
+    """The team version of agent ``name`` (``agents.team``).
+
+    Raises:
+        ValueError: an agent with no team version, or a policy.
+    """
+    from csweep_mj.agents.team import TEAM_AGENTS
+
+    if name not in TEAM_AGENTS:
+        raise ValueError(
+            f"agent {name} has no team version (with --robots above 1: {', '.join(TEAM_AGENTS)})"
+        )
+    if policy is not None:
+        raise ValueError(f"agent {name} takes no --policy")
+    return TEAM_AGENTS[name](world, seed)

@@ -284,6 +284,9 @@ class GridWorldSpec:
         person_step: "second" or "decision": when the person steps (``EventSpec``).
         person_may_stay: the person may stand still (``EventSpec``).
         adt_missed: how ADT counts a vanished event ("now", the paper's, or "vanished").
+        robots: robots sweeping together (1: ``GridWorld``; more: ``TeamGridWorld``, beyond the
+            paper).
+        team_channel: a team's observation channel of the other robots' cells and goals.
     """
 
     events: str = "periodic"
@@ -299,9 +302,11 @@ class GridWorldSpec:
     person_step: str = PersonStep.SECOND.value
     person_may_stay: bool = False
     adt_missed: str = "now"
+    robots: int = 1
+    team_channel: bool = False
 
     def make(self) -> GridWorld:
-        """A fresh world."""
+        """A fresh world (a ``TeamGridWorld`` for more than one robot)."""
         grid_map = load_grid_map(self.map_path if self.map_path is not None else DEFAULT_MAP)
         events = EventSpec(
             kind=self.events,
@@ -319,15 +324,34 @@ class GridWorldSpec:
             person_channel=self.person_channel,
             adt_missed=self.adt_missed,
         )
+        if self.robots != 1:
+            from csweep_mj.core.team_gridworld import TeamGridWorld
+
+            return TeamGridWorld(grid_map, events, self.robots, config, self.team_channel)
         return GridWorld(grid_map, events, config)
 
     def make_eval_worlds(self) -> list[GridWorld]:
         """The world of the greedy evaluations: one like the training world."""
         return [self.make()]
 
+    def as_record(self) -> dict[str, Any]:
+        """The recipe's fields as JSON values, those added since the first results
+        (``LATER_FIELDS``) only where they differ from their defaults, so that what a record
+        held before they existed it holds byte for byte."""
+        fields = asdict(self)
+        for name, default in LATER_FIELDS.items():
+            if fields[name] == default:
+                del fields[name]
+        return fields
+
     def details(self, world: GridWorld) -> dict[str, Any]:
-        """The recipe's fields and the name of ``world``'s map (for the policy metadata)."""
-        return {**asdict(self), "map": world.grid_map.name}
+        """The recipe's fields (``as_record``) and the name of ``world``'s map (for the policy
+        metadata)."""
+        return {**self.as_record(), "map": world.grid_map.name}
+
+
+LATER_FIELDS: dict[str, Any] = {"adt_missed": "now", "robots": 1, "team_channel": False}
+"""``GridWorldSpec`` fields added after results were first written, with their defaults."""
 
 
 def make_gridworld(

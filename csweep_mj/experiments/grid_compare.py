@@ -183,7 +183,7 @@ def summarise(comparison: Comparison, rows: Sequence[dict[str, Any]]) -> dict[st
                 ),
             }
     return {
-        "comparison": {**asdict(comparison), "world": asdict(comparison.world)},
+        "comparison": {**asdict(comparison), "world": comparison.world.as_record()},
         "instances": instances,
         "overall": overall,
         "rows": list(rows),

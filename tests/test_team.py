@@ -1,0 +1,137 @@
+"""Robot teams in the gridworld: one robot per cell, events counted once, team strategies."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from csweep_mj.agents import make_agent
+from csweep_mj.core.evaluation import evaluate
+from csweep_mj.core.events import EventSpec
+from csweep_mj.core.grid_map import parse_grid_map
+from csweep_mj.core.gridworld import GridWorldSpec
+from csweep_mj.core.team_gridworld import TeamError, TeamGridWorld
+
+
+class CheckedTeam(TeamGridWorld):
+    """A team world that checks, after every simulated second, that no two robots share a cell
+    and that every robot stands on a free cell."""
+
+    seconds_checked = 0
+
+    def _advance_second(self, seen, detected):
+        super()._advance_second(seen, detected)
+        cells = self._cells
+        assert len(set(cells)) == len(cells), f"robots share a cell at {self._t} s: {cells}"
+        assert all(self._mask[c] for c in cells)
+        self.seconds_checked += 1
+
+
+def team(events="periodic", robots=3, instance=0, grid_map=None):
+    spec = GridWorldSpec(events=events, bound=1, instance=instance)
+    base = spec.make()
+    return CheckedTeam(grid_map or base.grid_map, base.event_spec, robots)
+
+
+@pytest.mark.parametrize("agent", ["adt-greedy", "adt-greedy-total", "coverage"])
+@pytest.mark.parametrize("robots", [2, 4])
+def test_no_two_robots_ever_share_a_cell_and_each_event_counts_once(agent, robots):
+    world = team(robots=robots)
+    measure = evaluate(world, make_agent(agent, world, seed=0), seed=3, steps_s=3000)
+    assert world.seconds_checked == 3000
+    assert sum(world.robot_detections) == world.metrics.n_detected == round(measure.dps * 3000)
+    assert world.metrics.n_detected <= world.metrics.n_occurred
+    assert sum(world.robot_decisions) > robots
+
+
+def test_two_robots_head_on_in_a_corridor_give_way_and_keep_driving():
+    corridor = parse_grid_map("#########\n#.......#\n#########\n", name="corridor")
+    spec = EventSpec(kind="periodic", bound=1, instance=0, n_locations=2)
+    world = CheckedTeam(corridor, spec, 2)
+    ends = [int(corridor.free_cells[0]), int(corridor.free_cells[-1])]
+    _, info = world.reset(seed=0, options={"start_cells": ends})
+    arrived = 0
+    while world.time_s < 300:  # each robot keeps driving to the other end
+        robot = info["robot"]
+        goal = ends[1] if info["robot_cells"][robot] == ends[0] else ends[0]
+        *_, info = world.step(goal)
+        arrived += int(info["robot_cells"][info["robot"]] in ends)
+    assert world.seconds_checked >= 300 and arrived > 5
+    assert sum(world.robot_distance_cells) > 300
+
+
+def test_team_adt_greedy_never_picks_another_robots_cell_or_goal():
+    world = team(robots=4)
+    agent = make_agent("adt-greedy", world, seed=0)
+    obs, info = world.reset(seed=1)
+    agent.reset(obs, info)
+    for _ in range(300):
+        action = agent.act(obs, info)
+        others = [j for j in range(4) if j != info["robot"]]
+        assert action not in info["robot_cells"][others]
+        assert action not in info["robot_goals"][others]
+        obs, reward, _, _, info = world.step(action)
+        agent.observe(action, reward, obs, info)
+
+
+def test_team_coverage_splits_the_patrol_into_parts_of_equal_length():
+    world = team(robots=3)
+    agent = make_agent("coverage", world, seed=0)
+    sizes = [part.size for part in agent._parts]
+    assert max(sizes) - min(sizes) <= 1 and sum(sizes) == world.free_cells.size
+    assert set(np.concatenate(agent._parts).tolist()) == set(world.free_cells.tolist())
+
+
+def test_a_second_adt_greedy_robot_adds_detections():
+    dps = []
+    for robots in (1, 2):
+        world = GridWorldSpec(events="binomial", bound=1, instance=1, robots=robots).make()
+        dps.append(evaluate(world, make_agent("adt-greedy", world, seed=0), seed=0,
+                            steps_s=4000).dps)
+    assert dps[1] > 1.3 * dps[0]
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "csweep_mj.cli", "grid", "eval", "--agent",
+                           "adt-greedy", "--events", "periodic", "--bound", "1", "--instance",
+                           "0", "--steps", "500", "--json", *args],
+                          capture_output=True, text=True, check=False)
+
+
+def test_one_robot_gives_the_same_bytes_as_before_teams():
+    assert run_cli("--robots", "1").stdout == run_cli().stdout
+    record = GridWorldSpec(events="periodic", bound=1).as_record()
+    assert {"robots", "team_channel", "adt_missed"}.isdisjoint(record)
+
+
+def test_a_team_eval_reports_each_robots_share():
+    done = run_cli("--robots", "3")
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout)
+    assert result["robots"] == 3 and len(result["per_robot"]) == 3
+    assert sum(r["detections"] for r in result["per_robot"]) == result["detections"]
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["--robots", "0"], "positive integer"),
+    (["--robots", "400"], "do not fit"),
+    (["--robots", "2", "--start-cells", "21,21"], "given twice"),
+    (["--robots", "2", "--start-cells", "21"], "1 cells for 2 robots"),
+    (["--robots", "2", "--start-cells", "0,21"], "not a free cell"),
+])
+def test_hostile_team_flags_give_one_line_and_exit_2(args, fragment):
+    done = run_cli(*args)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+    assert fragment in done.stderr
+
+
+def test_dps_max_has_no_team_version_yet():
+    world = GridWorldSpec(events="periodic", bound=1, robots=2).make()
+    with pytest.raises(ValueError, match="no team version"):
+        make_agent("dps-max", world, seed=0)
+    with pytest.raises(TeamError, match="at least 2"):
+        TeamGridWorld(world.grid_map, world.event_spec, 1)
+    with pytest.raises(TeamError, match="binomial or periodic"):
+        GridWorldSpec(events="person", bound=1, robots=2).make()
