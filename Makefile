@@ -18,7 +18,7 @@ TORCH_INDEX ?=
 
 $(STAMP): $(BIN)/python pyproject.toml $(EXT_SOURCES)
 	$(BIN)/python -m pip install --quiet "torch==2.13.0" $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
-	$(BIN)/python -m pip install --quiet -e ".[test,ray,tensorboard,live]"
+	$(BIN)/python -m pip install --quiet -e ".[test,ray,tensorboard,live,pettingzoo]"
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -260,6 +260,15 @@ class TeamGridWorld(SweepEnv):
                 self._due.append(k)
         self._t = t
 
+    def observation_of(self, k: int) -> np.ndarray:
+        """The observation from robot ``k``'s seat (its cell in the robot channel, the others in
+        the team channel), whoever decides now."""
+        deciding, self.robot = self.robot, k
+        try:
+            return self._observation()
+        finally:
+            self.robot = deciding
+
     def _move(self, k: int, cell: int) -> None:
         self.robot_distance_cells[k] += int(cell != self._cells[k])
         self._cells[k] = cell
