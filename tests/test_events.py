@@ -15,12 +15,12 @@ from csweep_mj.core.events import (
     draw_locations,
 )
 from csweep_mj.core.grid_map import load_grid_map
-from csweep_mj.core.gridworld import DEFAULT_MAP, _neighbour_table
+from csweep_mj.core.gridworld import DEFAULT_MAP, neighbour_table
 from csweep_mj.core.metrics import MetricsLedger
 
 GRID = load_grid_map(DEFAULT_MAP)
 FREE = GRID.free_cells
-NEIGHBOURS = _neighbour_table(GRID.blocked)
+NEIGHBOURS = neighbour_table(GRID.blocked)
 
 
 def make_field(kind, bound, instance=0, lifetime_s=None, seed=0, n_locations=5,

@@ -135,3 +135,21 @@ def test_dps_max_has_no_team_version_yet():
         TeamGridWorld(world.grid_map, world.event_spec, 1)
     with pytest.raises(TeamError, match="binomial or periodic"):
         GridWorldSpec(events="person", bound=1, robots=2).make()
+
+
+def test_the_partition_rule_keeps_every_robot_in_its_region_and_balances_the_workloads():
+    world = team(events="binomial", robots=3, instance=2)
+    agent = make_agent("adt-partition", world, seed=0)
+    obs, info = world.reset(seed=0)
+    agent.reset(obs, info)
+    free = world.free_cells
+    assert set(agent.region[free]) == {0, 1, 2} and (agent.region[free] >= 0).all()
+    for _ in range(600):
+        action = agent.act(obs, info)
+        assert agent.region[action] == info["robot"] or action == info["robot_cells"][
+            info["robot"]]
+        obs, reward, _, _, info = world.step(action)
+        agent.observe(action, reward, obs, info)
+    load = agent.workloads()
+    assert np.ptp(load) < 0.25 * load.mean()  # renegotiated to within a quarter of the mean
+    assert agent.rebalance(info["robot_cells"]) <= agent.max_trades

@@ -96,7 +96,7 @@ class GridWorld(SweepEnv):
         self._free = grid_map.free_cells
         self._free.setflags(write=False)
         self._paths = ShortestPaths.of_grid(grid_map)
-        self._neighbours = _neighbour_table(grid_map.blocked)
+        self._neighbours = neighbour_table(grid_map.blocked)
         self.locations = draw_locations(events, self._free)
         self.dps_upper_bound = dps_upper_bound(events, self.locations)
         self._mask = (~grid_map.blocked).ravel()
@@ -251,7 +251,7 @@ class GridWorld(SweepEnv):
         return None
 
 
-def _neighbour_table(blocked: np.ndarray) -> np.ndarray:
+def neighbour_table(blocked: np.ndarray) -> np.ndarray:
     """(H*W, 4) int64: each cell's free 4-neighbours packed first, then -1."""
     height, width = blocked.shape
     table = np.full((blocked.size, 4), -1, dtype=np.int64)

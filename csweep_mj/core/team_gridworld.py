@@ -42,7 +42,7 @@ from gymnasium import spaces
 
 from csweep_mj.core.events import EventField, EventKind, EventSpec, dps_upper_bound, draw_locations
 from csweep_mj.core.grid_map import GridMap, GridPathTable, ShortestPaths
-from csweep_mj.core.gridworld import GridWorldConfig, _neighbour_table
+from csweep_mj.core.gridworld import GridWorldConfig, neighbour_table
 from csweep_mj.core.sweep_env import SweepEnv
 
 MAX_BLOCKED_S = 3
@@ -94,7 +94,7 @@ class TeamGridWorld(SweepEnv):
         if n_robots > self._free.size:
             raise TeamError(f"{n_robots} robots do not fit in {self._free.size} free cells")
         self._paths = ShortestPaths.of_grid(grid_map)
-        self._neighbours = _neighbour_table(grid_map.blocked)
+        self._neighbours = neighbour_table(grid_map.blocked)
         self.locations = draw_locations(events, self._free)
         self._loc_index = {loc.cell: i for i, loc in enumerate(self.locations)}
         self.dps_upper_bound = dps_upper_bound(events, self.locations)
