@@ -1,0 +1,26 @@
+#!/bin/sh
+# Team scaling in the gridworld (issue 31): for periodic and binomial events at bound 1, N = 1
+# to 4 robots, team ADT-greedy against the partition rule, the literal ADT-greedy and the split
+# coverage patrol, on the paper's 8 instances, seeds 0 to 4, 20,000 simulated seconds per run,
+# the paper's metrics. Run from the repository root: sh eval/team.sh (WORKERS=N for N
+# processes; the numbers do not depend on it). A comparison whose JSON exists is skipped, so a
+# cut-off run goes on where it stopped. With one robot the partition rule is ADT-greedy itself
+# (one region: the whole map), so N = 1 compares ADT-greedy with the other two.
+set -eu
+CSWEEP=.venv/bin/csweep
+OUT=eval/team
+mkdir -p "$OUT"
+
+for events in periodic binomial; do
+    for robots in 1 2 3 4; do
+        name="${events}_b1_n${robots}"
+        [ -f "$OUT/$name.json" ] && continue
+        baselines=adt-partition,adt-greedy-total,coverage
+        [ "$robots" = 1 ] && baselines=adt-greedy-total,coverage
+        $CSWEEP grid compare --agent adt-greedy --baselines "$baselines" --events "$events" \
+            --bound 1 --instance 0,1,2,3,4,5,6,7 --robots "$robots" --seeds 0,1,2,3,4 \
+            --steps 20000 --warmup 0 --workers "${WORKERS:-1}" --force \
+            --markdown "$OUT/$name.md" --json > "$OUT/$name.json.tmp"
+        mv "$OUT/$name.json.tmp" "$OUT/$name.json"
+    done
+done
