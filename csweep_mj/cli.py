@@ -354,17 +354,7 @@ def _cmd_grid_eval(args: argparse.Namespace) -> int:
     }
     if args.robots > 1:  # the team's DPS and ADT above; each robot's share here
         result["robots"] = args.robots
-        result["per_robot"] = [
-            {"robot": k, "detections": d, "distance_cells": m, "decisions": n}
-            for k, (d, m, n) in enumerate(
-                zip(
-                    world.robot_detections,
-                    world.robot_distance_cells,
-                    world.robot_decisions,
-                    strict=True,
-                )
-            )
-        ]
+        result["per_robot"] = world.per_robot()
     _print_result(result, args.json)
     return 0
 

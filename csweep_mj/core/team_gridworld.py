@@ -260,6 +260,21 @@ class TeamGridWorld(SweepEnv):
                 self._due.append(k)
         self._t = t
 
+    def per_robot(self) -> list[dict[str, int]]:
+        """Each robot's share of the run so far: its detections, distance (cells moved) and
+        decisions."""
+        return [
+            {"robot": k, "detections": d, "distance_cells": m, "decisions": n}
+            for k, (d, m, n) in enumerate(
+                zip(
+                    self.robot_detections,
+                    self.robot_distance_cells,
+                    self.robot_decisions,
+                    strict=True,
+                )
+            )
+        ]
+
     def observation_of(self, k: int) -> np.ndarray:
         """The observation from robot ``k``'s seat (its cell in the robot channel, the others in
         the team channel), whoever decides now."""

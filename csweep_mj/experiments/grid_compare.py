@@ -53,12 +53,15 @@ def run_grid_agent(run: GridRun) -> dict[str, Any]:
     world = run.world.make()
     agent = make_agent(run.agent, world, seed=run.seed, policy=run.policy)
     measure = evaluate(world, agent, seed=run.seed, steps_s=run.steps_s, warmup_s=run.warmup_s)
-    return {
+    row = {
         "instance": run.world.instance,
         "agent": run.agent,
         "seed": run.seed,
         **measure.as_dict(),
     }
+    if run.world.robots > 1:  # a team's DPS and ADT above; each robot's share here
+        row["per_robot"] = world.per_robot()
+    return row
 
 
 @dataclass(frozen=True)
