@@ -155,7 +155,8 @@ def test_two_house_runs_recording_to_one_path_leave_the_first_run_readable(tmp_p
 
 def test_a_second_training_on_one_out_is_refused_while_the_first_runs(tmp_path):
     out = tmp_path / "p.pt"
-    long = [*TRAIN[:TRAIN.index("--max-steps")], "--max-steps", "100000", "--out", out]
+    long = [*TRAIN[:TRAIN.index("--max-steps")], "--max-steps", "100000", "--eval-interval",
+            "100", "--patience", "100000", "--out", out]  # a resume state at once, and no stop
     first = subprocess.Popen([*CLI, *map(str, long)], stdout=subprocess.DEVNULL,
                              stderr=subprocess.PIPE, text=True, preexec_fn=default_signals)
     try:
