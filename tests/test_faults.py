@@ -231,7 +231,7 @@ def test_a_full_disk_during_training_keeps_the_last_policy_and_resume_state(tmp_
     assert lock.read_bytes() == b""
     lock.unlink()
     before = snapshot(tmp_path)
-    assert set(before) == {"p.pt", "p.pt.resume"}
+    assert set(before) == {"p.pt", "p.pt.resume"}  # killed before its curve was written
     full = run([*TRAIN, "--out", out], limit_bytes=4096)
     one_line_error(full, "too large")
     assert snapshot(tmp_path) == before  # no half-written file, no temporary, no lock left

@@ -1,8 +1,9 @@
 """A training's evaluation curve, for people to look at: a CSV beside the policy, TensorBoard
 event files when asked, and a picture of greedy DPS and rho against training steps.
 
-Every training writes ``<policy>.csv`` (``curve_csv_path``) after each greedy evaluation, so the
-file holds the whole curve so far, resumed trainings included. With a log folder
+Every training writes ``<policy>.csv`` (``curve_csv_path``) after each greedy evaluation, once
+the resume state is written, so the file holds the whole curve so far (resumed trainings
+included) and never runs ahead of what a resumed training restarts from. With a log folder
 (``--log-dir``), it also writes TensorBoard event files there, one run per policy, through
 torch's own writer (``torch.utils.tensorboard``, which needs the optional ``tensorboard``
 package). ``plot_curve`` draws the picture a model card embeds (``csweep curve``).

@@ -284,6 +284,8 @@ class OfflineTrainer:
                 if finished and self.online_from_step is None and self.online_steps > 0:
                     self.online_from_step, finished = self.step, False
                 self._save_resume(finished)
+                points = [astuple(e) for e in self.evaluations]  # after the resume state
+                self.curves.evaluated(self.policy_path, points)
                 last = self._report(last, evaluated=True)
             if self.policy_path.exists():  # after the last resume state: "finished" comes last
                 mark_policy_finished(
@@ -334,7 +336,6 @@ class OfflineTrainer:
         dps = self.greedy_dps(len(self.evaluations))
         rho = float(self.rho[0])
         self.evaluations.append(Evaluation(step=self.step, dps=dps, rho=rho))
-        self.curves.evaluated(self.policy_path, [astuple(e) for e in self.evaluations])
         if dps > self.best_dps:
             self.best_dps, self.best_step, self.evals_since_best = dps, self.step, 0
             save_policy(self.policy_path, self.net.params.detach()[0], self._metadata(dps, rho))

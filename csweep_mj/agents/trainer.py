@@ -706,6 +706,9 @@ class GroupTrainer:
                         last_time, last_step = self._report(last_time, last_step, False)
                 self._evaluate()
                 self._save_resume_state()
+                for inst in self.members:  # after the resume state: never ahead of what resumes
+                    points = [astuple(e) for e in inst.evaluations]
+                    self.curves.evaluated(inst.policy_path, points)
                 last_time, last_step = self._report(last_time, last_step, True)
                 self._drop_finished()
             for inst in self.instances:  # after the last resume state: "finished" comes last
@@ -752,7 +755,6 @@ class GroupTrainer:
             )
             rho = float(self.rho[k])
             inst.evaluations.append(Evaluation(step=self.step, dps=dps, rho=rho))
-            self.curves.evaluated(inst.policy_path, [astuple(e) for e in inst.evaluations])
             if dps > inst.best_dps:
                 inst.best_dps, inst.best_step, inst.evals_since_best = dps, self.step, 0
                 save_policy(inst.policy_path, params[0], self._metadata(inst, dps, rho))
