@@ -9,7 +9,8 @@ agent's DPS is given as a fraction of the oracle's and of the sum of the rates
 
 Usage (from the repository root)::
 
-    .venv/bin/python eval/rates_oracle.py --out eval/grid_compare/rates_oracle [--workers 2]
+    .venv/bin/python eval/rates_oracle.py \
+        --out eval/grid_compare/rates_oracle/rates_oracle [--workers 2]
 
 writes ``rates_oracle.json`` (every oracle run and every fraction) and ``rates_oracle.md``.
 """

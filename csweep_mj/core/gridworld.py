@@ -45,7 +45,95 @@ class GridWorldConfig:
     adt_missed: str = "now"
 
 
-class GridWorld(SweepEnv):
+class GridBase(SweepEnv):
+    """What every gridworld shares, one robot or a team: the map, its paths and event places,
+    the spaces, the clock and the event field of a run (``GridWorld``, ``TeamGridWorld``)."""
+
+    _t: int
+
+    def _init_grid(
+        self, grid_map: GridMap, events: EventSpec, config: GridWorldConfig, channels: int
+    ) -> None:
+        """Sets up the map, its paths, the instance's event places and the spaces."""
+        self.grid_map = grid_map
+        self.event_spec = events
+        self.config = config
+        self.adt_missed = config.adt_missed
+        height, width = grid_map.shape
+        self._free = grid_map.free_cells
+        self._free.setflags(write=False)
+        self._paths = ShortestPaths.of_grid(grid_map)
+        self._neighbours = neighbour_table(grid_map.blocked)
+        self.locations = draw_locations(events, self._free)
+        self.dps_upper_bound = dps_upper_bound(events, self.locations)
+        self._mask = (~grid_map.blocked).ravel()
+        self._mask.setflags(write=False)
+        self.observation_space = spaces.Box(0.0, 1.0, (channels, height, width), np.float32)
+        self.action_space = spaces.Discrete(height * width)
+        self._set_obstacles(grid_map.blocked)
+
+    def _new_event_field(self) -> EventField:
+        """The event field of a new run, drawing from the run's generator."""
+        return EventField(
+            self.event_spec,
+            self.locations,
+            self._neighbours,
+            self._free,
+            self.np_random,
+            self.metrics,
+        )
+
+    @property
+    def grid_shape(self) -> tuple[int, int]:
+        """(H, W)."""
+        return self.grid_map.shape
+
+    @property
+    def free_cells(self) -> np.ndarray:
+        """(n_free,) int64 flat indices of the free cells."""
+        return self._free
+
+    @property
+    def time_s(self) -> float:
+        """Seconds since reset."""
+        return float(self._t)
+
+    @property
+    def alpha_per_s(self) -> float:
+        """Rate of the uncertainty channel."""
+        return self.config.alpha_per_s
+
+    @property
+    def shortest_paths(self) -> ShortestPaths:
+        """The map's precomputed shortest paths."""
+        return self._paths
+
+    def path_table(self, src_cell: int) -> GridPathTable:
+        """Shortest paths from ``src_cell`` to every free cell."""
+        return self._paths.table(src_cell)
+
+    def _info(
+        self,
+        seen: np.ndarray,
+        seen_times: np.ndarray,
+        detected: list[int],
+        duration_s: float,
+        invalid: bool,
+    ) -> dict[str, Any]:
+        """The step's info: the robot senses exactly the cells it enters, so each cell entered
+        is both a seen cell and a sighting."""
+        return self._sweep_info(
+            duration_s=duration_s,
+            seen_cells=seen,
+            seen_times_s=seen_times,
+            sight_cells=seen,
+            sight_times_s=seen_times,
+            detected=detected,
+            invalid=invalid,
+        )
+
+
+class GridWorld(GridBase):
     """A robot sweeps a 2D grid for events whose places and rates it does not know.
 
     ## Action
@@ -85,63 +173,19 @@ class GridWorld(SweepEnv):
         config: GridWorldConfig | None = None,
         render_mode: str | None = None,
     ) -> None:
-        self.grid_map = grid_map
-        self.event_spec = events
-        self.config = config if config is not None else GridWorldConfig()
-        if events.kind is not EventKind.PERSON and self.config.person_channel:
+        config = config if config is not None else GridWorldConfig()
+        if events.kind is not EventKind.PERSON and config.person_channel:
             raise ValueError("the person channel needs person events")
         self.render_mode = render_mode
-        self.adt_missed = self.config.adt_missed
-        height, width = grid_map.shape
-        self._free = grid_map.free_cells
-        self._free.setflags(write=False)
-        self._paths = ShortestPaths.of_grid(grid_map)
-        self._neighbours = neighbour_table(grid_map.blocked)
-        self.locations = draw_locations(events, self._free)
-        self.dps_upper_bound = dps_upper_bound(events, self.locations)
-        self._mask = (~grid_map.blocked).ravel()
-        self._mask.setflags(write=False)
-        n_channels = 4 if self.config.person_channel else 3
-        self.observation_space = spaces.Box(0.0, 1.0, (n_channels, height, width), np.float32)
-        self.action_space = spaces.Discrete(height * width)
-        self._set_obstacles(grid_map.blocked)
+        self._init_grid(grid_map, events, config, 4 if config.person_channel else 3)
         self._reset_state(start_cell=int(self._free[0]), time_limit_s=np.inf)
 
     # -- world interface ----------------------------------------------------------------------
 
     @property
-    def grid_shape(self) -> tuple[int, int]:
-        """(H, W)."""
-        return self.grid_map.shape
-
-    @property
-    def free_cells(self) -> np.ndarray:
-        """(n_free,) int64 flat indices of the free cells."""
-        return self._free
-
-    @property
-    def time_s(self) -> float:
-        """Seconds since reset."""
-        return float(self._t)
-
-    @property
     def robot_cell(self) -> int:
         """The robot's cell."""
         return self._robot
-
-    @property
-    def alpha_per_s(self) -> float:
-        """Rate of the uncertainty channel."""
-        return self.config.alpha_per_s
-
-    @property
-    def shortest_paths(self) -> ShortestPaths:
-        """The map's precomputed shortest paths."""
-        return self._paths
-
-    def path_table(self, src_cell: int) -> GridPathTable:
-        """Shortest paths from ``src_cell`` to every free cell."""
-        return self._paths.table(src_cell)
 
     # -- Gymnasium API ------------------------------------------------------------------------
 
@@ -169,14 +213,7 @@ class GridWorld(SweepEnv):
         self._t = 0
         self._robot = start_cell
         self._last_seen.flat[start_cell] = 0.0
-        self.events = EventField(
-            self.event_spec,
-            self.locations,
-            self._neighbours,
-            self._free,
-            self.np_random,
-            self.metrics,
-        )
+        self.events = self._new_event_field()
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Drives to the goal cell ``action`` (see the class docstring)."""
@@ -200,26 +237,6 @@ class GridWorld(SweepEnv):
     def _draw_extra_channels(self, obs: np.ndarray) -> None:
         if self.config.person_channel:
             obs[PERSON_CHANNEL].flat[self.events.person_cell] = 1.0
-
-    def _info(
-        self,
-        seen: np.ndarray,
-        seen_times: np.ndarray,
-        detected: list[int],
-        duration_s: float,
-        invalid: bool,
-    ) -> dict[str, Any]:
-        """The step's info: the robot senses exactly the cells it enters, so each cell entered
-        is both a seen cell and a sighting."""
-        return self._sweep_info(
-            duration_s=duration_s,
-            seen_cells=seen,
-            seen_times_s=seen_times,
-            sight_cells=seen,
-            sight_times_s=seen_times,
-            detected=detected,
-            invalid=invalid,
-        )
 
     def render(self) -> str | np.ndarray | None:
         """The grid now, as ``render_mode`` asks.

@@ -38,12 +38,10 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
 
-from csweep_mj.core.events import EventField, EventKind, EventSpec, dps_upper_bound, draw_locations
-from csweep_mj.core.grid_map import GridMap, GridPathTable, ShortestPaths
-from csweep_mj.core.gridworld import GridWorldConfig, neighbour_table
-from csweep_mj.core.sweep_env import SweepEnv
+from csweep_mj.core.events import EventKind, EventSpec
+from csweep_mj.core.grid_map import GridMap
+from csweep_mj.core.gridworld import GridBase, GridWorldConfig
 
 MAX_BLOCKED_S = 3
 """Seconds a robot waits for a cell another robot holds before its decision ends there."""
@@ -55,7 +53,7 @@ class TeamError(ValueError):
     """A team that cannot be set up (too few robots or cells, person events, a bad start)."""
 
 
-class TeamGridWorld(SweepEnv):
+class TeamGridWorld(GridBase):
     """``n_robots`` robots sweep a gridworld (see the module docstring).
 
     Args:
@@ -83,46 +81,15 @@ class TeamGridWorld(SweepEnv):
             raise TeamError(f"a team needs at least 2 robots, got {n_robots} (1: GridWorld)")
         if events.kind is EventKind.PERSON:
             raise TeamError("a team sweeps binomial or periodic events (not person events)")
-        self.grid_map = grid_map
-        self.event_spec = events
-        self.config = config if config is not None else GridWorldConfig()
-        self.adt_missed = self.config.adt_missed
         self.n_robots = n_robots
         self.team_channel = team_channel
-        self._free = grid_map.free_cells
-        self._free.setflags(write=False)
+        self._init_grid(grid_map, events, config or GridWorldConfig(), 4 if team_channel else 3)
         if n_robots > self._free.size:
             raise TeamError(f"{n_robots} robots do not fit in {self._free.size} free cells")
-        self._paths = ShortestPaths.of_grid(grid_map)
-        self._neighbours = neighbour_table(grid_map.blocked)
-        self.locations = draw_locations(events, self._free)
         self._loc_index = {loc.cell: i for i, loc in enumerate(self.locations)}
-        self.dps_upper_bound = dps_upper_bound(events, self.locations)
-        self._mask = (~grid_map.blocked).ravel()
-        self._mask.setflags(write=False)
-        height, width = grid_map.shape
-        channels = 4 if team_channel else 3
-        self.observation_space = spaces.Box(0.0, 1.0, (channels, height, width), np.float32)
-        self.action_space = spaces.Discrete(height * width)
-        self._set_obstacles(grid_map.blocked)
         self._reset_state(list(self._free[:n_robots]), np.inf)
 
     # -- world interface ----------------------------------------------------------------------
-
-    @property
-    def grid_shape(self) -> tuple[int, int]:
-        """(H, W)."""
-        return self.grid_map.shape
-
-    @property
-    def free_cells(self) -> np.ndarray:
-        """(n_free,) int64 flat indices of the free cells."""
-        return self._free
-
-    @property
-    def time_s(self) -> float:
-        """Seconds since reset."""
-        return float(self._t)
 
     @property
     def robot_cell(self) -> int:
@@ -133,15 +100,6 @@ class TeamGridWorld(SweepEnv):
     def robot_cells(self) -> np.ndarray:
         """(N,) every robot's cell (a copy)."""
         return np.array(self._cells, dtype=np.int64)
-
-    @property
-    def alpha_per_s(self) -> float:
-        """Rate of the uncertainty channel."""
-        return self.config.alpha_per_s
-
-    def path_table(self, src_cell: int) -> GridPathTable:
-        """Shortest paths from ``src_cell`` to every free cell (ignoring the other robots)."""
-        return self._paths.table(src_cell)
 
     # -- Gymnasium API ------------------------------------------------------------------------
 
@@ -170,7 +128,7 @@ class TeamGridWorld(SweepEnv):
                 raise TeamError(f"start cell {cell} is not a free cell")
         self._reset_state(starts, float(options.get("time_limit_s", np.inf)))
         cells = np.array(starts, dtype=np.int64)
-        return self._observation(), self._team_info(cells, np.zeros(cells.size), [], 0, False)
+        return self._observation(), self._info(cells, np.zeros(cells.size), [], 0, False)
 
     def _reset_state(self, starts: list[int], time_limit_s: float) -> None:
         self._reset_sweep(time_limit_s)
@@ -191,10 +149,7 @@ class TeamGridWorld(SweepEnv):
         """Decisions each robot took since reset."""
         for cell in starts:
             self._last_seen.flat[cell] = 0.0
-        self.events = EventField(
-            self.event_spec, self.locations, self._neighbours, self._free, self.np_random,
-            self.metrics,
-        )
+        self.events = self._new_event_field()
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Gives the deciding robot its goal, then runs until a decision is due again."""
@@ -219,7 +174,7 @@ class TeamGridWorld(SweepEnv):
             reward = self._end_decision(len(detected))
         cells = np.array(list(seen), dtype=np.int64)
         times = np.array([seen[c] for c in seen], dtype=np.float64)
-        info = self._team_info(cells, times, detected, self._t - t0, invalid)
+        info = self._info(cells, times, detected, self._t - t0, invalid)
         return self._observation(), reward, False, self._truncated(), info
 
     def _advance_second(self, seen: dict[int, float], detected: list[int]) -> None:
@@ -244,9 +199,7 @@ class TeamGridWorld(SweepEnv):
                     self._paths_left[k] = self._paths.path(aside, self._goals[k]).tolist()
                 self._blocked_s[k] += 1
             entered.add(self._cells[k])
-        visits = {
-            self._loc_index[c]: [t] for c in self._cells if c in self._loc_index
-        }
+        visits = {self._loc_index[c]: [t] for c in self._cells if c in self._loc_index}
         found = self.events.advance_visits(visits, t)
         for cell in found:  # no two robots share a cell: the one there found it
             self.robot_detections[self._cells.index(cell)] += 1
@@ -308,23 +261,10 @@ class TeamGridWorld(SweepEnv):
                 if self._goals[j] >= 0:
                     obs[TEAM_CHANNEL].flat[self._goals[j]] = 1.0
 
-    def _team_info(
-        self,
-        seen: np.ndarray,
-        seen_times: np.ndarray,
-        detected: list[int],
-        duration_s: float,
-        invalid: bool,
-    ) -> dict[str, Any]:
-        info = self._sweep_info(
-            duration_s=duration_s,
-            seen_cells=seen,
-            seen_times_s=seen_times,
-            sight_cells=seen,
-            sight_times_s=seen_times,
-            detected=detected,
-            invalid=invalid,
-        )
+    def _info(self, *args: Any) -> dict[str, Any]:
+        """The grid's info (``GridBase._info``: every cell the team saw) and who decides now,
+        where every robot stands and where each is heading."""
+        info = super()._info(*args)
         info["robot"] = self.robot
         info["robot_cells"] = self.robot_cells
         info["robot_goals"] = np.array(self._goals, dtype=np.int64)
