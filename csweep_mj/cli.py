@@ -425,6 +425,10 @@ def _path(text: str) -> Path:
     return Path(text)
 
 
+SHIPPED_KIND_NAMES = {"scenes": "scene", "policies": "policy", "routes": "route", "maps": "map"}
+"""The singular of each kind of shipped file (``paths.SHIPPED_KINDS``)."""
+
+
 def _shipped(kind: str) -> Callable[[str], Path]:
     """A path argument that may also name a shipped file of ``kind`` (``csweep list KIND``): a
     path that exists is taken as it is, else a shipped name (``paths.resolve_shipped``)."""
@@ -434,7 +438,7 @@ def _shipped(kind: str) -> Callable[[str], Path]:
 
         return resolve_shipped(kind, str(_path(text)))
 
-    parse.__name__ = f"{kind.removesuffix('s').replace('polic', 'policy')} path"
+    parse.__name__ = f"{SHIPPED_KIND_NAMES[kind]} path"  # argparse names the type in errors
     return parse
 
 

@@ -36,12 +36,18 @@ class TeamAdtGreedyAgent(AdtGreedyAgent):
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> int:
         """The best free cell that no other robot stands on or drives to."""
         self.now_s = float(info["time_s"])
+        scores = self.team_scores(info)
+        return int(self._world.free_cells[np.argmax(scores)])
+
+    def team_scores(self, info: dict[str, Any]) -> np.ndarray:
+        """(n_free,) the deciding robot's ``scores``, ``-inf`` at the cells another robot
+        stands on or drives to."""
         robot = int(info["robot"])
         scores = self.scores(int(info["robot_cells"][robot]))
         taken = np.concatenate([np.delete(info["robot_cells"], robot),
                                 np.delete(info["robot_goals"], robot)])
         scores[np.isin(self._world.free_cells, taken)] = -np.inf
-        return int(self._world.free_cells[np.argmax(scores)])
+        return scores
 
 
 class TeamAdtGreedyTotalAgent(TeamAdtGreedyAgent):
@@ -183,11 +189,8 @@ class PartitionAdtGreedyAgent(TeamAdtGreedyAgent):
             self.rebalance(info["robot_cells"])
             self._next_rebalance_s = self.now_s + self.rebalance_every_s
         robot = int(info["robot"])
-        scores = self.scores(int(info["robot_cells"][robot]))
-        taken = np.concatenate([np.delete(info["robot_cells"], robot),
-                                np.delete(info["robot_goals"], robot)])
-        outside = self.region[self._world.free_cells] != robot
-        scores[outside | np.isin(self._world.free_cells, taken)] = -np.inf
+        scores = self.team_scores(info)
+        scores[self.region[self._world.free_cells] != robot] = -np.inf
         if np.isneginf(scores).all():  # a region emptied by trades: anywhere free will do
             return int(info["robot_cells"][robot])
         return int(self._world.free_cells[np.argmax(scores)])
