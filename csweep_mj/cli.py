@@ -379,7 +379,7 @@ def _cmd_grid_compare(args: argparse.Namespace) -> int:
     policies = tuple(
         None
         if args.policy is None
-        else str(resolve_shipped("policies", str(_policy_path(args.policy, args, instance))))
+        else str(_policy_path(args.policy, args, instance))  # as written: a shipped name stays one
         for instance in args.instance
     )
     comparison = Comparison(
@@ -393,10 +393,11 @@ def _cmd_grid_compare(args: argparse.Namespace) -> int:
         warmup_s=args.warmup,
     )
     for path, instance in zip(policies, args.instance, strict=True):  # before any run
-        if path is not None and not Path(path).is_file():
+        if path is None:
+            continue
+        if not resolve_shipped("policies", path).is_file():
             raise UsageError(f"{path}: no such policy file")
-        if path is not None:
-            _warn_if_trained_elsewhere(Path(path), _grid_spec(args, instance))
+        _warn_if_trained_elsewhere(resolve_shipped("policies", path), _grid_spec(args, instance))
     _set_inference_threads(args)
     runs = len(comparison.runs())
     with _progress_bar(runs, "runs", "grid compare") as advance:
@@ -482,8 +483,6 @@ def _cmd_grid_train(args: argparse.Namespace) -> int:
 
     if len(args.instance) > 1 and "{instance}" not in args.out:
         raise UsageError("several instances need an --out containing {instance}")
-    if args.robots > 1:
-        raise UsageError("grid train trains one robot: a team policy cannot be trained yet")
     configs, outs = [], []
     for instance in args.instance:
         world = _grid_spec(args, instance)

@@ -24,3 +24,24 @@ for events in periodic binomial; do
         mv "$OUT/$name.json.tmp" "$OUT/$name.json"
     done
 done
+
+# DPS-max. Copies: the instance's shipped single-robot policy decides for every robot, each from
+# its own seat (its cell in the robot channel; the shared uncertainty channel shows where the
+# others have looked). Team: the two-robot policy trained with one network and one replay buffer
+# and the team channel (policies/grid/periodic_b1_i*_team2.md). Each beside team ADT-greedy on
+# the same seeds.
+run_dps() {  # name robots policy [extra flags]
+    name="$1"; robots="$2"; policy="$3"; shift 3
+    [ -f "$OUT/$name.json" ] && return 0
+    $CSWEEP grid compare --agent dps-max --policy "$policy" --baselines adt-greedy \
+        --events "${name%%_*}" --bound 1 --instance 0,1,2,3,4,5,6,7 --robots "$robots" \
+        --seeds 0,1,2,3,4 --steps 20000 --warmup 0 --workers "${WORKERS:-1}" --force "$@" \
+        --markdown "$OUT/$name.md" --json > "$OUT/$name.json.tmp"
+    mv "$OUT/$name.json.tmp" "$OUT/$name.json"
+}
+for events in periodic binomial; do
+    for robots in 1 2 3 4; do
+        run_dps "${events}_b1_n${robots}_dps-copies" "$robots" "grid/${events}_b1_i{instance}"
+    done
+done
+run_dps periodic_b1_n2_dps-team 2 "grid/periodic_b1_i{instance}_team2" --team-channel

@@ -1,10 +1,14 @@
 """The team scaling report (issue 31): team DPS and ADT against the number of robots.
 
-Reads the comparisons ``sh eval/team.sh`` wrote (``eval/team/<events>_b1_n<N>.json``) and writes
-``eval/team/team_scaling.md`` (a row per events x robots: each strategy's team DPS and ADT, the
-mean +- std over instances of each instance's mean over seeds) and ``team_scaling.png`` (team
-DPS against N, one line per strategy, one panel per event kind). With one robot the partition
-rule is ADT-greedy itself, and is drawn so.
+Reads the comparisons ``sh eval/team.sh`` wrote (``eval/team/<events>_b1_n<N>[_<suffix>].json``)
+and writes ``eval/team/team_scaling.md`` (a row per events x robots: each strategy's team DPS and
+ADT, the mean +- std over instances of each instance's mean over seeds; then, for each DPS-max
+comparison, on how many instances it beats team ADT-greedy run on the same seeds) and
+``team_scaling.png`` (team DPS against N, one line per strategy, one panel per event kind). With
+one robot the partition rule is ADT-greedy itself, and is drawn so. DPS-max comes in two forms:
+``dps-max copies`` (the shipped single-robot policy of the instance on every robot, file suffix
+``dps-copies``) and ``dps-max team`` (a policy trained for the team, one network and one replay
+buffer for both robots, with the team channel; suffix ``dps-team``).
 
 Usage (from the repository root)::
 
@@ -23,7 +27,12 @@ from typing import Any
 from csweep_mj.core.files import atomic_write
 
 FOLDER = Path("eval/team")
-STRATEGIES = ("adt-greedy", "adt-partition", "adt-greedy-total", "coverage")
+STRATEGIES = (
+    "adt-greedy", "adt-partition", "adt-greedy-total", "coverage", "dps-max copies",
+    "dps-max team",
+)
+DPS_MAX_FILES = {"dps-copies": "dps-max copies", "dps-team": "dps-max team"}
+"""File suffix of a DPS-max comparison, and the strategy it measures."""
 
 
 def _per_instance(rows: list[dict[str, Any]], agent: str, key: str) -> list[float]:
@@ -34,26 +43,67 @@ def _per_instance(rows: list[dict[str, Any]], agent: str, key: str) -> list[floa
     return [statistics.fmean(v) for _, v in sorted(by_instance.items())]
 
 
-def table_rows() -> list[dict[str, Any]]:
-    """One row per comparison found: events, robots, and each strategy's DPS and ADT."""
-    rows = []
+def _comparisons() -> list[tuple[dict[str, Any], str]]:
+    """Every comparison found, with the file's suffix ("" for the baselines' comparison)."""
+    found = []
     for path in sorted(FOLDER.glob("*_b1_n*.json")):
-        document = json.loads(path.read_text())
+        suffix = path.stem.split("_", 3)[3] if path.stem.count("_") >= 3 else ""
+        found.append((json.loads(path.read_text()), suffix))
+    return found
+
+
+def _strategy(agent: str, suffix: str, robots: int) -> str | None:
+    """The strategy a comparison's rows of ``agent`` measure (None: counted elsewhere)."""
+    if suffix:  # a DPS-max comparison: its baselines' rows repeat the baselines' comparison
+        return DPS_MAX_FILES[suffix] if agent == "dps-max" else None
+    if agent == "adt-greedy" and robots == 1:
+        return agent  # and the partition rule with one region (``table_rows``)
+    return agent
+
+
+def table_rows() -> list[dict[str, Any]]:
+    """One row per events x robots found: each strategy's DPS and ADT over instances."""
+    merged: dict[tuple[str, int], dict[str, Any]] = {}
+    for document, suffix in _comparisons():
         world = document["comparison"]["world"]
         robots = int(world.get("robots", 1))
-        cells: dict[str, Any] = {}
-        for agent in STRATEGIES:
-            source = "adt-greedy" if agent == "adt-partition" and robots == 1 else agent
-            dps = _per_instance(document["rows"], source, "dps")
-            adt = _per_instance(document["rows"], source, "adt")
-            if dps:
-                cells[agent] = {
+        cells = merged.setdefault((world["events"], robots), {})
+        for agent in sorted({row["agent"] for row in document["rows"]}):
+            strategy = _strategy(agent, suffix, robots)
+            if strategy is None:
+                continue
+            dps = _per_instance(document["rows"], agent, "dps")
+            adt = _per_instance(document["rows"], agent, "adt")
+            names = [strategy, "adt-partition"] if strategy == "adt-greedy" and robots == 1 else [
+                strategy]
+            for name in names:
+                cells[name] = {
                     "dps": (statistics.fmean(dps), statistics.stdev(dps)),
                     "adt": (statistics.fmean(adt), statistics.stdev(adt)),
                     "instances": len(dps),
                 }
-        rows.append({"events": world["events"], "robots": robots, "strategies": cells})
-    return sorted(rows, key=lambda r: (r["events"], r["robots"]))
+    return [{"events": events, "robots": robots, "strategies": cells}
+            for (events, robots), cells in sorted(merged.items())]
+
+
+def dps_max_against_adt_greedy() -> list[dict[str, Any]]:
+    """For each DPS-max comparison: on how many instances its team DPS beats team ADT-greedy's,
+    both run on the same seeds, and the mean DPS difference."""
+    lines = []
+    for document, suffix in _comparisons():
+        if not suffix:
+            continue
+        world = document["comparison"]["world"]
+        ours = _per_instance(document["rows"], "dps-max", "dps")
+        theirs = _per_instance(document["rows"], "adt-greedy", "dps")
+        gains = [100.0 * (a - b) / b for a, b in zip(ours, theirs, strict=True)]
+        lines.append({
+            "strategy": DPS_MAX_FILES[suffix], "events": world["events"],
+            "robots": int(world.get("robots", 1)), "instances": len(gains),
+            "ahead": sum(g > 0 for g in gains), "dps_gain_pct": statistics.fmean(gains),
+            "dps_gain_std_pct": statistics.stdev(gains),
+        })
+    return sorted(lines, key=lambda r: (r["events"], r["strategy"], r["robots"]))
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
@@ -71,6 +121,13 @@ def markdown(rows: list[dict[str, Any]]) -> str:
                 f"{one['adt'][0]:.0f} +- {one['adt'][1]:.0f}"
             )
         lines.append("| " + " | ".join(cells) + " |")
+    duels = dps_max_against_adt_greedy()
+    if duels:
+        lines += ["", "| DPS-max | events | robots | instances ahead of team ADT-greedy | "
+                  "DPS vs team ADT-greedy |", "|---|---|---|---|---|"]
+        lines += [f"| {d['strategy']} | {d['events']} | {d['robots']} | {d['ahead']} of "
+                  f"{d['instances']} | {d['dps_gain_pct']:+.1f} +- {d['dps_gain_std_pct']:.1f}% |"
+                  for d in duels]
     return "\n".join(lines) + "\n"
 
 

@@ -8,6 +8,7 @@ import pytest
 from csweep_mj.agents.checkpoint import load_policy
 from csweep_mj.agents.curves import CURVE_COLUMNS, curve_csv_path, read_curve_csv
 from csweep_mj.cli import main
+from csweep_mj.paths import POLICIES_DIR
 
 TRAIN = ["grid", "train", "--events", "periodic", "--bound", "1", "--instance", "0,1",
          "--max-steps", "300", "--eval-interval", "100", "--threads", "1"]
@@ -75,7 +76,9 @@ def test_curve_draws_a_png_of_a_trained_policy(trained, tmp_path):
 
 
 def test_a_policy_without_a_history_or_csv_is_one_line(capsys, tmp_path):
-    assert main(["curve", "grid/person_b1_i0", "--out", str(tmp_path / "c.png")]) == 2
+    bare = tmp_path / "bare.pt"  # trained before histories were kept, and no CSV beside it
+    bare.write_bytes((POLICIES_DIR / "grid" / "person_b1_i0.pt").read_bytes())
+    assert main(["curve", str(bare), "--out", str(tmp_path / "c.png")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "no training history" in err
     assert not (tmp_path / "c.png").exists()

@@ -6,6 +6,7 @@ import pytest
 
 from csweep_mj.agents import make_agent
 from csweep_mj.agents.checkpoint import CheckpointMismatchError, load_policy
+from csweep_mj.agents.curves import policy_curve
 from csweep_mj.core.evaluation import evaluate
 from csweep_mj.core.gridworld import make_gridworld
 from csweep_mj.paths import POLICIES_DIR
@@ -14,9 +15,23 @@ SHIPPED = ["periodic", "binomial"]
 POLICY_NAME = re.compile(
     r"(?P<events>[a-z]+)(?P<variant>(?:_decision)?(?:_life(?P<life>\d+))?)"
     r"_b(?P<bound>\d+|inf)_i(?P<instance>\d+)(?P<person>_with_person)?(?P<smdp>_smdp)?"
+    r"(?:_team(?P<robots>\d+))?"
 )
-"""``<events>[_decision][_life<S>]_b<bound>_i<instance>[_with_person][_smdp]``: a person step per
-decision, events that last S seconds, the person channel, the smdp-rate reward."""
+"""``<events>[_decision][_life<S>]_b<bound>_i<instance>[_with_person][_smdp][_team<N>]``: a person
+step per decision, events that last S seconds, the person channel, the smdp-rate reward, a team
+of N robots (with the team channel)."""
+
+
+def assert_the_card_shows_the_curve(policy):
+    """The card embeds ``<name>_curve.png``, which is there, and the curve ``csweep curve``
+    reads has the policy's kept evaluation."""
+    card = policy.with_suffix(".md").read_text()
+    png = policy.with_name(f"{policy.stem}_curve.png")
+    assert f"]({png.name})" in card and png.read_bytes()[:4] == b"\x89PNG"
+    points, kept_step = policy_curve(policy)
+    meta = load_policy(policy).metadata
+    assert kept_step == meta.training_steps
+    assert (kept_step, meta.eval_dps) in [(s, d) for s, d, _ in points]
 
 
 @pytest.mark.parametrize("policy", sorted((POLICIES_DIR / "grid").glob("*.pt")), ids=str)
@@ -35,6 +50,10 @@ def test_every_shipped_policy_has_a_card_and_says_what_it_was_trained_for(policy
     decision = "_decision" in name["variant"]
     assert details.get("person_step", "second") == ("decision" if decision else "second")
     assert metadata.reward_mode == ("smdp-rate" if name["smdp"] else "telescoping")
+    robots = 1 if name["robots"] is None else int(name["robots"])
+    assert details.get("robots", 1) == robots
+    assert details.get("team_channel", False) == (robots > 1)
+    assert_the_card_shows_the_curve(policy)
     # The card shows the command that trained the weights (shell line breaks and quotes aside):
     # `csweep grid train ...`, or the sweep whose task (``<events>_b<bound>_<reward>``) it was.
     shown = " ".join(card.replace("\\\n", " ").replace(".venv/bin/", "").replace("'", "").split())
@@ -101,6 +120,7 @@ def test_every_house_policy_has_a_card_with_its_commands_and_fits_its_scene_only
     shown = " ".join(shown.split())
     assert metadata.command.startswith("csweep house train") and metadata.command in shown
     assert metadata.world_details["scene"] == HOUSE_POLICIES[name]
+    assert_the_card_shows_the_curve(policy)
     if in_model:
         trained = PolicyHouse.of(policy)
         house = HouseConfig(

@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from csweep_mj.agents import make_agent
+from csweep_mj.agents.checkpoint import CheckpointMismatchError, load_policy
+from csweep_mj.agents.trainer import RLearningConfig, train
 from csweep_mj.core.evaluation import evaluate
 from csweep_mj.core.events import EventSpec
 from csweep_mj.core.grid_map import parse_grid_map
@@ -127,10 +129,36 @@ def test_hostile_team_flags_give_one_line_and_exit_2(args, fragment):
     assert fragment in done.stderr
 
 
-def test_dps_max_has_no_team_version_yet():
+def test_a_team_trains_one_shared_network_that_each_robot_uses_from_its_own_seat(tmp_path):
+    tiny = tmp_path / "tiny.txt"
+    tiny.write_text("########\n" + "#......#\n" * 6 + "########\n")
+    world_spec = GridWorldSpec(events="periodic", bound=1, instance=1, map_path=str(tiny),
+                               n_locations=1, period_range_s=(10, 10), robots=2,
+                               team_channel=True)
+    config = RLearningConfig(world=world_spec, buffer_size=5_000, learning_starts=200,
+                             eval_interval_steps=250, eval_duration_s=500.0, max_steps=750,
+                             epsilon_decay_steps=750, learning_rate=1e-3, target_sync_steps=100,
+                             rho_rule="observed", threads=1)
+    result = train(config, tmp_path / "team.pt")
+    policy = load_policy(result.policy_path)
+    assert policy.metadata.world_details["robots"] == 2
+    assert policy.metadata.world_details["team_channel"] is True
+    base = world_spec.make()
+    world = CheckedTeam(base.grid_map, base.event_spec, 2, team_channel=True)
+    agent = make_agent("dps-max", world, seed=0, policy=result.policy_path)
+    dps = [evaluate(world, agent, seed=100 + i, steps_s=600).dps for i in range(3)]
+    assert min(dps) >= 0.08  # one event every 10 s: 0.1 with a robot waiting on its cell
+    assert world.seconds_checked == 3 * 600
+    without = GridWorldSpec(events="periodic", bound=1, instance=1, map_path=str(tiny),
+                            n_locations=1, period_range_s=(10, 10), robots=2).make()
+    with pytest.raises(CheckpointMismatchError, match="3 observation channels, trained with 4"):
+        make_agent("dps-max", without, seed=0, policy=result.policy_path)
+
+
+def test_a_team_agent_needs_a_team_version_and_a_team_two_robots():
     world = GridWorldSpec(events="periodic", bound=1, robots=2).make()
     with pytest.raises(ValueError, match="no team version"):
-        make_agent("dps-max", world, seed=0)
+        make_agent("random", world, seed=0)
     with pytest.raises(TeamError, match="at least 2"):
         TeamGridWorld(world.grid_map, world.event_spec, 1)
     with pytest.raises(TeamError, match="binomial or periodic"):

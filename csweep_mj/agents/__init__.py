@@ -36,9 +36,9 @@ def make_agent(name: str, world: SweepWorld, seed: int, policy: Path | None = No
     Raises:
         ValueError: unknown name, or a policy given to an agent that takes none.
     """
-    if getattr(world, "n_robots", 1) > 1:
+    if getattr(world, "n_robots", 1) > 1 and name != "dps-max":
         return _team_agent(name, world, seed, policy)
-    if name == "dps-max":
+    if name == "dps-max":  # a team's robots share the network, each deciding from its own view
         if policy is None:
             raise ValueError("agent dps-max needs --policy (a trained checkpoint)")
         from csweep_mj.agents.checkpoint import load_policy
@@ -64,7 +64,8 @@ def _team_agent(name: str, world: SweepWorld, seed: int, policy: Path | None) ->
 
     if name not in TEAM_AGENTS:
         raise ValueError(
-            f"agent {name} has no team version (with --robots above 1: {', '.join(TEAM_AGENTS)})"
+            f"agent {name} has no team version (with --robots above 1: "
+            f"{', '.join((*TEAM_AGENTS, *LEARNED))})"
         )
     if policy is not None:
         raise ValueError(f"agent {name} takes no --policy")

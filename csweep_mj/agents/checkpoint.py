@@ -34,7 +34,7 @@ from csweep_mj.agents.qnet import ConvSpec, QNet, QNetConfig, QNetError
 from csweep_mj.agents.r_learning import REWARD_MODES
 from csweep_mj.agents.unet import UNET_KIND, UNetConfig, UNetQNet, make_network, unet_from_dict
 from csweep_mj.core.files import atomic_write
-from csweep_mj.core.gridworld import GridWorld
+from csweep_mj.core.gridworld import GridBase
 
 FORMAT = "csweep_mj.dps-max-policy"
 FORMAT_VERSION = 1
@@ -77,7 +77,7 @@ def world_identity(world: Any) -> WorldIdentity:
     Raises:
         CheckpointMismatchError: the world does not say what map and alpha it uses.
     """
-    if isinstance(world, GridWorld):
+    if isinstance(world, GridBase):  # one robot or a team: the same grid
         kind, sha, alpha = "grid", world.grid_map.sha256, world.config.alpha_per_s
     else:
         try:

@@ -22,6 +22,7 @@ from csweep_mj.agents import make_agent
 from csweep_mj.core.evaluation import evaluate
 from csweep_mj.core.gridworld import GridWorldSpec
 from csweep_mj.experiments.pool import map_in_workers
+from csweep_mj.paths import resolve_shipped
 
 BASELINES = ("adt-greedy", "adt-greedy-total")
 """Both readings of the paper's baseline rule."""
@@ -51,7 +52,8 @@ class GridRun:
 def run_grid_agent(run: GridRun) -> dict[str, Any]:
     """One run's measure (``RunMeasure``'s fields) with its instance, agent and seed."""
     world = run.world.make()
-    agent = make_agent(run.agent, world, seed=run.seed, policy=run.policy)
+    policy = None if run.policy is None else resolve_shipped("policies", run.policy)
+    agent = make_agent(run.agent, world, seed=run.seed, policy=policy)
     measure = evaluate(world, agent, seed=run.seed, steps_s=run.steps_s, warmup_s=run.warmup_s)
     row = {
         "instance": run.world.instance,
