@@ -29,10 +29,11 @@ demo: $(STAMP)
 NO_EXT_TESTS := tests/test_no_extensions.py tests/test_planner.py tests/test_gridworld.py \
 	tests/test_agents.py tests/test_qnet.py tests/test_dm_env.py
 
+# The tests run on every core (pytest-xdist); each test stands alone, so the split is free.
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest
-	CSWEEP_NO_EXT=1 $(BIN)/python -m pytest $(NO_EXT_TESTS)
+	$(BIN)/python -m pytest -n auto
+	CSWEEP_NO_EXT=1 $(BIN)/python -m pytest -n auto $(NO_EXT_TESTS)
 
 bench: $(STAMP)
 	$(BIN)/csweep bench

@@ -14,7 +14,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
@@ -679,7 +678,11 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
         choose_gl_backend()  # before mujoco is imported
     from csweep_mj.core.evaluation import RunTrace, evaluate
     from csweep_mj.experiments.furniture import make_house_world
-    from csweep_mj.record.house_recording import POSE_RATE_HZ, open_house_recording
+    from csweep_mj.record.house_recording import (
+        POSE_RATE_HZ,
+        open_house_recording,
+        recording_path,
+    )
     from csweep_mj.sim.house_agents import make_house_agent
     from csweep_mj.sim.house_measures import GoalTally, run_fields
 
@@ -699,9 +702,8 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
     pose_rate_hz = POSE_RATE_HZ if args.pose_rate_hz is None else args.pose_rate_hz
     with contextlib.ExitStack() as scratch:
         live = scratch.enter_context(_live_view(args))
-        record = args.record
-        if record is None and (args.image is not None or live is not None):  # a scratch one
-            record = Path(scratch.enter_context(tempfile.TemporaryDirectory())) / "run.mcap"
+        needed = args.image is not None or live is not None
+        record = recording_path(scratch, args.record, needed)
         with contextlib.ExitStack() as stack:
             if record is not None:
                 world.observer = stack.enter_context(
@@ -992,11 +994,10 @@ def _cmd_house_collect(args: argparse.Namespace) -> int:
         with contextlib.ExitStack() as stack:
             observer = None
             live = stack.enter_context(_live_view(args))
-            record = args.record
-            if record is None and live is not None:  # the live view mirrors a scratch one
-                record = Path(stack.enter_context(tempfile.TemporaryDirectory())) / "run.mcap"
+            from csweep_mj.record.house_recording import open_house_recording, recording_path
+
+            record = recording_path(stack, args.record, needed=live is not None)
             if record is not None:
-                from csweep_mj.record.house_recording import open_house_recording
 
                 observer = stack.enter_context(
                     open_house_recording(

@@ -12,15 +12,33 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def built_wheel(tmp_path_factory) -> Path:
+    """The project's wheel, built once for the whole run: the workers of a parallel run
+    (pytest-xdist) share the base temporary folder, and building twice at once in one checkout
+    collides in its build folder, so the first builds under a lock and the others reuse it."""
+    import fcntl
+    import os
+
+    base = tmp_path_factory.getbasetemp()  # a worker's is a folder of the run's
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    dist = shared / "csweep_wheel"
+    with open(shared / "csweep_wheel.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not list(dist.glob("*.whl")):
+            built = subprocess.run(
+                [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
+                 "-w", str(dist), str(ROOT)], capture_output=True, text=True, check=False)
+            assert built.returncode == 0, built.stderr[-2000:]
+    (wheel,) = dist.glob("*.whl")
+    return wheel
+
+
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory):
     """A fresh virtual environment with the project's wheel; the dependencies are this
     environment's (a path file), so nothing is downloaded and only the wheel is new."""
     tmp = tmp_path_factory.mktemp("wheel")
-    built = subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-         "-w", str(tmp / "dist"), str(ROOT)], capture_output=True, text=True, check=False)
-    assert built.returncode == 0, built.stderr[-2000:]
+    wheel = built_wheel(tmp_path_factory)
     venv = tmp / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
     python = venv / "bin" / "python"
@@ -29,7 +47,6 @@ def installed(tmp_path_factory):
                              capture_output=True, text=True, check=True).stdout.strip()
     deps = site.getsitepackages()[0] if site.getsitepackages() else sysconfig.get_paths()["purelib"]
     Path(purelib, "deps.pth").write_text(deps + "\n")
-    (wheel,) = (tmp / "dist").glob("*.whl")
     done = subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install",
                            "--no-deps", "-q", str(wheel)], capture_output=True, text=True,
                           check=False)
@@ -110,28 +127,55 @@ def readme_blocks():
             for block in blocks]
 
 
-def test_every_readme_command_runs_as_written_from_an_empty_folder(installed, tmp_path):
+README_MADE = ("runs/periodic_b1_i0.pt", "runs/periodic_b1_i0.csv", "run.mcap", "run.png",
+               "runs/furniture", "runs/empty_room_dependent.pt", "runs/house_model.pt",
+               "runs/paper_grid_report/paper_grid.md", "recordings/sample_house.png")
+"""Files the README's commands make, each checked after the block that names it."""
+
+
+def made_by(block):
+    """The files of ``README_MADE`` that ``block`` makes: those whose name (a single file) or
+    first two path parts, without a suffix, its commands name."""
+    text = " ".join(block)
+    named = []
+    for made in README_MADE:
+        parts = Path(made).parts
+        prefix = made if len(parts) == 1 else Path(*parts[:2]).with_suffix("").as_posix()
+        if prefix in text:
+            named.append(made)
+    return named
+
+
+def test_every_file_the_readme_test_expects_is_named_by_a_block():
+    assert {m for block in readme_blocks() for m in made_by(block)} == set(README_MADE)
+    assert sum(not any(s in c for s in README_SKIPPED) for b in readme_blocks() for c in b) >= 15
+    assert len(runnable_blocks()) >= 10
+
+
+def runnable_blocks():
+    """The README's blocks with a command the test runs, each with its index as its id."""
+    blocks = readme_blocks()
+    return [pytest.param(b, id=f"block{i}") for i, b in enumerate(blocks)
+            if any(not any(s in c for s in README_SKIPPED) for c in b)]
+
+
+@pytest.mark.parametrize("block", runnable_blocks())
+def test_every_readme_command_runs_as_written_from_an_empty_folder(installed, tmp_path, block):
     import re
 
     venv, _ = installed
     here = tmp_path / "empty"
     here.mkdir()
-    ran = 0
-    for block in readme_blocks():
-        for command in block:
-            if any(skip in command for skip in README_SKIPPED):
-                continue
-            for pattern, replacement in README_SHORTER:
-                command = re.sub(pattern, replacement, command)
-            command = command.replace(".venv/bin/csweep", str(venv / "bin" / "csweep"))
-            done = subprocess.run(["bash", "-euo", "pipefail", "-c", command], cwd=here,
-                                  capture_output=True, text=True, check=False)
-            assert done.returncode == 0, f"{command}\n{done.stderr[-3000:]}"
-            ran += 1
-    assert ran >= 15
-    for made in ("runs/periodic_b1_i0.pt", "runs/periodic_b1_i0.csv", "run.mcap", "run.png",
-                 "runs/furniture", "runs/empty_room_dependent.pt", "runs/house_model.pt",
-                 "runs/paper_grid_report/paper_grid.md", "recordings/sample_house.png"):
+    for command in block:
+        if any(skip in command for skip in README_SKIPPED):
+            continue
+        for pattern, replacement in README_SHORTER:
+            command = re.sub(pattern, replacement, command)
+        command = command.replace(".venv/bin/csweep", str(venv / "bin" / "csweep"))
+        done = subprocess.run(["bash", "-euo", "pipefail", "-c", command], cwd=here,
+                              capture_output=True, text=True, check=False)
+        assert done.returncode == 0, f"{command}\n{done.stderr[-3000:]}"
+    for made in made_by(block):
         assert (here / made).exists(), made
 
 

@@ -63,7 +63,24 @@ class AdtGreedyConfig:
     forgetting_time_s: float = 2000.0
 
 
-class AdtGreedyAgent:
+class TripPlanner:
+    """An agent that goes to the free cell whose trip scores best: ADT-greedy's planning step,
+    shared by the agents that score trips their own way (``scores``)."""
+
+    _world: SweepWorld
+    now_s: float
+
+    def scores(self, robot_cell: int) -> np.ndarray:
+        """(n_free,) the score of the trip from ``robot_cell`` to each free cell."""
+        raise NotImplementedError
+
+    def act(self, obs: np.ndarray, info: dict[str, Any]) -> int:
+        """The free cell with the highest score (the first in free-cell order on ties)."""
+        self.now_s = float(info["time_s"])
+        return int(self._world.free_cells[np.argmax(self.scores(int(info["robot_cell"])))])
+
+
+class AdtGreedyAgent(TripPlanner):
     """ADT-greedy (see the module docstring for the exact rule).
 
     Args:
@@ -110,11 +127,6 @@ class AdtGreedyAgent:
         unseen = self.now_s + table.arrival_s - self.last_seen_s[cells]
         expected = np.where(valid, rate * unseen, 0.0).sum(axis=1)
         return expected / table.duration_s if self.per_second else expected
-
-    def act(self, obs: np.ndarray, info: dict[str, Any]) -> int:
-        """The free cell with the highest score (``scores``)."""
-        self.now_s = float(info["time_s"])
-        return int(self._world.free_cells[np.argmax(self.scores(int(info["robot_cell"])))])
 
     def observe(self, action: int, reward: float, obs: np.ndarray, info: dict[str, Any]) -> None:
         """Updates the counts of every cell seen during the step."""

@@ -30,10 +30,11 @@ from typing import Any
 import numpy as np
 from scipy.stats import binom
 
+from csweep_mj.agents.adt_greedy import TripPlanner
 from csweep_mj.core.events import EventKind
 
 
-class RatesOracleAgent:
+class RatesOracleAgent(TripPlanner):
     """ADT-greedy's planner with the true sources (an oracle; see the module docstring).
 
     Args:
@@ -92,11 +93,6 @@ class RatesOracleAgent:
             unseen = self.now_s + table.arrival_s[rows, steps] - self.last_seen_s[loc.cell]
             np.add.at(expected, rows, self.expected_pending(k, unseen))
         return expected / table.duration_s
-
-    def act(self, obs: np.ndarray, info: dict[str, Any]) -> int:
-        """The free cell with the highest score (``scores``)."""
-        self.now_s = float(info["time_s"])
-        return int(self._world.free_cells[np.argmax(self.scores(int(info["robot_cell"])))])
 
     def observe(self, action: int, reward: float, obs: np.ndarray, info: dict[str, Any]) -> None:
         """Notes when each cell seen during the step was seen."""

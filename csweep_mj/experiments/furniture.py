@@ -20,7 +20,6 @@ import contextlib
 import functools
 import json
 import math
-import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -32,7 +31,7 @@ from csweep_mj.agents.checkpoint import load_policy
 from csweep_mj.core.evaluation import evaluate
 from csweep_mj.core.files import atomic_write
 from csweep_mj.experiments.pool import map_in_workers
-from csweep_mj.record.house_recording import open_house_recording
+from csweep_mj.record.house_recording import open_house_recording, recording_path
 from csweep_mj.record.live import LiveView
 from csweep_mj.sim.house_agents import make_house_agent
 from csweep_mj.sim.house_env import HouseConfig, HouseWorld
@@ -122,9 +121,7 @@ def run_house(run: HouseRun, live: LiveView | None = None) -> dict[str, Any]:
     policy = None if run.policy is None else Path(run.policy)
     agent = GoalTally(make_house_agent(run.agent, world, seed=run.seed, policy=policy), world)
     with contextlib.ExitStack() as stack:
-        record = run.record
-        if record is None and live is not None:
-            record = str(Path(stack.enter_context(tempfile.TemporaryDirectory())) / "run.mcap")
+        record = recording_path(stack, run.record, needed=live is not None)
         if live is not None:
             live.restart_clock()
         if record is not None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -166,6 +167,19 @@ class HouseRecorder:
             adt_s=None if math.isnan(adt) else adt,
             detections_total=int(info["detections_total"]),
         )
+
+
+def recording_path(
+    stack: contextlib.ExitStack, record: str | Path | None, needed: bool
+) -> Path | None:
+    """The recording a run writes: ``record`` when one is named; else, when the run ``needed``
+    one (a live view mirrors a recording, a path image is drawn from one), a scratch file that
+    ``stack`` removes on closing; else None."""
+    if record is not None:
+        return Path(record)
+    if not needed:
+        return None
+    return Path(stack.enter_context(tempfile.TemporaryDirectory())) / "run.mcap"
 
 
 @contextlib.contextmanager
