@@ -84,9 +84,41 @@ def ship(shipped: Path, retrained: Path) -> int:
     write_curve_csv(curve_csv_path(shipped), points)
     png = shipped.with_name(shipped.stem + "_curve.png")
     plot_curve(points, png, f"{shipped.name}: greedy evaluations", meta.training_steps)
+    add_curve_section(shipped.with_suffix(".md"), shipped.stem)
     print(f"{shipped}: the same weights; {len(points)} evaluations to "
           f"{curve_csv_path(shipped)} and {png}")
     return 0
+
+
+CARD_ANCHOR = "\n## Evaluation against"
+"""The card's section the curve section goes before."""
+
+
+def add_curve_section(card: Path, name: str) -> None:
+    """Puts the curve section in the card of policy ``name``, before its evaluation (once)."""
+    text = card.read_text()
+    if f"]({name}_curve.png)" in text:
+        return
+    commit = COMMITS[name][0]
+    section = "\n".join([
+        "",
+        "## Evaluation curve",
+        "",
+        f"![Greedy evaluation DPS and rho against training steps]({name}_curve.png)",
+        "",
+        f"(`csweep curve grid/{name} --out policies/grid/{name}_curve.png`; the points are "
+        f"`{name}.csv` beside the policy.) The policy was trained before policies kept their "
+        f"history. Its training was run again at commit `{commit}`, whose code trained it, "
+        "keeping every evaluation: the rerun's weights are the shipped weights, bit for bit, "
+        "and its kept evaluation is the shipped one, so this is the shipped policy's own curve "
+        "(`eval/person_curves.py`).",
+        "",
+    ])
+    from csweep_mj.core.files import atomic_write
+
+    at = text.index(CARD_ANCHOR)
+    data = (text[:at] + section + text[at:]).encode()
+    atomic_write(card, lambda handle: handle.write(data))
 
 
 def main() -> int:

@@ -155,6 +155,21 @@ def test_a_team_trains_one_shared_network_that_each_robot_uses_from_its_own_seat
         make_agent("dps-max", without, seed=0, policy=result.policy_path)
 
 
+@pytest.mark.parametrize("args, fragment", [
+    (["grid", "train", "--robots", "400"], "do not fit"),
+    (["grid", "eval", "--agent", "dps-max", "--policy", "grid/periodic_b1_i0", "--robots", "2",
+      "--team-channel", "--steps", "100"], "4 observation channels, trained with 3"),
+])
+def test_a_team_policy_that_cannot_be_trained_or_does_not_fit_is_one_line(args, fragment,
+                                                                          tmp_path):
+    done = subprocess.run([sys.executable, "-m", "csweep_mj.cli", *args, "--events", "periodic",
+                           "--bound", "1", "--instance", "0",
+                           *(["--out", str(tmp_path / "t.pt")] if "train" in args else [])],
+                          capture_output=True, text=True, check=False)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+    assert fragment in done.stderr and not (tmp_path / "t.pt").exists()
+
+
 def test_a_team_agent_needs_a_team_version_and_a_team_two_robots():
     world = GridWorldSpec(events="periodic", bound=1, robots=2).make()
     with pytest.raises(ValueError, match="no team version"):
