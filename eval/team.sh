@@ -5,7 +5,9 @@
 # the paper's metrics. Run from the repository root: sh eval/team.sh (WORKERS=N for N
 # processes; the numbers do not depend on it). A comparison whose JSON exists is skipped, so a
 # cut-off run goes on where it stopped. With one robot the partition rule is ADT-greedy itself
-# (one region: the whole map), so N = 1 compares ADT-greedy with the other two.
+# (one region: the whole map), so N = 1 compares ADT-greedy with the other two. Then DPS-max
+# against team ADT-greedy (below). The report: .venv/bin/python eval/team_report.py; the
+# findings: eval/team.md.
 set -eu
 CSWEEP=.venv/bin/csweep
 OUT=eval/team

@@ -52,13 +52,11 @@ def _comparisons() -> list[tuple[dict[str, Any], str]]:
     return found
 
 
-def _strategy(agent: str, suffix: str, robots: int) -> str | None:
-    """The strategy a comparison's rows of ``agent`` measure (None: counted elsewhere)."""
-    if suffix:  # a DPS-max comparison: its baselines' rows repeat the baselines' comparison
-        return DPS_MAX_FILES[suffix] if agent == "dps-max" else None
-    if agent == "adt-greedy" and robots == 1:
-        return agent  # and the partition rule with one region (``table_rows``)
-    return agent
+def _strategy(agent: str, suffix: str) -> str:
+    """The strategy a comparison's rows of ``agent`` measure. A DPS-max comparison's team
+    ADT-greedy rows are the runs of the baselines' comparison again (the same world, seeds and
+    rule, so the same numbers), and stand in for them where that comparison is not run yet."""
+    return DPS_MAX_FILES[suffix] if suffix and agent == "dps-max" else agent
 
 
 def table_rows() -> list[dict[str, Any]]:
@@ -69,9 +67,7 @@ def table_rows() -> list[dict[str, Any]]:
         robots = int(world.get("robots", 1))
         cells = merged.setdefault((world["events"], robots), {})
         for agent in sorted({row["agent"] for row in document["rows"]}):
-            strategy = _strategy(agent, suffix, robots)
-            if strategy is None:
-                continue
+            strategy = _strategy(agent, suffix)
             dps = _per_instance(document["rows"], agent, "dps")
             adt = _per_instance(document["rows"], agent, "adt")
             names = [strategy, "adt-partition"] if strategy == "adt-greedy" and robots == 1 else [

@@ -135,13 +135,16 @@ README_MADE = ("runs/periodic_b1_i0.pt", "runs/periodic_b1_i0.csv", "run.mcap", 
 
 def made_by(block):
     """The files of ``README_MADE`` that ``block`` makes: those whose name (a single file) or
-    first two path parts, without a suffix, its commands name."""
+    first two path parts, without a suffix, its commands name (as a whole name:
+    ``runs/periodic_b1_i0`` is not named by ``runs/periodic_b1_i0_team2.pt``)."""
+    import re
+
     text = " ".join(block)
     named = []
     for made in README_MADE:
         parts = Path(made).parts
         prefix = made if len(parts) == 1 else Path(*parts[:2]).with_suffix("").as_posix()
-        if prefix in text:
+        if re.search(re.escape(prefix) + r"(?![\w-])", text):
             named.append(made)
     return named
 
