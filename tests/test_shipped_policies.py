@@ -23,7 +23,9 @@ of N robots (with the team channel)."""
 
 
 CURVES_PENDING = {
-    "person_life10_b1_i0", "person_life10_b1_i0_with_person", "person_life10_b1_i0_with_person_smdp",
+    "person_life10_b1_i0",
+    "person_life10_b1_i0_with_person",
+    "person_life10_b1_i0_with_person_smdp",
 }
 """Person policies trained before policies kept their history whose curve is not recovered yet
 (``eval/person_curves.py`` reruns each training at its commit; issue 32)."""
