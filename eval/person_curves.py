@@ -10,9 +10,9 @@ policy as ``<name>.csv`` (what every training writes today; ``csweep curve`` rea
 
 Two steps per policy, from the repository root::
 
-    git worktree add /tmp/old COMMIT   # then a virtual environment for it, e.g.
-    python -m venv /tmp/old/.venv && /tmp/old/.venv/bin/pip install -e /tmp/old
-    /tmp/old/.venv/bin/python eval/person_curves.py train MODULE -- <the card's command, with
+    git worktree add ../old COMMIT   # then a virtual environment for it, e.g.
+    python -m venv ../old/.venv && ../old/.venv/bin/pip install -e ../old
+    ../old/.venv/bin/python eval/person_curves.py train MODULE -- <the card's command, with
         --out OUT.pt>                  # writes OUT.pt and OUT.pt.evaluations.json
     .venv/bin/python eval/person_curves.py ship policies/grid/NAME.pt OUT.pt
 
