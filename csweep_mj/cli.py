@@ -394,9 +394,10 @@ def _cmd_grid_compare(args: argparse.Namespace) -> int:
     for path, instance in zip(policies, args.instance, strict=True):  # before any run
         if path is None:
             continue
-        if not resolve_shipped("policies", path).is_file():
+        resolved = resolve_shipped("policies", path)
+        if not resolved.is_file():
             raise UsageError(f"{path}: no such policy file")
-        _warn_if_trained_elsewhere(resolve_shipped("policies", path), _grid_spec(args, instance))
+        _warn_if_trained_elsewhere(resolved, _grid_spec(args, instance))
     _set_inference_threads(args)
     runs = len(comparison.runs())
     with _progress_bar(runs, "runs", "grid compare") as advance:
