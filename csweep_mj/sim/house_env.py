@@ -22,6 +22,7 @@ from csweep_mj.sim.actuator_noise import ActuatorNoise
 from csweep_mj.sim.costmap import Costmap, CostmapConfig, CostmapRasterizer
 from csweep_mj.sim.planner import NoPathError, astar, distance_field_m, smooth_path
 from csweep_mj.sim.pure_pursuit import PursuitConfig, PursuitStatus, pursuit_step
+from csweep_mj.sim.robot import RobotPhysics
 from csweep_mj.sim.scene import (
     Pose2D,
     Scene,
@@ -178,6 +179,91 @@ class HouseConfig:
     def actuator_noise(self) -> bool:
         """Whether drives are noisy (wheel speeds or stops midway)."""
         return self.wheel_speed_noise > 0 or self.stop_midway_prob > 0
+
+
+FAILED_DRIVES = ("timeout", "stalled", "stopped")
+"""The statuses of a drive that counts in ``failures``."""
+
+
+class Drive:
+    """One drive along (m, 2) waypoints with regulated pure pursuit, a control tick at a time.
+
+    The drive loop's state (path progress, the stall check, the time-out, a stop midway), so
+    that one robot's loop (``HouseWorld._follow``) and a team's, where every robot drives in the
+    same ticks, run the same rule. Per tick: ``command`` before the physics, ``after_tick``
+    after it.
+
+    Args:
+        world: the house (its settings, clock and clearance field).
+        robot: the robot that drives.
+        waypoints: (m, 2) the path in metres, from the robot.
+        noise: the robot's drive noise, or None.
+    """
+
+    def __init__(
+        self,
+        world: HouseWorld,
+        robot: RobotPhysics,
+        waypoints: np.ndarray,
+        noise: ActuatorNoise | None,
+    ) -> None:
+        self._world, self._robot, self.waypoints = world, robot, waypoints
+        segment_m = np.linalg.norm(np.diff(waypoints, axis=0), axis=1)
+        # Path length from each waypoint to the end (for the stall check).
+        self._to_end_m = np.concatenate([np.cumsum(segment_m[::-1])[::-1], [0.0]]).tolist()
+        self._end_xy = waypoints.tolist()
+        pursuit = world.pursuit_config
+        nominal_s = self._to_end_m[0] / pursuit.max_linear_speed_mps
+        self._noise = noise
+        self._stop_remaining_m = noise.start_drive(self._to_end_m[0]) if noise is not None else None
+        cfg = world.config
+        self.deadline_s = world.time_s + cfg.timeout_factor * nominal_s + cfg.timeout_margin_s
+        """The drive times out at this time (``timeout_factor`` times its nominal duration, plus
+        ``timeout_margin_s``)."""
+        self._progress = 0
+        self._best_remaining = math.inf
+        self._last_gain_s = world.time_s
+        self.status = "timeout"
+        """How the drive ended (``"arrived"``, ``"stopped"``, ``"stalled"``, ``"timeout"``)."""
+
+    def command(self, pose: tuple[float, float, float]) -> tuple[float, float] | None:
+        """The wheel speeds (rad/s) for the next tick at ``pose``; None when the robot has
+        arrived (``status`` says how the drive ended)."""
+        left, right = self._robot.wheel_speeds(self._world.scene.data)
+        speed = 0.5 * (left + right) * self._robot.wheel_radius_m
+        clearance = self._world.clearance_at_m(pose[0], pose[1])
+        cmd = pursuit_step(
+            pose, self.waypoints, self._progress, speed, clearance, self._world.pursuit_config
+        )
+        if cmd.status is PursuitStatus.ARRIVED:
+            # A drive doomed to stop whose stop point lies within the goal tolerance stops
+            # there: whether a drive fails is decided by its draw alone.
+            self.status = "arrived" if self._stop_remaining_m is None else "stopped"
+            return None
+        self._progress = cmd.progress_index
+        left, right = cmd.left_wheel_radps, cmd.right_wheel_radps
+        if self._noise is not None:
+            left_factor, right_factor = self._noise.wheel_factors()
+            left, right = left * left_factor, right * right_factor
+        return left, right
+
+    def after_tick(self, pose: tuple[float, float, float]) -> str | None:
+        """Checks the drive after a tick: its status when it stopped midway (``"stopped"``) or
+        gained too little for ``stall_window_s`` (``"stalled"``), else None."""
+        nxt = min(self._progress + 1, len(self._end_xy) - 1)
+        x_m, y_m = self._end_xy[nxt]
+        remaining = math.hypot(pose[0] - x_m, pose[1] - y_m) + self._to_end_m[nxt]
+        if self._stop_remaining_m is not None and remaining <= self._stop_remaining_m:
+            self.status = "stopped"
+            return self.status
+        now_s, cfg = self._world.time_s, self._world.config
+        if remaining < self._best_remaining - cfg.stall_progress_m:
+            self._best_remaining = remaining
+            self._last_gain_s = now_s
+        elif now_s - self._last_gain_s > cfg.stall_window_s:
+            self.status = "stalled"
+            return self.status
+        return None
 
 
 class HouseWorld(SweepEnv):
@@ -354,6 +440,11 @@ class HouseWorld(SweepEnv):
     def inflated_costmap(self) -> np.ndarray:
         """(H, W) bool: obstacles grown by the robot's radius (what the planner avoids)."""
         return self._inflated.copy()
+
+    @property
+    def pursuit_config(self) -> PursuitConfig:
+        """The controller's settings, with the robot's own wheel geometry."""
+        return self._pursuit
 
     @property
     def cruise_speed_mps(self) -> float:
@@ -624,62 +715,36 @@ class HouseWorld(SweepEnv):
 
     def _follow(self, waypoints: np.ndarray, detected: list[int]) -> str:
         """Drives the (m, 2) waypoints under physics with pure pursuit; returns the status."""
-        segment_m = np.linalg.norm(np.diff(waypoints, axis=0), axis=1)
-        # Path length from each waypoint to the end (for the stall check).
-        to_end_m = np.concatenate([np.cumsum(segment_m[::-1])[::-1], [0.0]]).tolist()
-        end_xy = waypoints.tolist()
-        nominal_s = to_end_m[0] / self._pursuit.max_linear_speed_mps
-        noise = self._noise
-        stop_remaining_m = noise.start_drive(to_end_m[0]) if noise is not None else None
-        cfg = self.config
-        deadline = self.time_s + cfg.timeout_factor * nominal_s + cfg.timeout_margin_s
-        t_start = self.time_s
-        progress = 0
-        best_remaining = math.inf
-        last_gain_s = self.time_s
         robot, data = self.scene.robot, self.scene.data
+        drive = Drive(self, robot, waypoints, self._noise)
+        t_start = self.time_s
         status = "timeout"
         pose = robot.pose(data)
-        while self.time_s < min(deadline, self.time_limit_s) - TIME_EPS_S:
-            left, right = robot.wheel_speeds(data)
-            speed = 0.5 * (left + right) * robot.wheel_radius_m
-            row, col = self.costmap.world_to_cell(pose[0], pose[1])
-            cmd = pursuit_step(
-                pose, waypoints, progress, speed, float(self._clearance_m[row, col]), self._pursuit
-            )
-            if cmd.status is PursuitStatus.ARRIVED:
-                # A drive doomed to stop whose stop point lies within the goal tolerance stops
-                # there: whether a drive fails is decided by its draw alone.
-                status = "arrived" if stop_remaining_m is None else "stopped"
+        while self.time_s < min(drive.deadline_s, self.time_limit_s) - TIME_EPS_S:
+            wheels = drive.command(pose)
+            if wheels is None:
+                status = drive.status
                 break
-            progress = cmd.progress_index
-            left, right = cmd.left_wheel_radps, cmd.right_wheel_radps
-            if noise is not None:
-                left_factor, right_factor = noise.wheel_factors()
-                left, right = left * left_factor, right * right_factor
-            robot.set_wheel_speeds(data, left, right)
+            robot.set_wheel_speeds(data, *wheels)
             pose = self._tick(detected)
-            nxt = min(progress + 1, len(end_xy) - 1)
-            x_m, y_m = end_xy[nxt]
-            remaining = math.hypot(pose[0] - x_m, pose[1] - y_m) + to_end_m[nxt]
-            if stop_remaining_m is not None and remaining <= stop_remaining_m:
-                status = "stopped"
-                break
-            if remaining < best_remaining - self.config.stall_progress_m:
-                best_remaining = remaining
-                last_gain_s = self.time_s
-            elif self.time_s - last_gain_s > self.config.stall_window_s:
-                status = "stalled"
+            ended = drive.after_tick(pose)
+            if ended is not None:
+                status = ended
                 break
         else:
             if self.time_s >= self.time_limit_s - TIME_EPS_S:
                 status = "time-limit"
         robot.set_wheel_speeds(data, 0.0, 0.0)
-        if status in ("timeout", "stalled", "stopped"):
+        if status in FAILED_DRIVES:
             self.failures += 1
         if self.time_s == t_start:  # already at the goal: a decision takes at least one tick
             self._wait(self.config.control_period_s, detected)
         return status
+
+    def clearance_at_m(self, x_m: float, y_m: float) -> float:
+        """Distance from the cell holding ``(x_m, y_m)`` to the nearest obstacle."""
+        row, col = self.costmap.world_to_cell(x_m, y_m)
+        return float(self._clearance_m[row, col])
 
     def _wait(self, seconds: float, detected: list[int]) -> str:
         self.scene.robot.set_wheel_speeds(self.scene.data, 0.0, 0.0)

@@ -77,35 +77,40 @@ class RobotPhysics:
         config: the health limits in use.
     """
 
-    def __init__(self, model: mujoco.MjModel, config: RobotConfig | None = None) -> None:
+    def __init__(
+        self, model: mujoco.MjModel, config: RobotConfig | None = None, prefix: str = ""
+    ) -> None:
         """Resolve the robot's parts in ``model``.
 
         Args:
             model: a compiled model holding the project's robot and a floor.
             config: health limits; the defaults when None.
+            prefix: the robot's name prefix (``""`` for the first robot; a team's others are
+                attached as ``robot<k>/``, see ``csweep_mj.sim.scene.robot_prefix``).
 
         Raises:
             RobotError: a part is missing or the wheels do not match.
         """
         self.model = model
         self.config = config or RobotConfig()
-        self.body_id = _require_id(model, mujoco.mjtObj.mjOBJ_BODY, ROBOT_BODY, "body")
+        self.prefix = prefix
+        self.body_id = _require_id(model, mujoco.mjtObj.mjOBJ_BODY, prefix + ROBOT_BODY, "body")
         self.floor_geom_id = _require_id(model, mujoco.mjtObj.mjOBJ_GEOM, FLOOR_GEOM, "geom")
         joint_id = int(model.body_jntadr[self.body_id])
         if joint_id < 0 or model.jnt_type[joint_id] != int(mujoco.mjtJoint.mjJNT_FREE):
-            raise RobotError(f"body {ROBOT_BODY!r} must have a free joint")
+            raise RobotError(f"body {prefix + ROBOT_BODY!r} must have a free joint")
         self._qpos_adr = int(model.jnt_qposadr[joint_id])
         self.geom_ids = np.flatnonzero(model.body_rootid[model.geom_bodyid] == self.body_id)
         self._robot_geom_set = frozenset(self.geom_ids.tolist())
         self.floor_height_m = float(model.geom_pos[self.floor_geom_id, 2])
 
         wheel_bodies = [
-            _require_id(model, mujoco.mjtObj.mjOBJ_BODY, name, "body")
+            _require_id(model, mujoco.mjtObj.mjOBJ_BODY, prefix + name, "body")
             for name in (LEFT_WHEEL_BODY, RIGHT_WHEEL_BODY)
         ]
         self._actuator_ids = np.array(
             [
-                _require_id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, name, "actuator")
+                _require_id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, prefix + name, "actuator")
                 for name in (LEFT_WHEEL_ACTUATOR, RIGHT_WHEEL_ACTUATOR)
             ]
         )

@@ -180,6 +180,13 @@ class Scene:
     source_declarations: tuple[EventSourceDeclaration, ...]
     mjcf_xml: str = ""
     cubicle_region_m: FloorExtent | None = None
+    team_robots: tuple[RobotPhysics, ...] = ()
+    """The other robots of a team (``load_scene(robots=N)``), robot 1 first."""
+
+    @property
+    def robots(self) -> tuple[RobotPhysics, ...]:
+        """Every robot, ``robot`` first (one robot unless loaded with ``robots=N``)."""
+        return (self.robot, *self.team_robots)
 
 
 def scene_files() -> list[Path]:
@@ -215,6 +222,7 @@ def load_scene(
     start_xy_m: tuple[float, float] | None = None,
     start_yaw_rad: float | None = None,
     config: SceneConfig | None = None,
+    robots: int = 1,
 ) -> Scene:
     """Load a house MJCF, add the robot and place the cubicle, compile and check it.
 
@@ -229,6 +237,10 @@ def load_scene(
         start_yaw_rad: the robot's start heading; None takes the ``robot_start`` site's yaw when
             the position comes from that site, else 0.
         config: composition settings; the defaults when None.
+        robots: robots to add (beyond the paper: a team). The first is the one above; robot
+            ``k >= 1`` is named with the prefix ``robot_prefix(k)`` and stands at the first's
+            start until a team world places them all (``csweep_mj.sim.team_house``). One robot
+            gives the scene it always gave, byte for byte.
 
     Returns:
         The compiled scene, with ``mj_forward`` run on its state.
@@ -243,6 +255,8 @@ def load_scene(
     if not config.timestep_s > 0:
         raise SceneError(f"timestep must be positive, got {config.timestep_s} s")
     path = Path(path)
+    if robots < 1:
+        raise SceneError(f"a scene needs at least 1 robot, got {robots}")
     if not path.is_file():
         raise SceneError(f"scene file not found: {path}")
     spec = _mujoco_call(path, "does not parse", lambda: mujoco.MjSpec.from_file(str(path)))
@@ -272,7 +286,8 @@ def load_scene(
             f"({extent.describe()})"
         )
 
-    _attach_robot(spec, start, float(bare_model.geom_pos[floor_id, 2]))
+    for k in range(robots):
+        _attach_robot(spec, start, float(bare_model.geom_pos[floor_id, 2]), robot_prefix(k))
     model = _mujoco_call(path, "does not compile with the robot", spec.compile)
     mjcf_xml = spec.to_xml()
     data = mujoco.MjData(model)
@@ -292,6 +307,9 @@ def load_scene(
         source_declarations=_source_declarations(model, data, cubicle_id, path),
         mjcf_xml=mjcf_xml,
         cubicle_region_m=_cubicle_region(model, data, path) or extent,
+        team_robots=tuple(
+            RobotPhysics(model, config.robot, robot_prefix(k)) for k in range(1, robots)
+        ),
     )
     _check_robot_start(scene, start)
     if scene.cubicle_body_id is not None:
@@ -407,29 +425,31 @@ def reset_scene(scene: Scene) -> None:
     mujoco.mj_forward(scene.model, scene.data)
 
 
-def check_robot(scene: Scene) -> None:
-    """Raise if the robot has fallen over or left the floor.
+def check_robot(scene: Scene, robot: RobotPhysics | None = None) -> None:
+    """Raise if the robot (``scene.robot`` when None) has fallen over or left the floor.
 
     Raises:
         RobotError: the robot tilts past ``max_tilt_deg``, its base is outside the height band
             around the floor, or it is beyond the floor's extent.
     """
-    robot, data, limits = scene.robot, scene.data, scene.robot.config
+    robot = robot or scene.robot
+    data, limits = scene.data, robot.config
+    name = f"robot {robot.prefix.rstrip('/')}" if robot.prefix else "robot"
     if not robot.is_upright(data):
         raise RobotError(
-            f"robot fell over at t={data.time:.2f} s: tilted {robot.tilt_deg(data):.1f} deg "
+            f"{name} fell over at t={data.time:.2f} s: tilted {robot.tilt_deg(data):.1f} deg "
             f"(limit {limits.max_tilt_deg:g} deg)"
         )
     if not robot.is_on_floor(data):
         raise RobotError(
-            f"robot left the floor at t={data.time:.2f} s: its base is "
+            f"{name} left the floor at t={data.time:.2f} s: its base is "
             f"{robot.base_height_m(data):+.3f} m from the floor (allowed "
             f"-{limits.max_depth_below_floor_m:g} to +{limits.max_height_above_floor_m:g} m)"
         )
     x_m, y_m, _ = robot.pose(data)
     if not scene.floor_extent_m.contains(x_m, y_m):
         raise RobotError(
-            f"robot left the floor at t={data.time:.2f} s: at ({x_m:.2f}, {y_m:.2f}), outside "
+            f"{name} left the floor at t={data.time:.2f} s: at ({x_m:.2f}, {y_m:.2f}), outside "
             f"{scene.floor_extent_m.describe()}"
         )
 
@@ -485,13 +505,19 @@ def _prepare_cubicle(spec: mujoco.MjSpec, path: Path, *, wanted: bool) -> bool:
     return True
 
 
-def _attach_robot(spec: mujoco.MjSpec, start: Pose2D, floor_z_m: float) -> None:
-    """Attach the project's robot to the worldbody at ``start``, standing on the floor."""
+def robot_prefix(k: int) -> str:
+    """The name prefix of a team's robot ``k``: none for the first, ``robot<k>/`` after it."""
+    return "" if k == 0 else f"robot{k}/"
+
+
+def _attach_robot(spec: mujoco.MjSpec, start: Pose2D, floor_z_m: float, prefix: str) -> None:
+    """Attach the project's robot to the worldbody at ``start``, standing on the floor, its names
+    prefixed with ``prefix``."""
     robot_spec = mujoco.MjSpec.from_file(str(ROBOT_XML))
     frame = spec.worldbody.add_frame(
         pos=[start.x_m, start.y_m, floor_z_m], quat=_quat_of_yaw(start.yaw_rad)
     )
-    frame.attach_body(robot_spec.body(ROBOT_BODY), "", "")
+    frame.attach_body(robot_spec.body(ROBOT_BODY), prefix, "")
 
 
 def _start_pose(
