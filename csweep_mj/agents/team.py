@@ -128,7 +128,9 @@ class PartitionAdtGreedyAgent(TeamAdtGreedyAgent):
         super().__init__(world, seed, config)
         self.rebalance_every_s = rebalance_every_s
         self.max_trades = max_trades
-        self._neighbours = neighbour_table(world.grid_map.blocked)
+        blocked = np.ones(world.grid_shape[0] * world.grid_shape[1], dtype=bool)
+        blocked[world.free_cells] = False  # the free cells' graph (the gridworld's, the house's
+        self._neighbours = neighbour_table(blocked.reshape(world.grid_shape))  # coarse grid)
         self.region = np.full(world.grid_shape[0] * world.grid_shape[1], -1, dtype=np.int64)
         """(H*W,) the robot owning each free cell (-1: a wall)."""
         self._next_rebalance_s = 0.0

@@ -44,6 +44,8 @@ class CoarseWorld:
 
     def __init__(self, world: HouseWorld, stride_m: float = 1.0) -> None:
         self._world = world
+        self.n_robots: int = getattr(world, "n_robots", 1)
+        """The robots of the house (a team's agents decide for each, ``agents.team``)."""
         res = world.costmap.resolution_m
         self.stride_cells = max(1, round(stride_m / res))
         height, width = world.grid_shape
@@ -120,7 +122,7 @@ class CoarseWorld:
         detected = np.array([self.block_of(c) for c in info["detected_cells"].tolist()], np.int64)
         mask = np.zeros(self.grid_shape[0] * self.grid_shape[1], dtype=bool)
         mask[self.free_cells] = True
-        return {
+        coarse = {
             **info,
             "action_mask": mask,
             "robot_cell": self.nearest_node(info["robot_cell"]),
@@ -128,6 +130,15 @@ class CoarseWorld:
             "seen_times_s": info["seen_times_s"][keep],
             "detected_cells": detected,
         }
+        if "robot_cells" in info:  # a team: where each robot stands and drives, in blocks
+            coarse["robot_cells"] = np.array(
+                [self.nearest_node(c) for c in info["robot_cells"].tolist()], np.int64
+            )
+            coarse["robot_goals"] = np.array(
+                [self.block_of(g) if g >= 0 else -1 for g in info["robot_goals"].tolist()],
+                np.int64,
+            )
+        return coarse
 
 
 class CoarseAgent:

@@ -8,6 +8,7 @@ from pathlib import Path
 from csweep_mj.agents import BASELINES, Agent, make_agent
 from csweep_mj.agents.checkpoint import load_policy
 from csweep_mj.agents.person_follower import PersonFollowerAgent
+from csweep_mj.agents.team import TEAM_AGENTS
 from csweep_mj.sim.decision_grid import CoarseAgent
 from csweep_mj.sim.house_env import FURNITURE_CHANNEL, HouseWorld
 
@@ -54,8 +55,10 @@ def make_house_agent(name: str, world: HouseWorld, seed: int, policy: Path | Non
     """
     if name == PersonFollowerAgent.name:
         raise ValueError(f"agent {name} follows person events, which only the gridworld has")
-    if name in BASELINES:
+    team = getattr(world, "n_robots", 1) > 1
+    if name in BASELINES or (team and name in TEAM_AGENTS):
         if policy is not None:
             raise ValueError(f"agent {name} takes no --policy")
-        return CoarseAgent(world, lambda coarse: BASELINES[name](coarse, seed), name)
+        # make_agent gives a team's version where the house has several robots (agents.team)
+        return CoarseAgent(world, lambda coarse: make_agent(name, coarse, seed), name)
     return make_agent(name, world, seed, policy)

@@ -330,6 +330,7 @@ class HouseWorld(SweepEnv):
         )
         height, width = self._rasterizer.shape
         channels = 3 if self._furniture_rasterizer is None else FURNITURE_CHANNEL + 1
+        channels += self._team_channels
         self.observation_space = spaces.Box(0.0, 1.0, (channels, height, width), np.float32)
         self.action_space = spaces.Discrete(height * width)
         self._disk = sight_disk(self.config.detection_radius_m / self.config.costmap.resolution_m)
@@ -375,6 +376,9 @@ class HouseWorld(SweepEnv):
         if self._furniture_rasterizer is not None:
             furniture = self._furniture_rasterizer.rasterize(self.scene.data).grid
             self._obs_template[FURNITURE_CHANNEL] = furniture
+
+    _team_channels = 0
+    """Observation channels after the house's own (a team's, ``csweep_mj.sim.team_house``)."""
 
     world_kind = "house"
     """What a policy file names as the kind of world it was trained in."""
@@ -574,7 +578,6 @@ class HouseWorld(SweepEnv):
         """
         super().reset(seed=seed)
         options = options or {}
-        free = np.flatnonzero(~self._inflated.ravel())
         width = self.grid_shape[1]
         if "start_xy_m" in options:
             x_m, y_m = (float(v) for v in options["start_xy_m"])
@@ -593,7 +596,14 @@ class HouseWorld(SweepEnv):
         yaw = float(self.np_random.uniform(-math.pi, math.pi))
         self._place_robot(x_m, y_m, yaw)
         self._last_xy = (x_m, y_m)
-        self._reset_sweep(float(options.get("time_limit_s", math.inf)))
+        return self._begin_run(float(options.get("time_limit_s", math.inf)))
+
+    def _begin_run(self, time_limit_s: float) -> tuple[np.ndarray, dict[str, Any]]:
+        """Starts the run once the robot stands at its start: the sources and their events, the
+        drive noise and the counters, then the sighting at time 0; returns the reset's
+        observation and info."""
+        free = np.flatnonzero(~self._inflated.ravel())
+        self._reset_sweep(time_limit_s)
         spec, self.locations, self._location_xy = self._event_locations()
         self.event_spec = spec
         self.dps_upper_bound = float(sum(loc.rate_per_s for loc in self.locations))
@@ -682,8 +692,9 @@ class HouseWorld(SweepEnv):
         margin to the path's next waypoint was never checked and can cut through the obstacle.
         """
         width = self.grid_shape[1]
-        path = astar(self._inflated, divmod(start, width), divmod(goal, width))
-        cells = smooth_path(self._inflated, path.cells)
+        blocked = self._planning_grid()
+        path = astar(blocked, divmod(start, width), divmod(goal, width))
+        cells = smooth_path(blocked, path.cells)
         res = self.costmap.resolution_m
         ox, oy = self.costmap.origin_xy_m
         xy = np.column_stack([ox + (cells[:, 1] + 0.5) * res, oy + (cells[:, 0] + 0.5) * res])
@@ -692,6 +703,11 @@ class HouseWorld(SweepEnv):
             xy[0] = (x_m, y_m)
             return xy
         return np.vstack([(x_m, y_m), xy])
+
+    def _planning_grid(self) -> np.ndarray:
+        """(H, W) bool: what the planner avoids, the inflated costmap (a team adds the other
+        robots)."""
+        return self._inflated
 
     def _drive(self, start: int, goal: int, detected: list[int]) -> str:
         """Plans to ``goal`` and follows the path (a one-second wait when there is none)."""
@@ -782,13 +798,17 @@ class HouseWorld(SweepEnv):
         """Marks what the robot sees now (and logs the sighting for the step's info); returns
         the sources it sees, as visits at ``second``."""
         x_m, y_m, _ = self.robot_xy_yaw()
+        return {int(i): [second] for i in self._sight_at(x_m, y_m)}
+
+    def _sight_at(self, x_m: float, y_m: float) -> np.ndarray:
+        """Marks a sighting from ``(x_m, y_m)`` now; returns the indices of the sources in
+        sight."""
         cell, t_s = self.cell_of(x_m, y_m), self.time_s
         mark_seen(self._last_seen, cell, t_s, self._disk)
         self._sight_cells.append(cell)
         self._sight_times_s.append(t_s)
         d2 = np.sum((self._location_xy - (x_m, y_m)) ** 2, axis=1)
-        seen = np.flatnonzero(d2 <= self.config.detection_radius_m**2)
-        return {int(i): [second] for i in seen}
+        return np.flatnonzero(d2 <= self.config.detection_radius_m**2)
 
     # -- info ---------------------------------------------------------------------------------
 
