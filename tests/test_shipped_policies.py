@@ -23,8 +23,6 @@ of N robots (with the team channel)."""
 
 
 CURVES_PENDING = {
-    "person_life10_b1_i0",
-    "person_life10_b1_i0_with_person",
     "person_life10_b1_i0_with_person_smdp",
 }
 """Person policies trained before policies kept their history whose curve is not recovered yet
