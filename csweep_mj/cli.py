@@ -194,17 +194,7 @@ def _add_grid_world_args(
         "up to its vanishing (beyond the paper)",
     )
     p.add_argument("--person-channel", action="store_true", help="observe the person's cell")
-    p.add_argument(
-        "--robots",
-        type=_positive_int,
-        default=1,
-        help="robots sweeping together (beyond the paper; core/team_gridworld.py)",
-    )
-    p.add_argument(
-        "--team-channel",
-        action="store_true",
-        help="a team's observation channel of the other robots' cells and goals",
-    )
+    _add_team_args(p, "csweep_mj/core/team_gridworld.py")
     p.add_argument(
         "--person-step",
         choices=["second", "decision"],
@@ -213,6 +203,20 @@ def _add_grid_world_args(
     )
     p.add_argument(
         "--person-may-stay", action="store_true", help="the person may stand still (person events)"
+    )
+
+
+def _add_team_args(p: argparse.ArgumentParser, module: str) -> None:
+    p.add_argument(
+        "--robots",
+        type=_positive_int,
+        default=1,
+        help=f"robots sweeping together (beyond the paper; {module})",
+    )
+    p.add_argument(
+        "--team-channel",
+        action="store_true",
+        help="a team's observation channel of the other robots' cells and goals",
     )
 
 
@@ -661,7 +665,7 @@ def _add_scene_args(p: argparse.ArgumentParser) -> None:
 def _load_scene(args: argparse.Namespace) -> Any:
     from csweep_mj.sim.scene import load_scene
 
-    return load_scene(args.scene, cubicle_pose=args.cubicle)
+    return load_scene(args.scene, cubicle_pose=args.cubicle, robots=getattr(args, "robots", 1))
 
 
 def _cmd_house_eval(args: argparse.Namespace) -> int:
@@ -687,6 +691,11 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
     from csweep_mj.sim.house_agents import make_house_agent
     from csweep_mj.sim.house_measures import GoalTally, run_fields
 
+    if args.robots > 1:
+        if args.start is not None:
+            raise UsageError("--start places one robot: a team's starts are drawn from --seed")
+        if args.live is not None:
+            raise UsageError("--live shows one robot: a team's run is watched from --record")
     if args.trace is not None:
         _check_new_output(args.trace, ".jsonl", args.force)
     if args.record is not None:
@@ -695,7 +704,9 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
         _check_new_output(args.image, ".png", args.force)
     _set_inference_threads(args)
     scene = _load_scene(args)
-    world = make_house_world(args.world, scene, _house_config(args), args.seed)
+    world = make_house_world(
+        args.world, scene, _house_config(args), args.seed, args.robots, args.team_channel
+    )
     inner = make_house_agent(args.agent, world, seed=args.seed, policy=args.policy)
     agent = GoalTally(inner, world)
     options = {"start_xy_m": args.start} if args.start is not None else None
@@ -1695,6 +1706,7 @@ def build_parser() -> argparse.ArgumentParser:
     hev.add_argument("--policy", type=_shipped("policies"), default=None, help=POLICY_HELP)
     _add_world_arg(hev)
     _add_house_config_args(hev)
+    _add_team_args(hev, "csweep_mj/sim/team_house.py")
     hev.add_argument("--json", action="store_true", help="print one JSON object")
     _add_trace_arg(hev)
     _add_force_arg(hev)

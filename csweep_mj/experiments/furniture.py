@@ -38,6 +38,7 @@ from csweep_mj.sim.house_env import HouseConfig, HouseWorld
 from csweep_mj.sim.house_measures import GoalTally, run_fields
 from csweep_mj.sim.house_model import CubicleDraws, HouseModelWorld, ModelConfig
 from csweep_mj.sim.scene import Scene, load_scene
+from csweep_mj.sim.team_house import TeamHouseWorld
 
 Pose = tuple[float, float, float]
 """A cubicle pose ``(x_m, y_m, yaw_rad)``."""
@@ -93,13 +94,26 @@ def agent_house(agent: str, house: HouseConfig) -> HouseConfig:
     return house if agent == "dps-max" else replace(house, wait_action=True)
 
 
-def make_house_world(kind: str, scene: Scene, house: HouseConfig, seed: int) -> HouseWorld:
-    """The world of a run: ``"physics"`` (``HouseWorld``) or ``"model"`` (``HouseModelWorld``
-    with the cubicle where the scene has it); ``seed`` draws the sources of scenes without any.
+def make_house_world(
+    kind: str,
+    scene: Scene,
+    house: HouseConfig,
+    seed: int,
+    robots: int = 1,
+    team_channel: bool = False,
+) -> HouseWorld:
+    """The world of a run: ``"physics"`` (``HouseWorld``, or ``TeamHouseWorld`` for several
+    ``robots``, the scene loaded with as many) or ``"model"`` (``HouseModelWorld`` with the
+    cubicle where the scene has it); ``seed`` draws the sources of scenes without any.
 
     Raises:
-        FurnitureError: an unknown kind.
+        FurnitureError: an unknown kind, or a team in the house model (a team drives under
+            physics only).
     """
+    if robots > 1:
+        if kind != "physics":
+            raise FurnitureError("a team of robots drives under physics only (--world physics)")
+        return TeamHouseWorld(scene, robots, house, event_instance=seed, team_channel=team_channel)
     if kind == "physics":
         return HouseWorld(scene, house, event_instance=seed)
     if kind == "model":

@@ -117,14 +117,16 @@ class HouseRecorder:
             for i, ((x, y), loc) in enumerate(zip(self._sources_xy, world.locations, strict=True))
         ]
         self.recorder.log_scene(t_s, scene_primitives(world), sources)
-        self.recorder.log_pose(t_s, *world.robot_xy_yaw())
+        for robot, pose in enumerate(world.robot_poses()):
+            self.recorder.log_pose(t_s, *pose, robot=robot)
 
-    def on_tick(self, t_s: float, pose: tuple[float, float, float]) -> None:
-        """Logs the pose, and a top-down image when one is due (the recorder keeps the rates)."""
+    def on_tick(self, t_s: float, pose: tuple[float, float, float], robot: int = 0) -> None:
+        """Logs the pose (robot ``robot``'s, of a team), and a top-down image when one is due
+        (the recorder keeps the rates; a team's is rendered at robot 0's tick)."""
         self._run_end_s = max(self._run_end_s, t_s)
         t_s += self._offset_s
-        self.recorder.log_pose(t_s, *pose)
-        if self._camera is not None and self.recorder.camera_due(t_s):
+        self.recorder.log_pose(t_s, *pose, robot=robot)
+        if robot == 0 and self._camera is not None and self.recorder.camera_due(t_s):
             import cv2
 
             assert self._world is not None
@@ -139,12 +141,13 @@ class HouseRecorder:
         goal_cell: int,
         goal_xy_m: tuple[float, float],
         plan_xy_m: np.ndarray | None,
+        robot: int = 0,
     ) -> None:
-        """Logs the goal and, when the robot drives, its plan."""
+        """Logs the goal and, when the robot drives, its plan (robot ``robot``'s, of a team)."""
         t_s += self._offset_s
-        self.recorder.log_goal(t_s, goal_cell, goal_xy_m, None)
+        self.recorder.log_goal(t_s, goal_cell, goal_xy_m, None, robot=robot)
         if plan_xy_m is not None:
-            self.recorder.log_plan(t_s, plan_xy_m)
+            self.recorder.log_plan(t_s, plan_xy_m, robot=robot)
 
     def on_detection(self, t_s: float, source: int, occurred_s: float) -> None:
         """Logs one detected event."""

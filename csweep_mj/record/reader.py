@@ -54,7 +54,8 @@ from csweep_mj.record.writer import (
     TOPIC_PLAN,
     TOPIC_POSE,
     TOPIC_SCENE,
-    TOPIC_SCHEMAS,
+    expected_schema,
+    robot_topic,
 )
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -196,6 +197,37 @@ class RecordedCostmap:
 
 
 @dataclass(frozen=True, eq=False)
+class RobotTrack:
+    """One robot's own messages in a team's recording (robot ``k >= 1``; robot 0's are the
+    ``Recording``'s own fields, with the same names and shapes)."""
+
+    pose_t_s: np.ndarray
+    pose_xy_m: np.ndarray
+    pose_yaw_rad: np.ndarray
+    plan_t_s: np.ndarray
+    plans_xy_m: tuple[np.ndarray, ...]
+    goal_t_s: np.ndarray
+    goal_cell: np.ndarray
+    goal_xy_m: np.ndarray
+    goal_q_value: np.ndarray
+
+    def between(self, keep: Any) -> RobotTrack:
+        """The track cut by ``keep`` (times to bool mask), as ``Recording.between`` cuts."""
+        pose, plan, goal = keep(self.pose_t_s), keep(self.plan_t_s), keep(self.goal_t_s)
+        return RobotTrack(
+            pose_t_s=self.pose_t_s[pose],
+            pose_xy_m=self.pose_xy_m[pose],
+            pose_yaw_rad=self.pose_yaw_rad[pose],
+            plan_t_s=self.plan_t_s[plan],
+            plans_xy_m=tuple(p for p, k in zip(self.plans_xy_m, plan, strict=True) if k),
+            goal_t_s=self.goal_t_s[goal],
+            goal_cell=self.goal_cell[goal],
+            goal_xy_m=self.goal_xy_m[goal],
+            goal_q_value=self.goal_q_value[goal],
+        )
+
+
+@dataclass(frozen=True, eq=False)
 class Recording:
     """A recording as arrays; times are simulated seconds since reset."""
 
@@ -253,6 +285,24 @@ class Recording:
     """(S, 2) float64."""
     costmaps: tuple[RecordedCostmap, ...] = field(default_factory=tuple)
     """Every /costmap, in time order."""
+    team: tuple[RobotTrack, ...] = ()
+    """A team's robots 1, 2, ... (``/robot<k>/pose`` and the others; empty for one robot)."""
+
+    @property
+    def tracks(self) -> tuple[RobotTrack, ...]:
+        """Every robot's track, robot 0 (this recording's own fields) first."""
+        own = RobotTrack(
+            self.pose_t_s,
+            self.pose_xy_m,
+            self.pose_yaw_rad,
+            self.plan_t_s,
+            self.plans_xy_m,
+            self.goal_t_s,
+            self.goal_cell,
+            self.goal_xy_m,
+            self.goal_q_value,
+        )
+        return (own, *self.team)
 
     @property
     def run_metadata(self) -> dict[str, str]:
@@ -295,6 +345,7 @@ class Recording:
             metrics_dps=self.metrics_dps[met],
             metrics_adt_s=self.metrics_adt_s[met],
             metrics_detections_total=self.metrics_detections_total[met],
+            team=tuple(track.between(keep) for track in self.team),
         )
 
 
@@ -366,7 +417,7 @@ def read_recording(path: str | Path, *, allow_truncated: bool = False) -> Record
         if isinstance(record, Schema):
             schemas[record.id] = record
         elif isinstance(record, Channel):
-            expected = TOPIC_SCHEMAS.get(record.topic)
+            expected = expected_schema(record.topic)
             schema = schemas.get(record.schema_id)
             name = schema.name if schema is not None else ""
             if expected is not None and name != expected:
@@ -410,9 +461,14 @@ def _decode(
     def messages(topic: str) -> list[tuple[float, bytes]]:
         return by_topic.get(topic, [])
 
-    poses = [(t, PoseInFrame.FromString(d).pose) for t, d in messages(TOPIC_POSE)]
-    plans = [(t, PosesInFrame.FromString(d)) for t, d in messages(TOPIC_PLAN)]
-    goals = [_json(d) for _, d in messages(TOPIC_GOAL)]
+    own, *team = [
+        _track(
+            messages(robot_topic(TOPIC_POSE, k)),
+            messages(robot_topic(TOPIC_PLAN, k)),
+            messages(robot_topic(TOPIC_GOAL, k)),
+        )
+        for k in range(_robots(by_topic))
+    ]
     detections = [_json(d) for _, d in messages(TOPIC_DETECTIONS)]
     metrics = [_json(d) for _, d in messages(TOPIC_METRICS)]
     scenes = [SceneUpdate.FromString(d) for _, d in messages(TOPIC_SCENE)]
@@ -429,19 +485,7 @@ def _decode(
         },
         message_counts={topic: len(rows) for topic, rows in sorted(by_topic.items())},
         truncated=not scan.has_footer or scan.corrupt_chunks > 0,
-        pose_t_s=np.array([t for t, _ in poses], dtype=np.float64),
-        pose_xy_m=_xy_array([(p.position.x, p.position.y) for _, p in poses]),
-        pose_yaw_rad=np.array([quaternion_yaw(p.orientation) for _, p in poses]),
-        plan_t_s=np.array([t for t, _ in plans], dtype=np.float64),
-        plans_xy_m=tuple(
-            _xy_array([(p.position.x, p.position.y) for p in plan.poses]) for _, plan in plans
-        ),
-        goal_t_s=np.array([g["t_s"] for g in goals], dtype=np.float64),
-        goal_cell=np.array([g["cell"] for g in goals], dtype=np.int64),
-        goal_xy_m=_xy_array([(g["x_m"], g["y_m"]) for g in goals]),
-        goal_q_value=np.array(
-            [math.nan if g["q_value"] is None else g["q_value"] for g in goals], dtype=np.float64
-        ),
+        **vars(own),
         detection_event_id=np.array([d["event_id"] for d in detections], dtype=np.int64),
         detection_source_id=np.array([d["source_id"] for d in detections], dtype=np.int64),
         detection_occurred_s=np.array([d["occurred_s"] for d in detections], dtype=np.float64),
@@ -456,4 +500,39 @@ def _decode(
         source_id=np.array([s[0] for s in sources], dtype=np.int64),
         source_xy_m=_xy_array([(s[1], s[2]) for s in sources]),
         costmaps=tuple(_costmap(t, Grid.FromString(d)) for t, d in messages(TOPIC_COSTMAP)),
+        team=tuple(team),
+    )
+
+
+def _robots(by_topic: dict[str, list[tuple[float, bytes]]]) -> int:
+    """How many robots a recording holds: robot 0 and each ``/robot<k>/pose`` after it."""
+    n = 1
+    while robot_topic(TOPIC_POSE, n) in by_topic:
+        n += 1
+    return n
+
+
+def _track(
+    poses_raw: list[tuple[float, bytes]],
+    plans_raw: list[tuple[float, bytes]],
+    goals_raw: list[tuple[float, bytes]],
+) -> RobotTrack:
+    """One robot's poses, plans and goals decoded."""
+    poses = [(t, PoseInFrame.FromString(d).pose) for t, d in poses_raw]
+    plans = [(t, PosesInFrame.FromString(d)) for t, d in plans_raw]
+    goals = [_json(d) for _, d in goals_raw]
+    return RobotTrack(
+        pose_t_s=np.array([t for t, _ in poses], dtype=np.float64),
+        pose_xy_m=_xy_array([(p.position.x, p.position.y) for _, p in poses]),
+        pose_yaw_rad=np.array([quaternion_yaw(p.orientation) for _, p in poses]),
+        plan_t_s=np.array([t for t, _ in plans], dtype=np.float64),
+        plans_xy_m=tuple(
+            _xy_array([(p.position.x, p.position.y) for p in plan.poses]) for _, plan in plans
+        ),
+        goal_t_s=np.array([g["t_s"] for g in goals], dtype=np.float64),
+        goal_cell=np.array([g["cell"] for g in goals], dtype=np.int64),
+        goal_xy_m=_xy_array([(g["x_m"], g["y_m"]) for g in goals]),
+        goal_q_value=np.array(
+            [math.nan if g["q_value"] is None else g["q_value"] for g in goals], dtype=np.float64
+        ),
     )

@@ -397,6 +397,9 @@ class Overlay:
     """(D, 2) detected events."""
     time_range_s: tuple[float, float]
     """Times that map to the two ends of the colour scale."""
+    team: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
+    """A team's robots 1, 2, ...: each one's driven path (K, 2) and headings (K,). With a
+    team every robot's path is drawn in its own colour (``TEAM_RGB``), with a legend row each."""
 
     @classmethod
     def from_recording(cls, recording: Recording) -> Overlay:
@@ -406,11 +409,26 @@ class Overlay:
             pose_t_s=t,
             pose_xy_m=recording.pose_xy_m,
             pose_yaw_rad=recording.pose_yaw_rad,
-            goal_xy_m=recording.goal_xy_m,
+            goal_xy_m=np.concatenate([recording.goal_xy_m, *(r.goal_xy_m for r in recording.team)]),
             source_xy_m=recording.source_xy_m,
             detection_xy_m=recording.detection_xy_m,
             time_range_s=(float(t[0]), float(t[-1])) if len(t) else (0.0, 0.0),
+            team=tuple((r.pose_xy_m, r.pose_yaw_rad) for r in recording.team),
         )
+
+
+TEAM_RGB: tuple[RGB, ...] = (
+    (31, 119, 180),
+    (214, 39, 40),
+    (44, 160, 44),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (127, 127, 127),
+    (23, 190, 207),
+)
+"""Each robot's colour in a team's picture (matplotlib's tab10, less its orange and olive: the
+sources are orange), robot k in ``TEAM_RGB[k % 8]``."""
 
 
 def viridis_rgb(fraction: np.ndarray) -> np.ndarray:
@@ -457,7 +475,15 @@ def draw_overlay(
         return max(1 << _SHIFT, round(px * scale * (1 << _SHIFT)))
 
     path_px = view.world_to_px(overlay.pose_xy_m)
-    if len(path_px) >= 2 and style.path_rgb is not None:
+    if overlay.team:  # each robot's path in its own colour
+        paths = [(overlay.pose_xy_m, overlay.pose_yaw_rad), *overlay.team]
+        for k, (xy_m, _) in enumerate(paths):
+            if len(xy_m) >= 2:
+                points = _fixed_point(view.world_to_px(xy_m), _SHIFT)
+                width = size(style.path_width_px)
+                rgb = TEAM_RGB[k % len(TEAM_RGB)]
+                cv2.polylines(out, [points], False, rgb, width, cv2.LINE_AA, _SHIFT)
+    elif len(path_px) >= 2 and style.path_rgb is not None:
         cv2.polylines(
             out,
             [_fixed_point(path_px, _SHIFT)],
@@ -497,6 +523,11 @@ def draw_overlay(
     if len(path_px):
         yaw_rad = float(overlay.pose_yaw_rad[-1])
         _robot(out, path_px[-1], yaw_rad, size(style.robot_radius_px), style)
+    for k, (xy_m, yaw) in enumerate(overlay.team, start=1):
+        if len(xy_m):
+            rgb = TEAM_RGB[k % len(TEAM_RGB)]
+            robot_px = view.world_to_px(xy_m[-1:])[0]
+            _robot(out, robot_px, float(yaw[-1]), size(style.robot_radius_px), style, rgb)
     _scale_bar(out, view, style, scale)
     _legend(out, overlay, style, scale, title)
     return out
@@ -515,7 +546,12 @@ def _diamond(
 
 
 def _robot(
-    image: np.ndarray, centre_px: np.ndarray, yaw_rad: float, radius_px: int, style: OverlayStyle
+    image: np.ndarray,
+    centre_px: np.ndarray,
+    yaw_rad: float,
+    radius_px: int,
+    style: OverlayStyle,
+    rgb: RGB | None = None,
 ) -> None:
     import cv2
 
@@ -524,7 +560,7 @@ def _robot(
         centre_px + 1.6 * radius_px * np.array([math.cos(yaw_rad), -math.sin(yaw_rad)]), _SHIFT
     )
     radius = radius_px << _SHIFT
-    cv2.circle(image, centre, radius, style.robot_rgb, -1, cv2.LINE_AA, _SHIFT)
+    cv2.circle(image, centre, radius, rgb or style.robot_rgb, -1, cv2.LINE_AA, _SHIFT)
     cv2.circle(image, centre, radius, style.outline_rgb, 1, cv2.LINE_AA, _SHIFT)
     cv2.line(image, centre, tip, style.outline_rgb, max(1, radius_px // 4), cv2.LINE_AA, _SHIFT)
 
@@ -582,6 +618,7 @@ def _legend(
     t0, t1 = overlay.time_range_s
     rows = [
         ("path", f"path, {t0:.0f} s to {t1:.0f} s"),
+        *((f"team {k}", f"robot {k}'s path") for k in range(1, len(overlay.team) + 1)),
         ("source", "event source"),
         ("goal", "goal"),
         ("detection", "detection"),
@@ -589,6 +626,11 @@ def _legend(
     ]
     if title:
         rows.insert(0, ("title", title))
+    if overlay.team:  # robot 0's row names it as the others' do
+        rows[rows.index(("path", f"path, {t0:.0f} s to {t1:.0f} s"))] = (
+            "path",
+            f"robot 0's path, {t0:.0f} s to {t1:.0f} s",
+        )
     pad = max(4, round(8 * scale))
     swatch_w = max(12, round(40 * scale))
     text_sizes = [_text_size(text, font_scale, thickness) for _, text in rows]
@@ -603,7 +645,11 @@ def _legend(
         mid_y = y0 + pad + i * row_h + row_h // 2
         sx0, sx1 = x0 + pad, x0 + pad + swatch_w
         centre = np.array([(sx0 + sx1) // 2, mid_y])
-        if kind == "path":
+        if kind.startswith("team") or (kind == "path" and overlay.team):
+            k = int(kind.split()[1]) if kind.startswith("team") else 0
+            band = max(2, round(6 * scale))
+            image[mid_y - band // 2 : mid_y - band // 2 + band, sx0:sx1] = TEAM_RGB[k % 8]
+        elif kind == "path":
             if style.path_rgb is not None:
                 gradient = np.tile(np.array(style.path_rgb, dtype=np.uint8), (swatch_w, 1))
             else:
@@ -742,9 +788,18 @@ def _stage(recording: Recording, window: Recording, config: RenderConfig) -> _St
     robot_movable = place_robot(
         model, data, config.robot_body, float(x_m), float(y_m), float(window.pose_yaw_rad[-1])
     )
+    for k, track in enumerate(window.team, start=1):  # a team's robots where they ended
+        if len(track.pose_t_s):
+            (x_m, y_m), yaw = track.pose_xy_m[-1], float(track.pose_yaw_rad[-1])
+            place_robot(model, data, f"robot{k}/{config.robot_body}", float(x_m), float(y_m), yaw)
     bounds = scene_bounds_m(model, data)
     points = np.concatenate(
-        [window.pose_xy_m, window.source_xy_m, bounds[[0, 1, 3, 4]].reshape(2, 2)]
+        [
+            window.pose_xy_m,
+            *(track.pose_xy_m for track in window.team),
+            window.source_xy_m,
+            bounds[[0, 1, 3, 4]].reshape(2, 2),
+        ]
     )
     xy_bounds = (*points.min(axis=0), *points.max(axis=0))
     view = TopDownView.fit(xy_bounds, config.width_px, config.height_px, config.margin_m)

@@ -14,6 +14,11 @@ A recording holds, in simulated time (log times are simulated nanoseconds):
 
 plus a ``csweep.run`` metadata record and the scene MJCF (and its assets) as attachments.
 
+A team's run (beyond the paper, ``csweep_mj.sim.team_house``) records robot 0 on the topics
+above and each robot ``k >= 1`` on its own, in the same schemas (``robot_topic``):
+``/robot<k>/pose``, ``/robot<k>/plan`` and ``/robot<k>/goal``, and on ``/tf`` the frame
+``robot<k>/base_link``. One robot's recording is what it always was.
+
 The schemas come from ``foxglove-schemas-protobuf``, the precompiled protobuf classes: they are
 plain Python messages that the stock ``mcap`` writer takes as bytes, so this module keeps full
 control of chunking and of how bytes reach the disk (the ``foxglove-sdk`` writes MCAP from its own
@@ -34,6 +39,7 @@ import fcntl
 import json
 import math
 import os
+import re
 import signal
 import threading
 from collections.abc import Callable, Mapping, Sequence
@@ -178,8 +184,43 @@ class TopicSchema:
     schema_data: bytes
 
 
+ROBOT_TOPICS = (TOPIC_POSE, TOPIC_PLAN, TOPIC_GOAL)
+"""The topics each robot of a team has its own of (``robot_topic``)."""
+_TEAM_TOPIC = re.compile(r"^/robot([1-9][0-9]*)/(pose|plan|goal)$")
+
+
+def robot_topic(topic: str, robot: int) -> str:
+    """Robot ``robot``'s own ``topic`` (one of ``ROBOT_TOPICS``): the topic itself for robot 0,
+    ``/robot<k>/pose``, ``/robot<k>/plan`` or ``/robot<k>/goal`` for robot ``k >= 1``."""
+    return topic if robot == 0 else f"/robot{robot}/{topic.rsplit('/', 1)[-1]}"
+
+
+def robot_frame(robot: int) -> str:
+    """Robot ``robot``'s frame on /tf: ``base_link``, ``robot<k>/base_link`` for ``k >= 1``."""
+    return ROBOT_FRAME if robot == 0 else f"robot{robot}/{ROBOT_FRAME}"
+
+
+def team_topic_robot(topic: str) -> tuple[int, str] | None:
+    """``(k, the single robot's topic)`` for a team robot's own topic, else None."""
+    match = _TEAM_TOPIC.match(topic)
+    if match is None:
+        return None
+    return int(match.group(1)), {"pose": TOPIC_POSE, "plan": TOPIC_PLAN, "goal": TOPIC_GOAL}[
+        match.group(2)
+    ]
+
+
+def expected_schema(topic: str) -> str | None:
+    """The schema name a recording's ``topic`` must have (None for a topic of no recording)."""
+    team = team_topic_robot(topic)
+    return TOPIC_SCHEMAS.get(topic if team is None else team[1])
+
+
 def topic_schema(topic: str) -> TopicSchema:
-    """The encoding and schema of ``topic`` (one of ``TOPIC_SCHEMAS``)."""
+    """The encoding and schema of ``topic`` (one of ``TOPIC_SCHEMAS``, or a team robot's own)."""
+    team = team_topic_robot(topic)
+    if team is not None:
+        return topic_schema(team[1])
     if topic in TOPIC_PROTOS:
         data = build_file_descriptor_set(TOPIC_PROTOS[topic]).SerializeToString()
         return TopicSchema(
@@ -195,6 +236,7 @@ class MessageMirror(Protocol):
     def log(self, topic: str, data: bytes, t_ns: int) -> None:
         """One message of ``topic`` (encoded as ``topic_schema(topic)`` says) at ``t_ns``."""
         ...
+
 
 _COMPRESSION = {
     "zstd": CompressionType.ZSTD,
@@ -627,12 +669,11 @@ class RunRecorder:
         self._written_bytes = 0
         self._chunk_start_ns: int | None = None
         self._max_chunk_span_ns = seconds_to_ns(self._config.max_chunk_span_s)
-        self._pose_gate = _RateGate(self._config.pose_rate_hz)
+        self._pose_gates: dict[int, _RateGate] = {}
+        """Each robot's pose rate (robot 0 alone but in a team's run)."""
         self._camera_gate = _RateGate(self._config.camera_rate_hz)
-        self._tf = FrameTransforms(
-            transforms=[FrameTransform(parent_frame_id=WORLD_FRAME, child_frame_id=ROBOT_FRAME)]
-        )
-        self._pose = PoseInFrame(frame_id=WORLD_FRAME)
+        self._tfs: dict[int, FrameTransforms] = {}
+        self._poses: dict[int, PoseInFrame] = {}
         self._guard = _SignalDeferral(self._close_and_reraise)
         self._previous_handlers: dict[int, Any] = {}
 
@@ -696,7 +737,8 @@ class RunRecorder:
         with self._guard:
             writer, sink = self._writer, self._sink
             self._writer, self._sink, self._closed = None, None, True
-            self._pose_gate.reopen()
+            for gate in self._pose_gates.values():
+                gate.reopen()
             assert sink is not None
             try:
                 if complete or not sink.replaces:  # else the earlier file stays (discard)
@@ -711,7 +753,7 @@ class RunRecorder:
         """Whether a /camera/top image is due at ``t_s`` (always False with the camera off)."""
         return self._camera_gate.due(t_s)
 
-    def log_pose(self, t_s: float, x_m: float, y_m: float, yaw_rad: float) -> bool:
+    def log_pose(self, t_s: float, x_m: float, y_m: float, yaw_rad: float, robot: int = 0) -> bool:
         """Writes /tf and /robot/pose if one is due at ``pose_rate_hz``.
 
         Args:
@@ -719,12 +761,19 @@ class RunRecorder:
             x_m: robot x in the world frame.
             y_m: robot y in the world frame.
             yaw_rad: robot heading about +z.
+            robot: which robot of a team (its own topic and frame, ``robot_topic``).
 
         Returns:
             Whether the pose was written. Calls between two due times are dropped at once,
             unchecked, so calling this at every physics step costs little.
         """
-        if t_s < self._pose_gate.next_due_s:  # the common case, kept cheap; NaN falls through
+        gate = self._pose_gates.get(robot)
+        if gate is None:
+            gate = self._pose_gates[robot] = _RateGate(self._config.pose_rate_hz)
+            frame = FrameTransform(parent_frame_id=WORLD_FRAME, child_frame_id=robot_frame(robot))
+            self._tfs[robot] = FrameTransforms(transforms=[frame])
+            self._poses[robot] = PoseInFrame(frame_id=WORLD_FRAME)
+        if t_s < gate.next_due_s:  # the common case, kept cheap; NaN falls through
             return False
         t_ns = self._check_time(t_s)
         x_m, y_m, yaw_rad = float(x_m), float(y_m), float(yaw_rad)
@@ -733,27 +782,29 @@ class RunRecorder:
                 raise RecorderError(f"{name} must be finite, got {value}")
         seconds, nanos = divmod(t_ns, NS_PER_S)
         qz, qw = yaw_quaternion_zw(yaw_rad)
-        transform = self._tf.transforms[0]
-        pose = self._pose.pose
+        tf, pose_in_frame = self._tfs[robot], self._poses[robot]
+        transform = tf.transforms[0]
+        pose = pose_in_frame.pose
         for stamp, translation, rotation in (
             (transform.timestamp, transform.translation, transform.rotation),
-            (self._pose.timestamp, pose.position, pose.orientation),
+            (pose_in_frame.timestamp, pose.position, pose.orientation),
         ):
             stamp.seconds, stamp.nanos = seconds, nanos
             translation.x, translation.y = x_m, y_m
             rotation.z, rotation.w = qz, qw
         with self._guard:
-            self._write_proto(TOPIC_TF, t_ns, self._tf)
-            self._write_proto(TOPIC_POSE, t_ns, self._pose)
-            self._pose_gate.mark(t_s)
+            self._write_proto(TOPIC_TF, t_ns, tf)
+            self._write_proto(robot_topic(TOPIC_POSE, robot), t_ns, pose_in_frame)
+            gate.mark(t_s)
         return True
 
-    def log_plan(self, t_s: float, waypoints_xy_m: np.ndarray) -> None:
+    def log_plan(self, t_s: float, waypoints_xy_m: np.ndarray, robot: int = 0) -> None:
         """Writes /plan: the path the robot is about to drive, each pose facing the next one.
 
         Args:
             t_s: simulated time of the decision.
             waypoints_xy_m: (K, 2) float, K >= 1, the waypoints in the world frame.
+            robot: which robot of a team (its own topic, ``robot_topic``).
         """
         t_ns = self._check_time(t_s)
         points = np.asarray(waypoints_xy_m, dtype=np.float64)
@@ -773,10 +824,15 @@ class RunRecorder:
             ],
         )
         with self._guard:
-            self._write_proto(TOPIC_PLAN, t_ns, plan)
+            self._write_proto(robot_topic(TOPIC_PLAN, robot), t_ns, plan)
 
     def log_goal(
-        self, t_s: float, cell: int, xy_m: Sequence[float] | np.ndarray, q_value: float | None
+        self,
+        t_s: float,
+        cell: int,
+        xy_m: Sequence[float] | np.ndarray,
+        q_value: float | None,
+        robot: int = 0,
     ) -> None:
         """Writes /goal: the cell chosen at a decision.
 
@@ -785,6 +841,7 @@ class RunRecorder:
             cell: flat index of the goal cell.
             xy_m: (2,) the cell's centre in the world frame.
             q_value: the policy's value of the cell, None for a policy without values.
+            robot: which robot of a team (its own topic, ``robot_topic``).
         """
         t_ns = self._check_time(t_s)
         x_m, y_m = _xy("goal xy_m", xy_m)
@@ -793,7 +850,7 @@ class RunRecorder:
         q = None if q_value is None else _finite("q_value", q_value)
         body = {"t_s": float(t_s), "cell": int(cell), "x_m": x_m, "y_m": y_m, "q_value": q}
         with self._guard:
-            self._write_json(TOPIC_GOAL, t_ns, body)
+            self._write_json(robot_topic(TOPIC_GOAL, robot), t_ns, body)
 
     def log_costmap(
         self,

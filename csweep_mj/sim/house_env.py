@@ -43,8 +43,8 @@ class RunObserver(Protocol):
         """A run starts (costmap, scene and sources are final for it)."""
         ...
 
-    def on_tick(self, t_s: float, pose: tuple[float, float, float]) -> None:
-        """The robot is at ``pose`` after a control period."""
+    def on_tick(self, t_s: float, pose: tuple[float, float, float], robot: int = 0) -> None:
+        """The robot (robot ``robot`` of a team) is at ``pose`` after a control period."""
         ...
 
     def on_decision(
@@ -53,8 +53,10 @@ class RunObserver(Protocol):
         goal_cell: int,
         goal_xy_m: tuple[float, float],
         plan_xy_m: np.ndarray | None,
+        robot: int = 0,
     ) -> None:
-        """A goal was chosen (and planned, unless the robot waits)."""
+        """A goal was chosen for the robot (robot ``robot`` of a team), and planned, unless
+        the robot waits."""
         ...
 
     def on_detection(self, t_s: float, source: int, occurred_s: float) -> None:
@@ -474,6 +476,10 @@ class HouseWorld(SweepEnv):
     def robot_xy_yaw(self) -> tuple[float, float, float]:
         """The robot's planar pose now."""
         return self.scene.robot.pose(self.scene.data)
+
+    def robot_poses(self) -> list[tuple[float, float, float]]:
+        """Every robot's planar pose now (one robot here; a team's in index order)."""
+        return [self.robot_xy_yaw()]
 
     def cell_of(self, x_m: float, y_m: float) -> int:
         """Flat costmap index of the cell holding world point ``(x_m, y_m)``."""

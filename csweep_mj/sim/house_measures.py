@@ -20,6 +20,7 @@ from csweep_mj.core.evaluation import RunMeasure
 from csweep_mj.core.world import Agent
 from csweep_mj.sim.house_env import HouseWorld
 from csweep_mj.sim.scene import cubicle_pose, event_sources
+from csweep_mj.sim.team_house import TeamHouseWorld
 
 NEAR_CUBICLE_M = 3.0
 """A goal this close to the cubicle's centre counts in ``goals_near_cubicle``."""
@@ -107,8 +108,14 @@ class GoalTally:
 
 def run_fields(world: HouseWorld, tally: GoalTally, measure: RunMeasure) -> dict[str, Any]:
     """A finished house run's result: the measure, distance, failures, collisions, the sources
-    (``source_results``) and ``goals_near_cubicle`` (``GoalTally.fraction_near``)."""
-    return {
+    (``source_results``) and ``goals_near_cubicle`` (``GoalTally.fraction_near``).
+
+    A team's (``TeamHouseWorld``) adds ``robots``, ``per_robot`` (each robot's detections,
+    distance, decisions, failures and collisions; the fields above are the team's),
+    ``robot_contacts`` and ``deepest_robot_contact_m`` (contacts between robots) and
+    ``yields`` (decisions ended by the avoidance rule).
+    """
+    fields = {
         **measure.as_dict(),
         "distance_m": world.distance_m,
         "failures": world.failures,
@@ -116,3 +123,12 @@ def run_fields(world: HouseWorld, tally: GoalTally, measure: RunMeasure) -> dict
         "sources": source_results(world),
         "goals_near_cubicle": tally.fraction_near(world.metrics.start_s),
     }
+    if isinstance(world, TeamHouseWorld):
+        fields.update(
+            robots=world.n_robots,
+            per_robot=world.per_robot(),
+            robot_contacts=world.robot_contacts,
+            deepest_robot_contact_m=world.deepest_robot_contact_m,
+            yields=world.yields,
+        )
+    return fields

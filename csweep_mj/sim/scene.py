@@ -57,6 +57,8 @@ RATE_SUFFIX = "/rate_per_s"
 # MuJoCo warns (and appends to MUJOCO_LOG.TXT in the working directory) whenever a spec is
 # attached without a name prefix; the robot is attached that way on purpose, so that its names
 # (``robot``, ``left_wheel``, ...) stay the ones the rest of the project uses.
+_TEAM_STACK_M = 0.5
+"""Height between a loaded team's robots before a world places them (the robot is 0.3 m tall)."""
 _EMPTY_PREFIX_WARNING = "Attaching a spec with an empty prefix"
 _T = TypeVar("_T")
 
@@ -238,8 +240,9 @@ def load_scene(
             the position comes from that site, else 0.
         config: composition settings; the defaults when None.
         robots: robots to add (beyond the paper: a team). The first is the one above; robot
-            ``k >= 1`` is named with the prefix ``robot_prefix(k)`` and stands at the first's
-            start until a team world places them all (``csweep_mj.sim.team_house``). One robot
+            ``k >= 1`` is named with the prefix ``robot_prefix(k)`` and waits ``k`` times
+            ``_TEAM_STACK_M`` above the first's start, touching nothing, until a team world
+            places them all on the floor (``csweep_mj.sim.team_house``). One robot
             gives the scene it always gave, byte for byte.
 
     Returns:
@@ -286,8 +289,9 @@ def load_scene(
             f"({extent.describe()})"
         )
 
-    for k in range(robots):
-        _attach_robot(spec, start, float(bare_model.geom_pos[floor_id, 2]), robot_prefix(k))
+    floor_z_m = float(bare_model.geom_pos[floor_id, 2])
+    for k in range(robots):  # a team's others stacked above the first, touching nothing
+        _attach_robot(spec, start, floor_z_m + k * _TEAM_STACK_M, robot_prefix(k))
     model = _mujoco_call(path, "does not compile with the robot", spec.compile)
     mjcf_xml = spec.to_xml()
     data = mujoco.MjData(model)

@@ -153,6 +153,10 @@ class TeamHouseWorld(HouseWorld):
         data = self.scene.data
         return np.array([self.cell_of(*r.pose(data)[:2]) for r in self._robots], dtype=np.int64)
 
+    def robot_poses(self) -> list[tuple[float, float, float]]:
+        """Every robot's planar pose now, in index order."""
+        return [r.pose(self.scene.data) for r in self._robots]
+
     def observation_of(self, k: int) -> np.ndarray:
         """The observation from robot ``k``'s seat (its cell in the robot channel, the others in
         the team channel), whoever decides now."""
@@ -180,8 +184,6 @@ class TeamHouseWorld(HouseWorld):
         """
         super(HouseWorld, self).reset(seed=seed)
         options = options or {}
-        if self.observer is not None:
-            raise TeamError("a team run cannot be recorded yet (no observer for several robots)")
         starts = options.get("start_cells")
         starts = self._drawn_starts() if starts is None else self._checked_starts(starts)
         yaws = self.np_random.uniform(-math.pi, math.pi, self.n_robots)
@@ -300,6 +302,7 @@ class TeamHouseWorld(HouseWorld):
         self._held_by_lower_s[k] = 0.0
         self._drives[k] = None
         self._wait_until_s[k] = None
+        waypoints = None
         if invalid or goal == start:
             self._start_wait(k, 1.0, "waited")
         else:
@@ -309,6 +312,9 @@ class TeamHouseWorld(HouseWorld):
                 self._start_wait(k, 1.0, "waited")
             else:
                 self._drives[k] = Drive(self, self._robots[k], waypoints, self._noises[k])
+        if self.observer is not None:
+            xy = self.costmap.cell_to_world(*divmod(goal, self.grid_shape[1]))
+            self.observer.on_decision(self.time_s, goal, xy, waypoints, robot=k)
         t0 = self.time_s
         detected: list[int] = []
         self._sight_cells, self._sight_times_s = [], []
@@ -322,6 +328,8 @@ class TeamHouseWorld(HouseWorld):
         info = self._info(
             self.time_s - t0, detected, t0, invalid=invalid, status=self._statuses[self.robot]
         )
+        if self.observer is not None:
+            self.observer.on_step(self, info)
         return self._observation(), reward, False, self._truncated(), info
 
     # -- every robot, one tick -----------------------------------------------------------------
@@ -365,6 +373,8 @@ class TeamHouseWorld(HouseWorld):
             self.robot_distance_m[k] += step_m
             self.distance_m += step_m
             self._last_xys[k] = pose[:2]
+            if self.observer is not None:
+                self.observer.on_tick(self.time_s, pose, robot=k)
         self._count_contacts()
         for k, drive in enumerate(self._drives):
             if drive is not None:
