@@ -8,10 +8,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
+from csweep_mj.record.reader import read_recording
+from csweep_mj.record.render import TEAM_RGB
 from csweep_mj.sim.house_agents import make_house_agent
 from csweep_mj.sim.house_env import HouseWorld
 from csweep_mj.sim.scene import SCENES_DIR, load_scene
@@ -158,7 +161,7 @@ def test_a_team_house_eval_reports_each_robots_share():
     (["--robots", "0"], "positive integer"),
     (["--robots", "2", "--world", "model"], "under physics only"),
     (["--robots", "2", "--start", "0,0"], "drawn from --seed"),
-    (["--robots", "2", "--record", "team.mcap"], "cannot be recorded"),
+    (["--robots", "2", "--live", "8765", "--record", "team.mcap"], "watched from --record"),
 ])
 def test_hostile_team_house_flags_give_one_line_and_exit_2(args, fragment):
     done = run_cli(*args)
@@ -171,3 +174,21 @@ def test_an_agent_without_a_team_version_is_refused_for_a_team():
     done = run_cli("--robots", "2", agent="random")
     assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
     assert "no team version" in done.stderr
+
+
+def test_a_team_recording_has_each_robots_topics_and_its_image_a_colour_per_robot(tmp_path):
+    record, image = tmp_path / "team.mcap", tmp_path / "team.png"
+    done = run_cli("--robots", "2", "--record", str(record), "--image", str(image))
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout)
+    recording = read_recording(record)
+    assert len(recording.team) == 1 and len(recording.tracks) == 2
+    assert {"/robot/pose", "/robot1/pose", "/robot1/plan", "/robot1/goal"} <= set(
+        recording.message_counts)
+    for track, share in zip(recording.tracks, result["per_robot"], strict=True):
+        assert track.goal_t_s.size == share["decisions"]  # one /goal per decision
+        driven_m = np.sum(np.hypot(*np.diff(track.pose_xy_m, axis=0).T))
+        assert driven_m == pytest.approx(share["distance_m"], rel=0.05)
+    rgb = cv2.cvtColor(cv2.imread(str(image)), cv2.COLOR_BGR2RGB)
+    for colour in TEAM_RGB[:2]:  # robot 0's path and robot 1's, each in its colour
+        assert np.all(rgb == colour, axis=2).sum() > 200
