@@ -1323,8 +1323,12 @@ def _cmd_house_furniture(args: argparse.Namespace) -> int:
         record=args.record,
         command=" ".join(["csweep", *sys.argv[1:]]),
         world=args.world,
+        robots=args.robots,
+        team_channel=args.team_channel,
     )
     _check_agents(grid)
+    if args.live is not None and args.robots > 1:
+        raise UsageError("--live shows one robot: a team's runs are watched from --record")
     if args.live is not None and args.workers not in (None, 1):
         raise UsageError("--live shows one run at a time: leave out --workers or give 1")
     with _live_view(args) as live:
@@ -1339,11 +1343,13 @@ def _cmd_house_furniture(args: argparse.Namespace) -> int:
 def _check_agents(grid: Any) -> None:
     """Builds every agent once at the first pose, so that a bad name or policy fails before
     any run starts (in one line, not in a worker)."""
+    from csweep_mj.experiments.furniture import make_house_world
     from csweep_mj.sim.house_agents import make_house_agent
-    from csweep_mj.sim.house_env import HouseWorld
     from csweep_mj.sim.scene import load_scene
 
-    world = HouseWorld(load_scene(grid.scene, cubicle_pose=grid.poses[0]), grid.house)
+    scene = load_scene(grid.scene, cubicle_pose=grid.poses[0], robots=grid.robots)
+    kind = "physics" if grid.robots == 1 else grid.world  # a team in the model fails here
+    world = make_house_world(kind, scene, grid.house, 0, grid.robots, grid.team_channel)
     for agent in grid.agents:
         policy = Path(grid.policy) if agent == "dps-max" else None
         make_house_agent(agent, world, seed=0, policy=policy)
@@ -2031,6 +2037,7 @@ def build_parser() -> argparse.ArgumentParser:
     fur.add_argument("--duration-s", type=_sim_s, required=True, help="simulated s")
     fur.add_argument("--warmup-s", type=_warmup_s, default=0, help="seconds run first")
     _add_house_config_args(fur)
+    _add_team_args(fur, "csweep_mj/sim/team_house.py")
     fur.add_argument("--out-dir", type=_path, required=True, help="folder of the outputs")
     fur.add_argument("--record", action="store_true", help="record every run (MCAP)")
     _add_force_arg(fur)

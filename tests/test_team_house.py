@@ -192,3 +192,17 @@ def test_a_team_recording_has_each_robots_topics_and_its_image_a_colour_per_robo
     rgb = cv2.cvtColor(cv2.imread(str(image)), cv2.COLOR_BGR2RGB)
     for colour in TEAM_RGB[:2]:  # robot 0's path and robot 1's, each in its colour
         assert np.all(rgb == colour, axis=2).sum() > 200
+
+
+def test_the_furniture_experiment_runs_a_team(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "csweep_mj.cli", "house", "furniture",
+                           "--scene", "empty_room_cubicle", "--poses=-3,3,0", "--agents",
+                           "adt-greedy", "--seeds", "0", "--duration-s", "60", "--robots", "2",
+                           "--out-dir", str(tmp_path / "out"), "--workers", "1"],
+                          capture_output=True, text=True, check=False)
+    assert done.returncode == 0, done.stderr
+    results = json.loads((tmp_path / "out" / "results.json").read_text())
+    (run,) = results["runs"]
+    assert run["robots"] == 2 and len(run["per_robot"]) == 2 and run["robot_contacts"] == 0
+    assert len(read_recording(run["recording"]).tracks) == 2
+    assert (tmp_path / "out" / "figure4.png").stat().st_size > 0

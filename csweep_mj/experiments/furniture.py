@@ -69,6 +69,8 @@ class HouseRun:
         command: the command line (recorded in the MCAP).
         world: ``"physics"`` (MuJoCo, the judge) or ``"model"`` (the fast house model,
             ``csweep_mj.sim.house_model``, the cubicle fixed at ``pose``).
+        robots: robots sweeping together (beyond the paper; ``csweep_mj.sim.team_house``).
+        team_channel: a team's observation channel of the other robots (``TeamHouseWorld``).
     """
 
     scene: str
@@ -82,6 +84,8 @@ class HouseRun:
     record: str | None = None
     command: str = ""
     world: str = "physics"
+    robots: int = 1
+    team_channel: bool = False
 
 
 WORLDS: tuple[str, ...] = ("physics", "model")
@@ -130,8 +134,10 @@ def run_house(run: HouseRun, live: LiveView | None = None) -> dict[str, Any]:
         live: a live view that shows it (recorded to a scratch file when ``run.record`` is
             None), or None.
     """
-    scene = load_scene(run.scene, cubicle_pose=run.pose)
-    world = make_house_world(run.world, scene, run.house, run.seed)
+    scene = load_scene(run.scene, cubicle_pose=run.pose, robots=run.robots)
+    world = make_house_world(
+        run.world, scene, run.house, run.seed, run.robots, run.team_channel
+    )
     policy = None if run.policy is None else Path(run.policy)
     agent = GoalTally(make_house_agent(run.agent, world, seed=run.seed, policy=policy), world)
     with contextlib.ExitStack() as stack:
@@ -181,6 +187,8 @@ class FurnitureGrid:
         record: record every run, not only the figure's.
         command: the command line.
         world: what every run drives in (``WORLDS``; physics by default).
+        robots: robots sweeping together in every run (``HouseRun.robots``).
+        team_channel: a team's observation channel of the other robots.
     """
 
     scene: str
@@ -195,6 +203,8 @@ class FurnitureGrid:
     record: bool = False
     command: str = ""
     world: str = "physics"
+    robots: int = 1
+    team_channel: bool = False
 
     def __post_init__(self) -> None:
         for name in ("poses", "agents", "seeds"):
@@ -255,6 +265,8 @@ class FurnitureGrid:
                             else None,
                             command=self.command,
                             world=self.world,
+                            robots=self.robots,
+                            team_channel=self.team_channel,
                         )
                     )
         return runs
