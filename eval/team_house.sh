@@ -4,7 +4,7 @@
 # and copies of the shipped house policy (house/house_dependent, each robot deciding from its
 # own seat), seeds 0 to 2, 1,800 simulated seconds per run, the paper's metrics. Run from the
 # repository root: sh eval/team_house.sh. A run whose JSON exists is skipped, so a cut-off run
-# goes on where it stopped. The table: .venv/bin/python eval/team_report.py --house.
+# goes on where it stopped. The table: .venv/bin/python eval/team_house_report.py.
 set -eu
 CSWEEP=.venv/bin/csweep
 OUT=eval/team_house

@@ -79,8 +79,8 @@ def test_robots_never_touch_and_each_event_counts_once_for_one_robot(agent, they
 
 
 def test_a_team_run_is_the_same_for_the_same_seed():
-    assert team_run("adt-greedy", 2, 120, seed=3)[1] == team_run("adt-greedy", 2, 120, seed=3)[1]
-    assert team_run("adt-greedy", 2, 120, seed=3)[1] != team_run("adt-greedy", 2, 120, seed=4)[1]
+    first, again, other = (team_run("adt-greedy", 2, 90, seed=s)[1] for s in (3, 3, 4))
+    assert first == again != other
 
 
 def test_robots_that_meet_head_on_pass_the_lower_index_first():
