@@ -129,7 +129,8 @@ def readme_blocks():
 
 README_MADE = ("runs/periodic_b1_i0.pt", "runs/periodic_b1_i0.csv", "run.mcap", "run.png",
                "runs/furniture", "runs/empty_room_dependent.pt", "runs/house_model.pt",
-               "runs/paper_grid_report/paper_grid.md", "recordings/sample_house.png")
+               "runs/paper_grid_report/paper_grid.md", "recordings/sample_house.png",
+               "team.mcap", "team.png")
 """Files the README's commands make, each checked after the block that names it."""
 
 
