@@ -32,7 +32,7 @@ NO_EXT_TESTS := tests/test_no_extensions.py tests/test_planner.py tests/test_gri
 # The tests run on every core (pytest-xdist); each test stands alone, so the split is free.
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -n auto
+	$(BIN)/python -m pytest -n auto --durations=15
 	CSWEEP_NO_EXT=1 $(BIN)/python -m pytest -n auto $(NO_EXT_TESTS)
 
 bench: $(STAMP)
