@@ -49,11 +49,28 @@ TEAM_CHANNEL = 3
 """The channel of the other robots' cells and goals (``team_channel``)."""
 
 
+class TeamSeats:
+    """What every team world shares: the observation from any robot's seat (a mixin before the
+    world's class, whose ``_observation`` it calls)."""
+
+    robot: int
+    """The robot whose decision is due."""
+
+    def observation_of(self, k: int) -> np.ndarray:
+        """The observation from robot ``k``'s seat (its cell in the robot channel, the others in
+        the team channel), whoever decides now."""
+        deciding, self.robot = self.robot, k
+        try:
+            return self._observation()  # type: ignore[attr-defined]
+        finally:
+            self.robot = deciding
+
+
 class TeamError(ValueError):
     """A team that cannot be set up (too few robots or cells, person events, a bad start)."""
 
 
-class TeamGridWorld(GridBase):
+class TeamGridWorld(TeamSeats, GridBase):
     """``n_robots`` robots sweep a gridworld (see the module docstring).
 
     Args:
@@ -227,15 +244,6 @@ class TeamGridWorld(GridBase):
                 )
             )
         ]
-
-    def observation_of(self, k: int) -> np.ndarray:
-        """The observation from robot ``k``'s seat (its cell in the robot channel, the others in
-        the team channel), whoever decides now."""
-        deciding, self.robot = self.robot, k
-        try:
-            return self._observation()
-        finally:
-            self.robot = deciding
 
     def _move(self, k: int, cell: int) -> None:
         self.robot_distance_cells[k] += int(cell != self._cells[k])

@@ -323,19 +323,11 @@ class Recording:
         def keep(t_s: np.ndarray) -> np.ndarray:
             return (t_s >= lo) & (t_s <= hi)
 
-        pose, plan, goal = keep(self.pose_t_s), keep(self.plan_t_s), keep(self.goal_t_s)
         det, met = keep(self.detection_detected_s), keep(self.metrics_t_s)
+        own, *team = (track.between(keep) for track in self.tracks)
         return replace(
             self,
-            pose_t_s=self.pose_t_s[pose],
-            pose_xy_m=self.pose_xy_m[pose],
-            pose_yaw_rad=self.pose_yaw_rad[pose],
-            plan_t_s=self.plan_t_s[plan],
-            plans_xy_m=tuple(p for p, k in zip(self.plans_xy_m, plan, strict=True) if k),
-            goal_t_s=self.goal_t_s[goal],
-            goal_cell=self.goal_cell[goal],
-            goal_xy_m=self.goal_xy_m[goal],
-            goal_q_value=self.goal_q_value[goal],
+            **vars(own),
             detection_event_id=self.detection_event_id[det],
             detection_source_id=self.detection_source_id[det],
             detection_occurred_s=self.detection_occurred_s[det],
@@ -345,7 +337,7 @@ class Recording:
             metrics_dps=self.metrics_dps[met],
             metrics_adt_s=self.metrics_adt_s[met],
             metrics_detections_total=self.metrics_detections_total[met],
-            team=tuple(track.between(keep) for track in self.team),
+            team=tuple(team),
         )
 
 

@@ -44,6 +44,7 @@ import mujoco
 import numpy as np
 
 from csweep_mj.core.sweep_env import TIME_EPS_S
+from csweep_mj.core.team_gridworld import TeamSeats
 from csweep_mj.sim.actuator_noise import ActuatorNoise
 from csweep_mj.sim.house_env import (
     FAILED_DRIVES,
@@ -91,7 +92,7 @@ class AvoidanceConfig:
     min_start_separation_m: float = 1.5
 
 
-class TeamHouseWorld(HouseWorld):
+class TeamHouseWorld(TeamSeats, HouseWorld):
     """``n_robots`` robots sweep a house under physics (see the module docstring).
 
     Args:
@@ -156,15 +157,6 @@ class TeamHouseWorld(HouseWorld):
     def robot_poses(self) -> list[tuple[float, float, float]]:
         """Every robot's planar pose now, in index order."""
         return [r.pose(self.scene.data) for r in self._robots]
-
-    def observation_of(self, k: int) -> np.ndarray:
-        """The observation from robot ``k``'s seat (its cell in the robot channel, the others in
-        the team channel), whoever decides now."""
-        deciding, self.robot = self.robot, k
-        try:
-            return self._observation()
-        finally:
-            self.robot = deciding
 
     # -- Gymnasium API ------------------------------------------------------------------------
 
