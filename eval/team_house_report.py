@@ -3,7 +3,7 @@
 Reads the runs ``sh eval/team_house.sh`` wrote (``eval/team_house/<agent>_n<N>_s<seed>.json``,
 ``csweep house eval --json``) and writes ``eval/team_house/team_house.md`` (a row per agent x
 robots: team DPS and ADT as mean +- std over seeds, then each run's failed drives, obstacle
-collisions, contacts between robots and yields, summed over seeds) and
+collisions, contacts between robots, yields and blocks, summed over seeds) and
 ``team_house_scaling.png`` (team DPS against robots, one line per agent).
 
 Usage (from the repository root)::
@@ -50,6 +50,7 @@ def table_rows() -> list[dict[str, Any]]:
             "collisions": sum(r["collisions"] for r in found),
             "robot_contacts": sum(r.get("robot_contacts", 0) for r in found),
             "yields": sum(r.get("yields", 0) for r in found),
+            "blocks": sum(r.get("blocks", 0) for r in found),
         })
     return rows
 
@@ -57,13 +58,13 @@ def table_rows() -> list[dict[str, Any]]:
 def markdown(rows: list[dict[str, Any]]) -> str:
     """The table."""
     head = ["agent", "robots", "seeds", "team DPS", "team ADT (s)", "failed drives",
-            "obstacle collisions", "robot contacts", "yields"]
+            "obstacle collisions", "robot contacts", "yields", "blocks"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         lines.append(
             f"| {r['agent']} | {r['robots']} | {r['seeds']} | {r['dps'][0]:.4f} +- "
             f"{r['dps'][1]:.4f} | {r['adt'][0]:.0f} +- {r['adt'][1]:.0f} | {r['failures']} | "
-            f"{r['collisions']} | {r['robot_contacts']} | {r['yields']} |"
+            f"{r['collisions']} | {r['robot_contacts']} | {r['yields']} | {r['blocks']} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -113,7 +113,8 @@ def run_fields(world: HouseWorld, tally: GoalTally, measure: RunMeasure) -> dict
     A team's (``TeamHouseWorld``) adds ``robots``, ``per_robot`` (each robot's detections,
     distance, decisions, failures and collisions; the fields above are the team's),
     ``robot_contacts`` and ``deepest_robot_contact_m`` (contacts between robots) and
-    ``yields`` (decisions ended by the avoidance rule).
+    ``yields`` and ``blocks`` (decisions ended by the avoidance rule: yielding to a robot of
+    lower index, or held back by one for the stall window).
     """
     fields = {
         **measure.as_dict(),
@@ -130,5 +131,6 @@ def run_fields(world: HouseWorld, tally: GoalTally, measure: RunMeasure) -> dict
             robot_contacts=world.robot_contacts,
             deepest_robot_contact_m=world.deepest_robot_contact_m,
             yields=world.yields,
+            blocks=world.blocks,
         )
     return fields

@@ -24,10 +24,10 @@ touches anyone), and so turns out of the way when its path leads round the other
 indices have the right of way: a robot held ``yield_after_s`` by a robot of lower index ends its
 decision (status ``"yielded"``) and chooses again, and its new plan goes around the other's
 footprint. A robot held by one of higher index waits for it to leave or yield, and at worst
-fails as any stuck drive does (``"stalled"`` after ``HouseConfig.stall_window_s``). So two
-robots never push each other: contacts between robots are counted (``robot_contacts``, and
-``deepest_robot_contact_m`` the deepest penetration of any of them) and reported, and a sound
-run has none.
+ends its decision as a stuck drive does after ``HouseConfig.stall_window_s``, but as
+``"blocked"`` (counted in ``blocks``, not in ``failures``). So two robots never push each other:
+contacts between robots are counted (``robot_contacts``, and ``deepest_robot_contact_m`` the
+deepest penetration of any of them) and reported, and a sound run has none.
 
 Stop and yield, rather than replanning on every tick, because it is what a ROS navigation stack
 does with a moving obstacle in its local costmap (stop, then recover by replanning), and because
@@ -196,6 +196,8 @@ class TeamHouseWorld(TeamSeats, HouseWorld):
         passed (the robot then waits one tick, ``_finish``)."""
         self._decided_at_tick = [0] * n
         self._held_by_lower_s = [0.0] * n
+        self._held = [False] * n
+        """Whether each robot was held back at the last tick (the avoidance rule)."""
         self._statuses = ["reset"] * n
         self._goals = [-1] * n
         self._last_xys = [r.pose(data)[:2] for r in self._robots]
@@ -217,6 +219,10 @@ class TeamHouseWorld(TeamSeats, HouseWorld):
         """The deepest penetration of any contact between two robots since reset."""
         self.yields = 0
         """Decisions that ended by yielding to a robot of lower index."""
+        self.blocks = 0
+        """Drives that gained nothing for ``stall_window_s`` while another robot held them back
+        (status ``"blocked"``; a failed drive, ``"stalled"``, is one that gained nothing
+        otherwise)."""
         self._seer_of_source: dict[int, int] = {}
         obs, info = self._begin_run(float(options.get("time_limit_s", math.inf)))
         self._source_of_cell: dict[int, int] = {}
@@ -342,6 +348,7 @@ class TeamHouseWorld(TeamSeats, HouseWorld):
                 self._finish(k, drive.status)
                 continue
             holder = self._holder(k, poses, wheels)
+            self._held[k] = holder is not None
             if holder is not None:  # no way forward: only the controller's turn, on the spot
                 spin = 0.5 * (wheels[1] - wheels[0])
                 wheels = (-spin, spin)
@@ -371,6 +378,9 @@ class TeamHouseWorld(TeamSeats, HouseWorld):
         for k, drive in enumerate(self._drives):
             if drive is not None:
                 ended = drive.after_tick(poses[k])
+                if ended == "stalled" and self._held[k]:  # held by a robot, not stuck
+                    self.blocks += 1
+                    ended = "blocked"
                 if ended is not None:
                     self._finish(k, ended)
             elif (until := self._wait_until_s[k]) is not None and self.time_s >= until - TIME_EPS_S:
