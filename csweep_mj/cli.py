@@ -563,6 +563,11 @@ def _xy(text: str) -> tuple[float, float]:
     return x_m, y_m
 
 
+def _xy_list(text: str) -> list[tuple[float, float]]:
+    """``X,Y;X,Y;...`` in metres."""
+    return [_xy(part) for part in text.split(";") if part.strip()] or [_xy(text)]
+
+
 MAX_IMAGE_PX = 4096
 """The largest offscreen image side rendered (a GL framebuffer holds 4096 px everywhere)."""
 
@@ -691,11 +696,10 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
     from csweep_mj.sim.house_agents import make_house_agent
     from csweep_mj.sim.house_measures import GoalTally, run_fields
 
-    if args.robots > 1:
-        if args.start is not None:
-            raise UsageError("--start places one robot: a team's starts are drawn from --seed")
-        if args.live is not None:
-            raise UsageError("--live shows one robot: a team's run is watched from --record")
+    if args.start is not None and len(args.start) != args.robots:
+        raise UsageError(f"--start gives {len(args.start)} starts for {args.robots} robots")
+    if args.robots > 1 and args.live is not None:
+        raise UsageError("--live shows one robot: a team's run is watched from --record")
     if args.trace is not None:
         _check_new_output(args.trace, ".jsonl", args.force)
     if args.record is not None:
@@ -709,7 +713,9 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
     )
     inner = make_house_agent(args.agent, world, seed=args.seed, policy=args.policy)
     agent = GoalTally(inner, world)
-    options = {"start_xy_m": args.start} if args.start is not None else None
+    options = None
+    if args.start is not None:
+        options = {"start_xy_m": args.start if args.robots > 1 else args.start[0]}
     trace = RunTrace() if args.trace is not None else None
     pose_rate_hz = POSE_RATE_HZ if args.pose_rate_hz is None else args.pose_rate_hz
     with contextlib.ExitStack() as scratch:
@@ -1708,7 +1714,12 @@ def build_parser() -> argparse.ArgumentParser:
     hev.add_argument("--duration-s", type=_sim_s, required=True, help="simulated seconds")
     hev.add_argument("--warmup-s", type=_warmup_s, default=0, help="seconds run first")
     hev.add_argument("--seed", type=_non_negative_int, default=0, help="run seed")
-    hev.add_argument("--start", type=_xy, default=None, help="robot start X,Y (m)")
+    hev.add_argument(
+        "--start",
+        type=_xy_list,
+        default=None,
+        help="robot start X,Y (m); a team's X,Y;X,Y;... (one per robot; default: from --seed)",
+    )
     hev.add_argument("--policy", type=_shipped("policies"), default=None, help=POLICY_HELP)
     _add_world_arg(hev)
     _add_house_config_args(hev)

@@ -168,6 +168,8 @@ class TeamHouseWorld(TeamSeats, HouseWorld):
 
         Options:
             start_cells: the robots' start cells (flat indices, distinct free cells).
+            start_xy_m: the robots' start positions ``[(x, y), ...]`` (alternative to
+                ``start_cells``: the cells holding them).
             time_limit_s: see ``set_time_limit``.
 
         Raises:
@@ -177,6 +179,8 @@ class TeamHouseWorld(TeamSeats, HouseWorld):
         super(HouseWorld, self).reset(seed=seed)
         options = options or {}
         starts = options.get("start_cells")
+        if "start_xy_m" in options:
+            starts = [self.cell_of(float(x), float(y)) for x, y in options["start_xy_m"]]
         starts = self._drawn_starts() if starts is None else self._checked_starts(starts)
         yaws = self.np_random.uniform(-math.pi, math.pi, self.n_robots)
         data, model = self.scene.data, self.scene.model
