@@ -84,6 +84,8 @@ def house_env(
     render_mode: str | None = None,
     render_size_px: int = 480,
     ragged_info: bool = False,
+    robots: int = 1,
+    team_channel: bool = False,
 ) -> gym.Env:
     """The MuJoCo house under physics, as ``csweep/House-v0``.
 
@@ -96,17 +98,26 @@ def house_env(
         render_mode: "rgb_array" or None.
         render_size_px: edge of the square ``rgb_array`` picture.
         ragged_info: keep the world's per-step info lists (no vector env then).
+        robots: robots sweeping together (beyond the paper; ``csweep_mj.sim.team_house``: each
+            step is the decision of the robot in ``info["robot"]``).
+        team_channel: a team's observation channel of the other robots' cells and goals.
     """
     from csweep_mj.core.gym_conventions import GymConventions
     from csweep_mj.paths import resolve_shipped
     from csweep_mj.sim.house_env import HouseWorld
     from csweep_mj.sim.scene import Pose2D, load_scene
+    from csweep_mj.sim.team_house import TeamHouseWorld
 
     if render_mode not in (None, "rgb_array"):
         raise ValueError(f"render_mode {render_mode!r}: the house renders rgb_array only")
     pose = None if cubicle is None else Pose2D(cubicle[0], cubicle[1], math.radians(cubicle[2]))
     path = resolve_shipped("scenes", str(scene))
-    world = HouseWorld(load_scene(path, cubicle_pose=pose), config, event_instance)
+    scene = load_scene(path, cubicle_pose=pose, robots=robots)
+    world = (
+        HouseWorld(scene, config, event_instance)
+        if robots == 1
+        else TeamHouseWorld(scene, robots, config, event_instance, team_channel)
+    )
     if render_mode is not None:
         world = HouseTopDown(world, render_size_px)
     return GymConventions(world, time_limit_s=time_limit_s, ragged_info=ragged_info)

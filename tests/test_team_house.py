@@ -208,3 +208,28 @@ def test_the_furniture_experiment_runs_a_team(tmp_path):
     assert run["robots"] == 2 and len(run["per_robot"]) == 2 and run["robot_contacts"] == 0
     assert len(read_recording(run["recording"]).tracks) == 2
     assert (tmp_path / "out" / "figure4.png").stat().st_size > 0
+
+
+def test_gymnasium_makes_a_house_team_and_vectorises_it():
+    import gymnasium
+
+    import csweep_mj  # noqa: F401 (registers the ids)
+
+    env = gymnasium.make("csweep/House-v0", scene=str(ROOM), robots=2, time_limit_s=30)
+    _, info = env.reset(seed=0)
+    assert info["robot"] == 0 and info["robot_cells"].shape == (2,)
+    steps = 0
+    while True:
+        _, _, terminated, truncated, info = env.step(env.action_space.sample(
+            mask=info["action_mask"]))
+        steps += 1
+        assert not terminated
+        if truncated:
+            break
+    assert info["time_s"] == 30.0 and steps >= 2
+    vec = gymnasium.make_vec("csweep/House-v0", num_envs=2, vectorization_mode="sync",
+                             scene=str(ROOM), robots=2)
+    vec.reset(seed=0)
+    for _ in range(3):
+        _, _, _, _, infos = vec.step(vec.action_space.sample())
+    assert infos["robot_cells"].shape == (2, 2)
