@@ -22,21 +22,11 @@ step per decision, events that last S seconds, the person channel, the smdp-rate
 of N robots (with the team channel)."""
 
 
-CURVES_PENDING = {
-    "person_life10_b1_i0_with_person_smdp",
-}
-"""Person policies trained before policies kept their history whose curve is not recovered yet
-(``eval/person_curves.py`` reruns each training at its commit; issue 32)."""
-
-
 def assert_the_card_shows_the_curve(policy):
     """The card embeds ``<name>_curve.png``, which is there, and the curve ``csweep curve``
-    reads has the policy's kept evaluation (a policy of ``CURVES_PENDING``: it has none yet)."""
+    reads has the policy's kept evaluation."""
     card = policy.with_suffix(".md").read_text()
     png = policy.with_name(f"{policy.stem}_curve.png")
-    if policy.stem in CURVES_PENDING:
-        assert "_curve.png)" not in card and not png.exists()  # the list cannot go stale
-        return
     assert f"]({png.name})" in card and png.read_bytes()[:4] == b"\x89PNG"
     points, kept_step = policy_curve(policy)
     meta = load_policy(policy).metadata
