@@ -18,13 +18,13 @@ step, one event field and one clock, asynchronous decisions):
 
 Avoidance (stop and yield): a robot that would drive towards another robot standing within
 ``hold_distance_m`` (centre to centre, within ``hold_cone_deg`` of its direction of travel; or
-closing in on one whose chassis is nearer than ``near_gap_m``) holds for that tick: it keeps
-only the turn its controller asks for, on the spot (the chassis is round, so turning never
-touches anyone), and so turns out of the way when its path leads round the other. Lower
-indices have the right of way: a robot held ``yield_after_s`` by a robot of lower index ends its
-decision (status ``"yielded"``) and chooses again, and its new plan goes around the other's
-footprint. A robot held by one of higher index waits for it to leave or yield, and at worst
-ends its decision as a stuck drive does after ``HouseConfig.stall_window_s``, but as
+closing in on one, its chassis nearer than ``near_gap_m`` in ``near_horizon_s``) holds for that
+tick: it keeps only the turn its controller asks for, on the spot (the chassis is round, so
+turning never touches anyone), and so turns out of the way when its path leads round the other.
+Lower indices have the right of way: a robot held ``yield_after_s`` by a robot of lower index
+ends its decision (status ``"yielded"``) and chooses again, and its new plan goes around the
+other's footprint. A robot held by one of higher index waits for it to leave or yield, and at
+worst ends its decision as a stuck drive does after ``HouseConfig.stall_window_s``, but as
 ``"blocked"`` (counted in ``blocks``, not in ``failures``). So two robots never push each other:
 contacts between robots are counted (``robot_contacts``, and ``deepest_robot_contact_m`` the
 deepest penetration of any of them) and reported, and a sound run has none.
@@ -76,8 +76,11 @@ class AvoidanceConfig:
             travel. A path that passes another robot's footprint (``footprint_margin_m``)
             keeps it outside the cone while within ``hold_distance_m``: 0.8 m > 0.9 m *
             sin(45 deg), so a plan around a robot is never held by it.
-        near_gap_m: closer than this between chassis, any move that closes the gap holds (a
-            cone of 90 degrees), so robots converging from the side stop short of contact.
+        near_gap_m: a move that would bring the chassis closer than this within
+            ``near_horizon_s`` (driving on at the commanded speed and heading) holds too, so
+            robots converging from the side stop short of contact, and two robots side by side
+            may still drive apart or alongside.
+        near_horizon_s: see ``near_gap_m``.
         yield_after_s: a robot held this long by a robot of lower index ends its decision.
         footprint_margin_m: clearance the planner keeps between chassis (another robot blocks
             the cells within two chassis radii plus this of its centre).
@@ -87,6 +90,7 @@ class AvoidanceConfig:
     hold_distance_m: float = 0.9
     hold_cone_deg: float = 45.0
     near_gap_m: float = 0.15
+    near_horizon_s: float = 0.5
     yield_after_s: float = 3.0
     footprint_margin_m: float = 0.3
     min_start_separation_m: float = 1.5
@@ -429,12 +433,14 @@ class TeamHouseWorld(TeamSeats, HouseWorld):
         self, k: int, poses: list[tuple[float, float, float]], wheels: tuple[float, float]
     ) -> int | None:
         """The lowest-index robot that holds robot ``k`` back (the avoidance rule), or None."""
-        speed = 0.5 * (wheels[0] + wheels[1])
-        if abs(speed) < 1e-9:  # turning on the spot
+        speed_mps = 0.5 * (wheels[0] + wheels[1]) * self._robots[k].wheel_radius_m
+        if abs(speed_mps) < 1e-9:  # turning on the spot
             return None
         x_m, y_m, yaw = poses[k]
-        heading = yaw if speed > 0 else yaw + math.pi
         rule = self.avoidance
+        ahead_m = speed_mps * rule.near_horizon_s
+        x_next, y_next = x_m + ahead_m * math.cos(yaw), y_m + ahead_m * math.sin(yaw)
+        heading = yaw if speed_mps > 0 else yaw + math.pi
         near_m = 2 * self.chassis_radius_m + rule.near_gap_m
         for j, (xj, yj, _) in enumerate(poses):
             apart_m = math.hypot(xj - x_m, yj - y_m)
@@ -442,7 +448,8 @@ class TeamHouseWorld(TeamSeats, HouseWorld):
                 continue
             off = math.atan2(yj - y_m, xj - x_m) - heading
             off_deg = abs(math.degrees(math.atan2(math.sin(off), math.cos(off))))
-            if off_deg <= rule.hold_cone_deg or (apart_m < near_m and off_deg < 90.0):
+            next_m = math.hypot(xj - x_next, yj - y_next)
+            if off_deg <= rule.hold_cone_deg or (next_m < near_m and next_m < apart_m):
                 return j
         return None
 
