@@ -89,7 +89,7 @@ class AvoidanceConfig:
 
     hold_distance_m: float = 0.9
     hold_cone_deg: float = 45.0
-    near_gap_m: float = 0.15
+    near_gap_m: float = 0.05
     near_horizon_s: float = 0.5
     yield_after_s: float = 3.0
     footprint_margin_m: float = 0.3
