@@ -77,7 +77,8 @@ class AvoidanceConfig:
             keeps it outside the cone while within ``hold_distance_m``: 0.8 m > 0.9 m *
             sin(45 deg), so a plan around a robot is never held by it.
         near_gap_m: a move that would bring the chassis closer than this within
-            ``near_horizon_s`` (driving on at the commanded speed and heading) holds too, so
+            ``near_horizon_s`` (the robot driving on at its commanded speed and heading, the
+            other at its velocity of the last tick) holds too, so
             robots converging from the side stop short of contact, and two robots side by side
             may still drive apart or alongside.
         near_horizon_s: see ``near_gap_m``.
@@ -209,6 +210,8 @@ class TeamHouseWorld(TeamSeats, HouseWorld):
         self._statuses = ["reset"] * n
         self._goals = [-1] * n
         self._last_xys = [r.pose(data)[:2] for r in self._robots]
+        self._velocities = [(0.0, 0.0)] * n
+        """Each robot's velocity over the last tick (m/s, world frame)."""
         self._touching: set[tuple[int, int]] = set()
         self._obstacle_touching = [False] * n
         self.robot_detections = [0] * n
@@ -379,6 +382,7 @@ class TeamHouseWorld(TeamSeats, HouseWorld):
             step_m = math.hypot(pose[0] - x0, pose[1] - y0)
             self.robot_distance_m[k] += step_m
             self.distance_m += step_m
+            self._velocities[k] = ((pose[0] - x0) / self._tick_s, (pose[1] - y0) / self._tick_s)
             self._last_xys[k] = pose[:2]
             if self.observer is not None:
                 self.observer.on_tick(self.time_s, pose, robot=k)
@@ -438,7 +442,8 @@ class TeamHouseWorld(TeamSeats, HouseWorld):
             return None
         x_m, y_m, yaw = poses[k]
         rule = self.avoidance
-        ahead_m = speed_mps * rule.near_horizon_s
+        horizon_s = rule.near_horizon_s
+        ahead_m = speed_mps * horizon_s
         x_next, y_next = x_m + ahead_m * math.cos(yaw), y_m + ahead_m * math.sin(yaw)
         heading = yaw if speed_mps > 0 else yaw + math.pi
         near_m = 2 * self.chassis_radius_m + rule.near_gap_m
@@ -448,7 +453,8 @@ class TeamHouseWorld(TeamSeats, HouseWorld):
                 continue
             off = math.atan2(yj - y_m, xj - x_m) - heading
             off_deg = abs(math.degrees(math.atan2(math.sin(off), math.cos(off))))
-            next_m = math.hypot(xj - x_next, yj - y_next)
+            vx, vy = self._velocities[j]  # the other drives on as it drove the last tick
+            next_m = math.hypot(xj + vx * horizon_s - x_next, yj + vy * horizon_s - y_next)
             if off_deg <= rule.hold_cone_deg or (next_m < near_m and next_m < apart_m):
                 return j
         return None
