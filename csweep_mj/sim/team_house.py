@@ -18,16 +18,17 @@ step, one event field and one clock, asynchronous decisions):
 
 Avoidance (stop and yield): a robot that would drive towards another robot standing within
 ``hold_distance_m`` (centre to centre, within ``hold_cone_deg`` of its direction of travel; or
-closing in on one, its chassis nearer than ``near_gap_m`` in ``near_horizon_s``) holds for that
-tick: it keeps only the turn its controller asks for, on the spot (the chassis is round, so
-turning never touches anyone), and so turns out of the way when its path leads round the other.
-Lower indices have the right of way: a robot held ``yield_after_s`` by a robot of lower index
-ends its decision (status ``"yielded"``) and chooses again, and its new plan goes around the
-other's footprint. A robot held by one of higher index waits for it to leave or yield, and at
-worst ends its decision as a stuck drive does after ``HouseConfig.stall_window_s``, but as
-``"blocked"`` (counted in ``blocks``, not in ``failures``). So two robots never push each other:
-contacts between robots are counted (``robot_contacts``, and ``deepest_robot_contact_m`` the
-deepest penetration of any of them) and reported, and a sound run has none.
+closing in on one so that, at their closest approach within ``near_horizon_s``, the chassis
+would be nearer than ``near_gap_m``) holds for that tick: it keeps only the turn its controller
+asks for, on the spot (the chassis is round, so turning never touches anyone), and so turns out
+of the way when its path leads round the other. Lower indices have the right of way: a robot
+held ``yield_after_s`` by a robot of lower index ends its decision (status ``"yielded"``) and
+chooses again, and its new plan goes around the other's footprint. A robot held by one of higher
+index waits for it to leave or yield, and at worst ends its decision as a stuck drive does after
+``HouseConfig.stall_window_s``, but as ``"blocked"`` (counted in ``blocks``, not in
+``failures``). So two robots never push each other: contacts between robots are counted
+(``robot_contacts``, and ``deepest_robot_contact_m`` the deepest penetration of any of them) and
+reported, and a sound run has none.
 
 Stop and yield, rather than replanning on every tick, because it is what a ROS navigation stack
 does with a moving obstacle in its local costmap (stop, then recover by replanning), and because
@@ -76,9 +77,9 @@ class AvoidanceConfig:
             travel. A path that passes another robot's footprint (``footprint_margin_m``)
             keeps it outside the cone while within ``hold_distance_m``: 0.8 m > 0.9 m *
             sin(45 deg), so a plan around a robot is never held by it.
-        near_gap_m: a move that would bring the chassis closer than this within
-            ``near_horizon_s`` (the robot driving on at its commanded speed and heading, the
-            other at its velocity of the last tick) holds too, so
+        near_gap_m: a move that would bring the chassis closer than this at their closest
+            approach within ``near_horizon_s`` (the robot driving on at its commanded speed and
+            heading, the other at its velocity of the last tick) holds too, so
             robots converging from the side stop short of contact, and two robots side by side
             may still drive apart or alongside.
         near_horizon_s: see ``near_gap_m``.
@@ -442,20 +443,26 @@ class TeamHouseWorld(TeamSeats, HouseWorld):
             return None
         x_m, y_m, yaw = poses[k]
         rule = self.avoidance
-        horizon_s = rule.near_horizon_s
-        ahead_m = speed_mps * horizon_s
-        x_next, y_next = x_m + ahead_m * math.cos(yaw), y_m + ahead_m * math.sin(yaw)
         heading = yaw if speed_mps > 0 else yaw + math.pi
         near_m = 2 * self.chassis_radius_m + rule.near_gap_m
         for j, (xj, yj, _) in enumerate(poses):
-            apart_m = math.hypot(xj - x_m, yj - y_m)
-            if j == k or apart_m >= rule.hold_distance_m:
+            dx_m, dy_m = xj - x_m, yj - y_m
+            if j == k or math.hypot(dx_m, dy_m) >= rule.hold_distance_m:
                 continue
-            off = math.atan2(yj - y_m, xj - x_m) - heading
+            off = math.atan2(dy_m, dx_m) - heading
             off_deg = abs(math.degrees(math.atan2(math.sin(off), math.cos(off))))
-            vx, vy = self._velocities[j]  # the other drives on as it drove the last tick
-            next_m = math.hypot(xj + vx * horizon_s - x_next, yj + vy * horizon_s - y_next)
-            if off_deg <= rule.hold_cone_deg or (next_m < near_m and next_m < apart_m):
+            # the closest approach within the horizon, robot k driving on as commanded and
+            # the other as it drove the last tick
+            vx, vy = self._velocities[j]
+            dvx, dvy = vx - speed_mps * math.cos(yaw), vy - speed_mps * math.sin(yaw)
+            closing = dx_m * dvx + dy_m * dvy
+            t_s = (
+                0.0
+                if closing >= 0
+                else min(-closing / (dvx * dvx + dvy * dvy), rule.near_horizon_s)
+            )
+            closest_m = math.hypot(dx_m + dvx * t_s, dy_m + dvy * t_s)
+            if off_deg <= rule.hold_cone_deg or (closing < 0 and closest_m < near_m):
                 return j
         return None
 
