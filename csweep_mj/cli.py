@@ -700,6 +700,8 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
         raise UsageError(f"--start gives {len(args.start)} starts for {args.robots} robots")
     if args.robots > 1 and args.live is not None:
         raise UsageError("--live shows one robot: a team's run is watched from --record")
+    if args.robots > 1 and args.world == "model" and (args.record or args.image):
+        raise UsageError("a team in the house model is not recorded (record it under physics)")
     if args.trace is not None:
         _check_new_output(args.trace, ".jsonl", args.force)
     if args.record is not None:
@@ -1016,7 +1018,6 @@ def _cmd_house_collect(args: argparse.Namespace) -> int:
 
             record = recording_path(stack, args.record, needed=live is not None)
             if record is not None:
-
                 observer = stack.enter_context(
                     open_house_recording(
                         record,
@@ -1148,6 +1149,8 @@ _DATA_ONLY_FLAGS = ("data", "online_steps", "online_epsilon", "conservative_weig
 
 def _cmd_house_train(args: argparse.Namespace) -> int:
     _check_policy_path(args.out)
+    if args.team_channel and args.robots == 1:
+        raise UsageError("--team-channel needs a team (--robots 2 or more)")
     if args.world == "model":
         given = [f for f in _DATA_ONLY_FLAGS if getattr(args, f) not in (None, 0, 0.0)]
         given += [f for f in ("relabel_every_s", "relabel_horizon_s") if getattr(args, f)]
@@ -1157,6 +1160,7 @@ def _cmd_house_train(args: argparse.Namespace) -> int:
         _check_policy_output(args.out, args.force)
         return _train_in_model(args)
     given = [f for f in _MODEL_ONLY_FLAGS if getattr(args, f) is not None]
+    given += ["robots"] * (args.robots > 1) + ["team_channel"] * args.team_channel
     if given:
         flags = ", ".join("--" + f.replace("_", "-") for f in given)
         raise UsageError(f"{flags}: for --world model only")
@@ -1226,6 +1230,8 @@ def _train_in_model(args: argparse.Namespace) -> int:
         house=house,
         model=ModelConfig(cubicle=draws),
         eval_poses=tuple(args.eval_poses or ()),
+        robots=args.robots,
+        team_channel=args.team_channel,
     )
     extra = {
         key: value
@@ -1354,7 +1360,7 @@ def _check_agents(grid: Any) -> None:
     from csweep_mj.sim.scene import load_scene
 
     scene = load_scene(grid.scene, cubicle_pose=grid.poses[0], robots=grid.robots)
-    kind = "physics" if grid.robots == 1 else grid.world  # a team in the model fails here
+    kind = "physics" if grid.robots == 1 else grid.world
     world = make_house_world(kind, scene, grid.house, 0, grid.robots, grid.team_channel)
     for agent in grid.agents:
         policy = Path(grid.policy) if agent == "dps-max" else None
@@ -1878,6 +1884,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     htr.add_argument("--out", type=_path, required=True, help="policy file (.pt); X.csv: its curve")
     _add_log_dir_arg(htr)
+    _add_team_args(htr, "csweep_mj/sim/team_house_model.py; --world model")
     _add_reward_arg(htr)
     _add_rho_rule_arg(htr)
     htr.add_argument(

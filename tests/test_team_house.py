@@ -14,7 +14,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from csweep_mj.record.reader import read_recording
-from csweep_mj.record.render import TEAM_RGB
+from csweep_mj.record.render import TEAM_RGB, RenderConfig, write_video
 from csweep_mj.sim.house_agents import make_house_agent
 from csweep_mj.sim.house_env import HouseWorld
 from csweep_mj.sim.scene import SCENES_DIR, load_scene
@@ -159,7 +159,7 @@ def test_a_team_house_eval_reports_each_robots_share():
 
 @pytest.mark.parametrize("args, fragment", [
     (["--robots", "0"], "positive integer"),
-    (["--robots", "2", "--world", "model"], "under physics only"),
+    (["--robots", "2", "--world", "model", "--record", "team.mcap"], "record it under physics"),
     (["--robots", "2", "--start", "0,0"], "1 starts for 2 robots"),
     (["--robots", "2", "--start", "1,1;1,1"], "repeat"),
     (["--robots", "2", "--start", "1,1;1.3,1"], "overlap"),
@@ -194,6 +194,14 @@ def test_a_team_recording_has_each_robots_topics_and_its_image_a_colour_per_robo
     rgb = cv2.cvtColor(cv2.imread(str(image)), cv2.COLOR_BGR2RGB)
     for colour in TEAM_RGB[:2]:  # robot 0's path and robot 1's, each in its colour
         assert np.all(rgb == colour, axis=2).sum() > 200
+    movie = tmp_path / "team.mp4"
+    config = RenderConfig(width_px=256, height_px=256, video_fps=5.0, video_duration_s=1.0)
+    assert write_video(recording, movie, config=config) == 5
+    capture = cv2.VideoCapture(str(movie))
+    frames = [capture.read()[1] for _ in range(5)]
+    last = cv2.cvtColor(frames[-1], cv2.COLOR_BGR2RGB).astype(int)
+    red = np.abs(last - np.array(TEAM_RGB[1])).sum(axis=2) < 60  # robot 1's path, lossy mp4v
+    assert red.sum() > 15  # robot 0 alone in red: 2 pixels
 
 
 def test_the_furniture_experiment_runs_a_team(tmp_path):

@@ -39,6 +39,7 @@ from csweep_mj.sim.house_measures import GoalTally, run_fields
 from csweep_mj.sim.house_model import CubicleDraws, HouseModelWorld, ModelConfig
 from csweep_mj.sim.scene import Scene, load_scene
 from csweep_mj.sim.team_house import TeamHouseWorld
+from csweep_mj.sim.team_house_model import TeamHouseModelWorld
 
 Pose = tuple[float, float, float]
 """A cubicle pose ``(x_m, y_m, yaw_rad)``."""
@@ -107,21 +108,21 @@ def make_house_world(
     team_channel: bool = False,
 ) -> HouseWorld:
     """The world of a run: ``"physics"`` (``HouseWorld``, or ``TeamHouseWorld`` for several
-    ``robots``, the scene loaded with as many) or ``"model"`` (``HouseModelWorld`` with the
-    cubicle where the scene has it); ``seed`` draws the sources of scenes without any.
+    ``robots``, the scene loaded with as many) or ``"model"`` (``HouseModelWorld``, or
+    ``TeamHouseModelWorld`` for a team, with the cubicle where the scene has it); ``seed`` draws
+    the sources of scenes without any.
 
     Raises:
-        FurnitureError: an unknown kind, or a team in the house model (a team drives under
-            physics only).
+        FurnitureError: an unknown kind.
     """
-    if robots > 1:
-        if kind != "physics":
-            raise FurnitureError("a team of robots drives under physics only (--world physics)")
+    fixed = ModelConfig(cubicle=CubicleDraws(randomize=False))
+    if robots > 1 and kind == "physics":
         return TeamHouseWorld(scene, robots, house, event_instance=seed, team_channel=team_channel)
+    if robots > 1 and kind == "model":
+        return TeamHouseModelWorld(scene, robots, house, seed, fixed, team_channel=team_channel)
     if kind == "physics":
         return HouseWorld(scene, house, event_instance=seed)
     if kind == "model":
-        fixed = ModelConfig(cubicle=CubicleDraws(randomize=False))
         return HouseModelWorld(scene, house, seed, fixed)
     raise FurnitureError(f"unknown world {kind!r} (choose {', '.join(WORLDS)})")
 
@@ -135,9 +136,7 @@ def run_house(run: HouseRun, live: LiveView | None = None) -> dict[str, Any]:
             None), or None.
     """
     scene = load_scene(run.scene, cubicle_pose=run.pose, robots=run.robots)
-    world = make_house_world(
-        run.world, scene, run.house, run.seed, run.robots, run.team_channel
-    )
+    world = make_house_world(run.world, scene, run.house, run.seed, run.robots, run.team_channel)
     policy = None if run.policy is None else Path(run.policy)
     agent = GoalTally(make_house_agent(run.agent, world, seed=run.seed, policy=policy), world)
     with contextlib.ExitStack() as stack:

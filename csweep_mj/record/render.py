@@ -864,6 +864,20 @@ def write_png(path: str | Path, image_rgb: np.ndarray) -> Path:
     return path
 
 
+def _path_so_far(
+    t_s: np.ndarray, xy_m: np.ndarray, yaw_rad: np.ndarray, frame_t: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """A robot's recorded path up to ``frame_t``, ending where it was then (interpolated
+    between poses): (K + 1, 2) positions and (K + 1,) headings (empty without poses)."""
+    if len(t_s) == 0:
+        return xy_m, yaw_rad
+    last = int(np.searchsorted(t_s, frame_t, side="right"))
+    x_m = float(np.interp(frame_t, t_s, xy_m[:, 0]))
+    y_m = float(np.interp(frame_t, t_s, xy_m[:, 1]))
+    yaw = float(yaw_rad[max(last - 1, 0)])
+    return np.vstack([xy_m[:last], [[x_m, y_m]]]), np.append(yaw_rad[:last], yaw)
+
+
 def write_video(
     recording: Recording,
     path: str | Path,
@@ -876,7 +890,8 @@ def write_video(
     """Writes an MP4 (mp4v) movie of the run from its recorded poses.
 
     The window is played in ``config.video_duration_s`` at ``config.video_fps``; each frame
-    shows the path so far, the detections so far, the sources, and the robot where it was. The
+    shows the path so far, the detections so far, the sources, and the robot where it was (a
+    team's: every robot, its path in its own colour, and each one's latest goal). The
     movie is written beside ``path`` under a temporary name and renamed into place at the end.
     ``progress`` is called with the frames written so far.
 
@@ -911,22 +926,32 @@ def write_video(
             scene_rgb = None
             for done, frame_t in enumerate(frame_times, start=1):
                 last = int(np.searchsorted(t, frame_t, side="right"))
-                x_m = float(np.interp(frame_t, t, window.pose_xy_m[:, 0]))
-                y_m = float(np.interp(frame_t, t, window.pose_xy_m[:, 1]))
-                yaw = float(window.pose_yaw_rad[max(last - 1, 0)])
+                path_xy, path_yaw = _path_so_far(t, window.pose_xy_m, window.pose_yaw_rad, frame_t)
+                team = [
+                    _path_so_far(r.pose_t_s, r.pose_xy_m, r.pose_yaw_rad, frame_t)
+                    for r in window.team
+                ]
                 if scene_rgb is None or stage.robot_movable:
-                    place_robot(stage.model, stage.data, config.robot_body, x_m, y_m, yaw)
+                    bodies = [config.robot_body]
+                    bodies += [f"robot{k}/{config.robot_body}" for k in range(1, len(team) + 1)]
+                    tracks = [(path_xy, path_yaw), *team]
+                    for body, (xy_m, yaw_rad) in zip(bodies, tracks, strict=True):
+                        if len(xy_m):
+                            x_m, y_m = (float(v) for v in xy_m[-1])
+                            place_robot(stage.model, stage.data, body, x_m, y_m, float(yaw_rad[-1]))
                     scene_rgb = renderer.render(stage.data)
                 seen = window.detection_detected_s <= frame_t
-                goals = window.goal_t_s <= frame_t
+                goals = [window.goal_xy_m[window.goal_t_s <= frame_t][-1:]]
+                goals += [r.goal_xy_m[r.goal_t_s <= frame_t][-1:] for r in window.team]
                 overlay = Overlay(
                     pose_t_s=np.append(t[:last], frame_t),
-                    pose_xy_m=np.vstack([window.pose_xy_m[:last], [[x_m, y_m]]]),
-                    pose_yaw_rad=np.append(window.pose_yaw_rad[:last], yaw),
-                    goal_xy_m=window.goal_xy_m[goals][-1:],
+                    pose_xy_m=path_xy,
+                    pose_yaw_rad=path_yaw,
+                    goal_xy_m=np.concatenate(goals),
                     source_xy_m=full.source_xy_m,
                     detection_xy_m=window.detection_xy_m[seen],
                     time_range_s=full.time_range_s,
+                    team=tuple(team),
                 )
                 frame = draw_overlay(
                     scene_rgb, stage.view, overlay, config.style, title=f"t = {frame_t:.1f} s"

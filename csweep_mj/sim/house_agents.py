@@ -32,11 +32,14 @@ class PolicyHouse:
         """The settings of the policy file ``policy`` (``CheckpointError`` when unreadable)."""
         metadata = load_policy(policy).metadata
         world = metadata.world
+        house = metadata.world_details.get("house", {})
+        furniture = house.get("furniture_channel")  # a training in the model says it
+        if furniture is None:  # else the channels tell (a team's channel is in the model only)
+            furniture = world.channels == FURNITURE_CHANNEL + 1
         return cls(
             resolution_m=world.resolution_m,
-            furniture_channel=world.world_kind == HouseWorld.world_kind
-            and world.channels == FURNITURE_CHANNEL + 1,
-            wait_action=metadata.world_details.get("house", {}).get("wait_action", True) is True,
+            furniture_channel=world.world_kind == HouseWorld.world_kind and furniture is True,
+            wait_action=house.get("wait_action", True) is True,
         )
 
 

@@ -20,7 +20,7 @@ from csweep_mj.core.evaluation import RunMeasure
 from csweep_mj.core.world import Agent
 from csweep_mj.sim.house_env import HouseWorld
 from csweep_mj.sim.scene import cubicle_pose, event_sources
-from csweep_mj.sim.team_house import TeamHouseWorld
+from csweep_mj.sim.team_house import TeamHouse
 
 NEAR_CUBICLE_M = 3.0
 """A goal this close to the cubicle's centre counts in ``goals_near_cubicle``."""
@@ -110,11 +110,12 @@ def run_fields(world: HouseWorld, tally: GoalTally, measure: RunMeasure) -> dict
     """A finished house run's result: the measure, distance, failures, collisions, the sources
     (``source_results``) and ``goals_near_cubicle`` (``GoalTally.fraction_near``).
 
-    A team's (``TeamHouseWorld``) adds ``robots``, ``per_robot`` (each robot's detections,
-    distance, decisions, failures and collisions; the fields above are the team's),
-    ``robot_contacts`` and ``deepest_robot_contact_m`` (contacts between robots) and
-    ``yields`` and ``blocks`` (decisions ended by the avoidance rule: yielding to a robot of
-    lower index, or held back by one for the stall window).
+    A team's (``TeamHouseWorld``, or ``TeamHouseModelWorld`` in the model) adds ``robots``,
+    ``per_robot`` (each robot's detections, distance, decisions, failures and collisions; the
+    fields above are the team's), ``robot_contacts`` and ``deepest_robot_contact_m`` (contacts
+    between robots) and ``yields`` and ``blocks`` (decisions ended by the avoidance rule:
+    yielding to a robot of lower index, or held back by one for the stall window; all 0 in the
+    model, where robots pass through each other).
     """
     fields = {
         **measure.as_dict(),
@@ -124,7 +125,7 @@ def run_fields(world: HouseWorld, tally: GoalTally, measure: RunMeasure) -> dict
         "sources": source_results(world),
         "goals_near_cubicle": tally.fraction_near(world.metrics.start_s),
     }
-    if isinstance(world, TeamHouseWorld):
+    if isinstance(world, TeamHouse):
         fields.update(
             robots=world.n_robots,
             per_robot=world.per_robot(),

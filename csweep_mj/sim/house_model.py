@@ -48,6 +48,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from csweep_mj.sim.actuator_noise import ActuatorNoise
 from csweep_mj.sim.costmap import CostmapRasterizer
 from csweep_mj.sim.house_data import file_sha256
 from csweep_mj.sim.house_env import HouseConfig, HouseError, HouseWorld
@@ -188,6 +189,43 @@ class PathGeometry:
     def turn_rad(self) -> float:
         """Its heading changes in all."""
         return float(self.turns_rad.sum())
+
+
+@dataclass(frozen=True)
+class KinematicDrive:
+    """A drive as the model runs it: ``ticks`` control periods along ``path`` at a uniform
+    speed, the robot at ``pose_at(k)`` after the k-th.
+
+    Attributes:
+        path: the path's geometry.
+        arc_m: (k + 1,) the arc length at each segment's start, then the path's length.
+        ticks: control periods the drive takes.
+        status: how it ends: ``"arrived"``, ``"stopped"`` (midway, actuator noise) or
+            ``"time-limit"``.
+        covered_m: the length of path it covers at most (less than the path's when stopped).
+        speed_m_per_tick: its speed.
+    """
+
+    path: PathGeometry
+    arc_m: np.ndarray
+    ticks: int
+    status: str
+    covered_m: float
+    speed_m_per_tick: float
+
+    def pose_at(self, tick: int) -> tuple[float, float, float]:
+        """The robot's pose after ``tick`` control periods of the drive."""
+        path, arc = self.path, self.arc_m
+        s = min(tick * self.speed_m_per_tick, self.covered_m)
+        k = min(int(np.searchsorted(arc, s, side="right")) - 1, len(path.lengths_m) - 1)
+        f = (s - arc[k]) / path.lengths_m[k]
+        x_m, y_m = path.points[k] + f * (path.points[k + 1] - path.points[k])
+        return float(x_m), float(y_m), float(path.headings_rad[k])
+
+    @property
+    def distance_m(self) -> float:
+        """The distance it drives in its ``ticks``."""
+        return float(min(self.ticks * self.speed_m_per_tick, self.covered_m))
 
 
 @dataclass(frozen=True)
@@ -355,12 +393,19 @@ class HouseModelWorld(HouseWorld):
     def _follow(self, waypoints: np.ndarray, detected: list[int]) -> str:
         """Drives along the waypoints at a uniform speed for the fitted duration."""
         path = PathGeometry.of(waypoints, self._pose[2])
-        lengths, headings, points = path.lengths_m, path.headings_rad, path.points
-        if lengths.size == 0:
+        if path.lengths_m.size == 0:
             return self._wait(self.config.control_period_s, detected)
-        arc = np.concatenate([[0.0], np.cumsum(lengths)])
-        steps = np.diff(points, axis=0)
-        noise = self._noise
+        drive = self._kinematic_drive(path, self._noise)
+        self._advance(drive.ticks, drive.pose_at, detected)
+        self.distance_m += drive.distance_m
+        if drive.status == "stopped":
+            self.failures += 1
+        return drive.status
+
+    def _kinematic_drive(self, path: PathGeometry, noise: ActuatorNoise | None) -> KinematicDrive:
+        """How the model drives ``path`` from now (``noise``: the robot's drive noise, drawn
+        from here), cut short at the time limit."""
+        arc = np.concatenate([[0.0], np.cumsum(path.lengths_m)])
         stop_remaining_m = noise.start_drive(float(arc[-1])) if noise is not None else None
         covered_m = float(arc[-1]) if stop_remaining_m is None else arc[-1] - stop_remaining_m
         turn_rad = float(path.turns_rad[arc[:-1] < covered_m].sum()) if covered_m > 0 else 0.0
@@ -376,20 +421,7 @@ class HouseModelWorld(HouseWorld):
         status = "arrived" if stop_remaining_m is None else "stopped"
         if left < ticks:
             ticks, status = max(left, 0), "time-limit"
-        speed_m_per_tick = covered_m / (duration_s * tps)
-
-        def pose_at(tick: int) -> tuple[float, float, float]:
-            s = min(tick * speed_m_per_tick, covered_m)
-            k = min(int(np.searchsorted(arc, s, side="right")) - 1, len(lengths) - 1)
-            f = (s - arc[k]) / lengths[k]
-            x_m, y_m = points[k] + f * steps[k]
-            return float(x_m), float(y_m), float(headings[k])
-
-        self._advance(ticks, pose_at, detected)
-        self.distance_m += min(ticks * speed_m_per_tick, covered_m)
-        if status == "stopped":
-            self.failures += 1
-        return status
+        return KinematicDrive(path, arc, ticks, status, covered_m, covered_m / (duration_s * tps))
 
     def _wait(self, seconds: float, detected: list[int]) -> str:
         end = min(self.time_s + seconds, self.time_limit_s)
@@ -444,6 +476,9 @@ class HouseModelSpec:
             world each, the cubicle fixed there); they are excluded from the draws too. None:
             one evaluation world like the training one.
         event_instance: seed of drawn sources (scenes that declare none).
+        robots: robots sweeping together (beyond the paper; more than one:
+            ``csweep_mj.sim.team_house_model``).
+        team_channel: a team's observation channel of the other robots' cells and goals.
     """
 
     scene: str = ""
@@ -451,6 +486,8 @@ class HouseModelSpec:
     model: ModelConfig = field(default_factory=ModelConfig)
     eval_poses: tuple[Pose, ...] = ()
     event_instance: int = 0
+    robots: int = 1
+    team_channel: bool = False
 
     def training_model(self) -> ModelConfig:
         """The model's settings with the evaluation poses excluded from the draws."""
@@ -460,9 +497,7 @@ class HouseModelSpec:
 
     def make(self) -> HouseModelWorld:
         """A fresh training world."""
-        return HouseModelWorld(
-            load_scene(self.scene), self.house, self.event_instance, self.training_model()
-        )
+        return self._world(load_scene(self.scene), self.training_model())
 
     def make_eval_worlds(self) -> list[HouseModelWorld]:
         """One model world per evaluation pose, the cubicle fixed there."""
@@ -470,14 +505,19 @@ class HouseModelSpec:
         if not self.eval_poses:
             return [self.make()]
         return [
-            HouseModelWorld(
-                load_scene(self.scene, cubicle_pose=Pose2D(*pose)),
-                self.house,
-                self.event_instance,
-                fixed,
-            )
+            self._world(load_scene(self.scene, cubicle_pose=Pose2D(*pose)), fixed)
             for pose in self.eval_poses
         ]
+
+    def _world(self, scene: Scene, model: ModelConfig) -> HouseModelWorld:
+        """The model world of ``scene`` (a team's where ``robots`` > 1)."""
+        if self.robots == 1:
+            return HouseModelWorld(scene, self.house, self.event_instance, model)
+        from csweep_mj.sim.team_house_model import TeamHouseModelWorld  # it builds on this module
+
+        return TeamHouseModelWorld(
+            scene, self.robots, self.house, self.event_instance, model, self.team_channel
+        )
 
     def details(self, world: HouseModelWorld) -> dict[str, Any]:
         """How the world was built, for the policy metadata."""
@@ -485,6 +525,7 @@ class HouseModelSpec:
 
         extent = world.scene.floor_extent_m
         region = world.scene.cubicle_region_m
+        team = {"robots": self.robots, "team_channel": self.team_channel}
         return {
             "scene": Path(self.scene).name,
             "scene_sha256": file_sha256(self.scene),
@@ -495,4 +536,5 @@ class HouseModelSpec:
             "model": asdict(self.training_model()),
             "cubicle_region_m": [region.x_min_m, region.x_max_m, region.y_min_m, region.y_max_m],
             "eval_poses": [list(p) for p in self.eval_poses],
+            **(team if self.robots > 1 else {}),
         }

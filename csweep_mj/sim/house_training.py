@@ -202,7 +202,8 @@ def check_under_physics(
 ) -> list[PhysicsCheck]:
     """Runs a policy trained in the house model (``spec``, a ``HouseModelSpec``) under physics
     at each of its evaluation poses, for ``duration_s`` from ``seed``'s start, and writes the
-    results into the policy's metadata (``world_details["physics_check"]``).
+    results into the policy's metadata (``world_details["physics_check"]``). A team's policy
+    runs with its team under physics (``TeamHouseWorld``), every robot deciding with it.
 
     Returns:
         One result per evaluation pose.
@@ -213,11 +214,18 @@ def check_under_physics(
     from csweep_mj.agents.dps_max import DpsMaxAgent
     from csweep_mj.core.evaluation import evaluate
     from csweep_mj.sim.house_measures import source_results
+    from csweep_mj.sim.team_house import TeamHouseWorld
 
     policy = load_policy(policy_path)
     checks = []
+    robots = getattr(spec, "robots", 1)
     for pose in spec.eval_poses:
-        world = HouseWorld(load_scene(spec.scene, cubicle_pose=pose), spec.house)
+        scene = load_scene(spec.scene, cubicle_pose=pose, robots=robots)
+        world: HouseWorld = (
+            HouseWorld(scene, spec.house)
+            if robots == 1
+            else TeamHouseWorld(scene, robots, spec.house, team_channel=spec.team_channel)
+        )
         measure = evaluate(
             world, DpsMaxAgent.from_policy(world, policy), seed=seed, steps_s=duration_s
         )

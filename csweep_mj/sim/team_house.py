@@ -33,6 +33,10 @@ reported, and a sound run has none.
 Stop and yield, rather than replanning on every tick, because it is what a ROS navigation stack
 does with a moving obstacle in its local costmap (stop, then recover by replanning), and because
 it keeps each robot's drive the single robot's drive, tick for tick, while the way is clear.
+
+What does not depend on physics (the starts, the team's sightings and credit, the planner that
+sees the other robots, the team channel, the per-robot measures) is ``TeamHouse``, which the
+team in the house model (``csweep_mj.sim.team_house_model``) shares.
 """
 
 from __future__ import annotations
@@ -98,71 +102,61 @@ class AvoidanceConfig:
     min_start_separation_m: float = 1.5
 
 
-class TeamHouseWorld(TeamSeats, HouseWorld):
-    """``n_robots`` robots sweep a house under physics (see the module docstring).
+class TeamHouse(TeamSeats):
+    """What the house's team worlds share, under physics (``TeamHouseWorld``) and in the house
+    model (``csweep_mj.sim.team_house_model``): the starts, the team's sightings and credit, the
+    planner that sees the other robots, the team channel and the per-robot measures. A mixin
+    before the house world's class; the world places the robots (``_place_team``) and says
+    where they stand (``robot_poses``)."""
 
-    Args:
-        scene: a scene loaded with ``robots=n_robots`` (``load_scene``).
-        n_robots: robots, at least 2 (one robot is ``HouseWorld``).
-        config: the house settings (fresh defaults when None).
-        event_instance: seed of drawn sources (scenes without declared sources).
-        team_channel: add the other robots' cells and goals as a last observation channel.
-        avoidance: the avoidance rule's settings (fresh defaults when None).
+    n_robots: int
+    team_channel: bool
+    avoidance: AvoidanceConfig
+    chassis_radius_m: float
+    """The robot's radius seen from above (its widest collision geom about its centre)."""
 
-    Raises:
-        TeamError: fewer than 2 robots, or a scene that does not hold ``n_robots``.
-    """
-
-    def __init__(
-        self,
-        scene: Scene,
-        n_robots: int,
-        config: HouseConfig | None = None,
-        event_instance: int = 0,
-        team_channel: bool = False,
-        avoidance: AvoidanceConfig | None = None,
+    def _init_team(
+        self, n_robots: int, team_channel: bool, avoidance: AvoidanceConfig | None
     ) -> None:
+        """The team's settings, before the house world's ``__init__`` (which reads
+        ``_team_channels``).
+
+        Raises:
+            TeamError: fewer than 2 robots.
+        """
         if n_robots < 2:
             raise TeamError(f"a team needs at least 2 robots, got {n_robots} (1: HouseWorld)")
-        if len(scene.robots) != n_robots:
-            raise TeamError(
-                f"the scene holds {len(scene.robots)} robots, not {n_robots}: load it with "
-                f"robots={n_robots}"
-            )
         self.n_robots = n_robots
         self.team_channel = team_channel
         self._team_channels = int(team_channel)
         self.avoidance = avoidance or AvoidanceConfig()
         self.robot = 0
         """The robot whose decision is due (its observation is the last one returned)."""
-        super().__init__(scene, config, event_instance)
-        model, data = scene.model, scene.data
-        self._robots = scene.robots
-        self._geom_robot = np.full(model.ngeom, -1, dtype=np.int64)
-        """(ngeom,) the robot each geom belongs to (-1: none)."""
-        for k, robot in enumerate(self._robots):
-            self._geom_robot[robot.geom_ids] = k
-        self._floor_geom = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, FLOOR_GEOM)
-        mujoco.mj_forward(model, data)
-        self.chassis_radius_m = _footprint_radius_m(scene, self._robots[0])
-        """The robot's radius seen from above (its widest collision geom about its centre)."""
-        self._tick_s = self._substeps * model.opt.timestep
+
+    @property
+    def _tick_s(self) -> float:
+        """Seconds of one control period."""
+        return self._substeps * self.scene.model.opt.timestep  # type: ignore[attr-defined]
 
     # -- who decides ---------------------------------------------------------------------------
 
+    def robot_poses(self) -> list[tuple[float, float, float]]:
+        """Every robot's planar pose now, in index order."""
+        raise NotImplementedError
+
     def robot_xy_yaw(self) -> tuple[float, float, float]:
         """The deciding robot's planar pose now."""
-        return self._robots[self.robot].pose(self.scene.data)
+        return self.robot_poses()[self.robot]
 
     @property
     def robot_cells(self) -> np.ndarray:
         """(N,) every robot's cell now."""
-        data = self.scene.data
-        return np.array([self.cell_of(*r.pose(data)[:2]) for r in self._robots], dtype=np.int64)
+        return np.array([self.cell_of(*p[:2]) for p in self.robot_poses()], dtype=np.int64)
 
-    def robot_poses(self) -> list[tuple[float, float, float]]:
-        """Every robot's planar pose now, in index order."""
-        return [r.pose(self.scene.data) for r in self._robots]
+    def _place_team(self, starts: list[int], yaws: list[float]) -> None:
+        """Puts the robots at rest on their start cells with their headings (the world's own
+        motion state cleared)."""
+        raise NotImplementedError
 
     # -- Gymnasium API ------------------------------------------------------------------------
 
@@ -189,32 +183,13 @@ class TeamHouseWorld(TeamSeats, HouseWorld):
             starts = [self.cell_of(float(x), float(y)) for x, y in options["start_xy_m"]]
         starts = self._drawn_starts() if starts is None else self._checked_starts(starts)
         yaws = self.np_random.uniform(-math.pi, math.pi, self.n_robots)
-        data, model = self.scene.data, self.scene.model
-        mujoco.mj_resetData(model, data)
-        width = self.grid_shape[1]
-        for robot, cell, yaw in zip(self._robots, starts, yaws, strict=True):
-            robot.place(data, *self.costmap.cell_to_world(*divmod(cell, width)), float(yaw))
-        mujoco.mj_forward(model, data)
+        self._place_team(starts, yaws.tolist())
         n = self.n_robots
         self.robot = 0
         self._due = list(range(n))
         """Robots whose decision is due now, in the order they are asked."""
-        self._drives: list[Drive | None] = [None] * n
-        self._wait_until_s: list[float | None] = [None] * n
-        self._wait_status = ["waited"] * n
-        """How each wait ends: ``"waited"``, or the status of a drive that ended before a tick
-        passed (the robot then waits one tick, ``_finish``)."""
-        self._decided_at_tick = [0] * n
-        self._held_by_lower_s = [0.0] * n
-        self._held = [False] * n
-        """Whether each robot was held back at the last tick (the avoidance rule)."""
         self._statuses = ["reset"] * n
         self._goals = [-1] * n
-        self._last_xys = [r.pose(data)[:2] for r in self._robots]
-        self._velocities = [(0.0, 0.0)] * n
-        """Each robot's velocity over the last tick (m/s, world frame)."""
-        self._touching: set[tuple[int, int]] = set()
-        self._obstacle_touching = [False] * n
         self.robot_detections = [0] * n
         """Events each robot detected since reset."""
         self.robot_distance_m = [0.0] * n
@@ -299,6 +274,160 @@ class TeamHouseWorld(TeamSeats, HouseWorld):
             )
             for generator in self.np_random.spawn(self.n_robots)
         ]
+
+    def _credit(self, found: list[int]) -> None:
+        """Counts each detected event (by its source's cell) for the first robot that saw it."""
+        for cell in found:
+            self.robot_detections[self._seer_of_source[self._source_of_cell[cell]]] += 1
+
+    # -- what the robots see and plan on -------------------------------------------------------
+
+    def _sight(self, second: int) -> dict[int, list[int]]:
+        """Every robot's sighting now (robot by robot); notes, per source in sight, the first
+        robot that sees it."""
+        visits: dict[int, list[int]] = {}
+        self._seer_of_source = {}
+        for k, (x_m, y_m, _) in enumerate(self.robot_poses()):
+            for i in self._sight_at(x_m, y_m).tolist():
+                visits.setdefault(i, [second])
+                self._seer_of_source.setdefault(i, k)
+        return visits
+
+    def _planning_grid(self) -> np.ndarray:
+        """The inflated costmap plus the other robots' footprints.
+
+        A footprint that would cover the deciding robot's own planning cell (the two stand
+        closer than the footprint's radius) shrinks to a cell less than their distance: the
+        robot then plans out along its rim, at right angles to the other, so the avoidance rule
+        does not hold it.
+        """
+        grid = self._inflated.copy()
+        width, res = self.grid_shape[1], self.costmap.resolution_m
+        start_rc = np.array(divmod(self._planning_cell(), width))
+        full_cells = (2 * self.chassis_radius_m + self.avoidance.footprint_margin_m) / res
+        for j, cell in enumerate(self.robot_cells.tolist()):
+            if j == self.robot:
+                continue
+            apart_cells = float(np.hypot(*(start_rc - divmod(cell, width))))
+            radius_cells = min(full_cells, apart_cells - 1.0)
+            if radius_cells >= 1.0:
+                disc = np.zeros(grid.shape)
+                mark_seen(disc, cell, 1.0, sight_disk(radius_cells))
+                grid |= disc > 0
+        return grid
+
+    def _draw_extra_channels(self, obs: np.ndarray) -> None:
+        super()._draw_extra_channels(obs)
+        if self.team_channel:
+            channel = obs[obs.shape[0] - 1]
+            cells = self.robot_cells
+            for j in range(self.n_robots):
+                if j != self.robot:
+                    channel.flat[cells[j]] = 1.0
+                    if self._goals[j] >= 0:
+                        channel.flat[self._goals[j]] = 1.0
+
+    # -- measures ------------------------------------------------------------------------------
+
+    def per_robot(self) -> list[dict[str, Any]]:
+        """Each robot's share of the run so far: detections, distance, decisions, failed drives
+        and obstacle collisions."""
+        return [
+            {
+                "robot": k,
+                "detections": self.robot_detections[k],
+                "distance_m": self.robot_distance_m[k],
+                "decisions": self.robot_decisions[k],
+                "failures": self.robot_failures[k],
+                "collisions": self.robot_collisions[k],
+            }
+            for k in range(self.n_robots)
+        ]
+
+    def _info(self, *args: Any, **kwargs: Any) -> dict[str, Any]:
+        """The house's info (``HouseWorld._info``: every cell the team saw) and who decides now,
+        where every robot stands and where each is heading, and the robot contacts."""
+        info = super()._info(*args, **kwargs)
+        info["robot"] = self.robot
+        info["robot_cells"] = self.robot_cells
+        info["robot_goals"] = np.array(self._goals, dtype=np.int64)
+        info["robot_contacts"] = self.robot_contacts
+        return info
+
+
+class TeamHouseWorld(TeamHouse, HouseWorld):
+    """``n_robots`` robots sweep a house under physics (see the module docstring).
+
+    Args:
+        scene: a scene loaded with ``robots=n_robots`` (``load_scene``).
+        n_robots: robots, at least 2 (one robot is ``HouseWorld``).
+        config: the house settings (fresh defaults when None).
+        event_instance: seed of drawn sources (scenes without declared sources).
+        team_channel: add the other robots' cells and goals as a last observation channel.
+        avoidance: the avoidance rule's settings (fresh defaults when None).
+
+    Raises:
+        TeamError: fewer than 2 robots, or a scene that does not hold ``n_robots``.
+    """
+
+    def __init__(
+        self,
+        scene: Scene,
+        n_robots: int,
+        config: HouseConfig | None = None,
+        event_instance: int = 0,
+        team_channel: bool = False,
+        avoidance: AvoidanceConfig | None = None,
+    ) -> None:
+        self._init_team(n_robots, team_channel, avoidance)
+        if len(scene.robots) != n_robots:
+            raise TeamError(
+                f"the scene holds {len(scene.robots)} robots, not {n_robots}: load it with "
+                f"robots={n_robots}"
+            )
+        super().__init__(scene, config, event_instance)
+        model, data = scene.model, scene.data
+        self._robots = scene.robots
+        self._geom_robot = np.full(model.ngeom, -1, dtype=np.int64)
+        """(ngeom,) the robot each geom belongs to (-1: none)."""
+        for k, robot in enumerate(self._robots):
+            self._geom_robot[robot.geom_ids] = k
+        self._floor_geom = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, FLOOR_GEOM)
+        mujoco.mj_forward(model, data)
+        self.chassis_radius_m = footprint_radius_m(scene, self._robots[0])
+
+    def robot_xy_yaw(self) -> tuple[float, float, float]:
+        """The deciding robot's planar pose now."""
+        return self._robots[self.robot].pose(self.scene.data)
+
+    def robot_poses(self) -> list[tuple[float, float, float]]:
+        """Every robot's planar pose now, in index order."""
+        return [r.pose(self.scene.data) for r in self._robots]
+
+    def _place_team(self, starts: list[int], yaws: list[float]) -> None:
+        """Puts every robot at rest on its start cell, the simulation reset around them, and
+        clears the drives and the avoidance rule's state."""
+        data, model = self.scene.data, self.scene.model
+        mujoco.mj_resetData(model, data)
+        width = self.grid_shape[1]
+        for robot, cell, yaw in zip(self._robots, starts, yaws, strict=True):
+            robot.place(data, *self.costmap.cell_to_world(*divmod(cell, width)), float(yaw))
+        mujoco.mj_forward(model, data)
+        n = self.n_robots
+        self._drives: list[Drive | None] = [None] * n
+        self._wait_until_s: list[float | None] = [None] * n
+        self._wait_status = ["waited"] * n
+        """How each wait ends: ``"waited"``, or the status of a drive that ended before a tick
+        passed (the robot then waits one tick, ``_finish``)."""
+        self._decided_at_tick = [0] * n
+        self._held_by_lower_s = [0.0] * n
+        self._held = [False] * n
+        """Whether each robot was held back at the last tick (the avoidance rule)."""
+        self._last_xys = [r.pose(data)[:2] for r in self._robots]
+        self._velocities = [(0.0, 0.0)] * n
+        """Each robot's velocity over the last tick (m/s, world frame)."""
+        self._touching: set[tuple[int, int]] = set()
+        self._obstacle_touching = [False] * n
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Gives the deciding robot its goal, then runs until a decision is due again."""
@@ -407,11 +536,6 @@ class TeamHouseWorld(TeamSeats, HouseWorld):
             self._credit(found)
             detected.extend(found)
 
-    def _credit(self, found: list[int]) -> None:
-        """Counts each detected event (by its source's cell) for the first robot that saw it."""
-        for cell in found:
-            self.robot_detections[self._seer_of_source[self._source_of_cell[cell]]] += 1
-
     def _start_wait(self, k: int, seconds: float, status: str) -> None:
         """Robot ``k`` stands still ``seconds``; its decision then ends with ``status``."""
         self._robots[k].set_wheel_speeds(self.scene.data, 0.0, 0.0)
@@ -491,84 +615,8 @@ class TeamHouseWorld(TeamSeats, HouseWorld):
                 self.collisions += 1
         self._obstacle_touching = touching
 
-    # -- what the robots see and plan on -------------------------------------------------------
 
-    def _sight(self, second: int) -> dict[int, list[int]]:
-        """Every robot's sighting now (robot by robot); notes, per source in sight, the first
-        robot that sees it."""
-        data = self.scene.data
-        visits: dict[int, list[int]] = {}
-        self._seer_of_source = {}
-        for k, robot in enumerate(self._robots):
-            x_m, y_m, _ = robot.pose(data)
-            for i in self._sight_at(x_m, y_m).tolist():
-                visits.setdefault(i, [second])
-                self._seer_of_source.setdefault(i, k)
-        return visits
-
-    def _planning_grid(self) -> np.ndarray:
-        """The inflated costmap plus the other robots' footprints.
-
-        A footprint that would cover the deciding robot's own planning cell (the two stand
-        closer than the footprint's radius) shrinks to a cell less than their distance: the
-        robot then plans out along its rim, at right angles to the other, so the avoidance rule
-        does not hold it.
-        """
-        grid = self._inflated.copy()
-        width, res = self.grid_shape[1], self.costmap.resolution_m
-        start_rc = np.array(divmod(self._planning_cell(), width))
-        full_cells = (2 * self.chassis_radius_m + self.avoidance.footprint_margin_m) / res
-        for j, cell in enumerate(self.robot_cells.tolist()):
-            if j == self.robot:
-                continue
-            apart_cells = float(np.hypot(*(start_rc - divmod(cell, width))))
-            radius_cells = min(full_cells, apart_cells - 1.0)
-            if radius_cells >= 1.0:
-                disc = np.zeros(grid.shape)
-                mark_seen(disc, cell, 1.0, sight_disk(radius_cells))
-                grid |= disc > 0
-        return grid
-
-    def _draw_extra_channels(self, obs: np.ndarray) -> None:
-        super()._draw_extra_channels(obs)
-        if self.team_channel:
-            channel = obs[obs.shape[0] - 1]
-            cells = self.robot_cells
-            for j in range(self.n_robots):
-                if j != self.robot:
-                    channel.flat[cells[j]] = 1.0
-                    if self._goals[j] >= 0:
-                        channel.flat[self._goals[j]] = 1.0
-
-    # -- measures ------------------------------------------------------------------------------
-
-    def per_robot(self) -> list[dict[str, Any]]:
-        """Each robot's share of the run so far: detections, distance, decisions, failed drives
-        and obstacle collisions."""
-        return [
-            {
-                "robot": k,
-                "detections": self.robot_detections[k],
-                "distance_m": self.robot_distance_m[k],
-                "decisions": self.robot_decisions[k],
-                "failures": self.robot_failures[k],
-                "collisions": self.robot_collisions[k],
-            }
-            for k in range(self.n_robots)
-        ]
-
-    def _info(self, *args: Any, **kwargs: Any) -> dict[str, Any]:
-        """The house's info (``HouseWorld._info``: every cell the team saw) and who decides now,
-        where every robot stands and where each is heading, and the robot contacts."""
-        info = super()._info(*args, **kwargs)
-        info["robot"] = self.robot
-        info["robot_cells"] = self.robot_cells
-        info["robot_goals"] = np.array(self._goals, dtype=np.int64)
-        info["robot_contacts"] = self.robot_contacts
-        return info
-
-
-def _footprint_radius_m(scene: Scene, robot: Any) -> float:
+def footprint_radius_m(scene: Scene, robot: Any) -> float:
     """The radius, about the robot's centre, of the disc holding its collision geoms seen from
     above (after ``mj_forward``)."""
     model, data = scene.model, scene.data
