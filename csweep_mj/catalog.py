@@ -54,6 +54,10 @@ def _policy_line(path: Path) -> str:
         world += f" instance {details.get('instance')}"
     else:
         world = f"{meta.world.world_kind} scene {Path(str(details.get('scene'))).stem}"
+    robots = int(details.get("robots", 1))
+    if robots > 1:
+        team = " --team-channel" if details.get("team_channel") else ""
+        world += f", a team of {robots} (--robots {robots}{team})"
     card = path.with_suffix(".md")
     shown = card.relative_to(REPO_ROOT) if card.is_relative_to(REPO_ROOT) else card
     return f"{world}, {height} x {width} cells; card: {shown if card.is_file() else 'none'}"

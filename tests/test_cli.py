@@ -237,6 +237,9 @@ def test_list_prints_one_line_for_every_shipped_file_of_a_kind(kind, capsys):
     if kind == "policies":
         line = lines[names.index("house/house_dependent")]
         assert "house scene house_default" in line and "house_dependent.md" in line
+        assert "team" not in line
+        team = lines[names.index("grid/periodic_b1_i0_team2")]
+        assert "a team of 2 (--robots 2 --team-channel)" in team
 
 
 def test_a_shipped_name_stands_for_its_file_and_an_existing_path_wins(tmp_path, monkeypatch):
