@@ -4,7 +4,9 @@
 # and copies of the shipped house policy (house/house_dependent, each robot deciding from its
 # own seat), seeds 0 to 2, 1,800 simulated seconds per run, the paper's metrics. Run from the
 # repository root: sh eval/team_house.sh. A run whose JSON exists is skipped, so a cut-off run
-# goes on where it stopped. The table: .venv/bin/python eval/team_house_report.py.
+# goes on where it stopped. Then the two-robot team policy trained in the house model
+# (house/house_dependent_team2, with its team channel) at N = 2 and 3, the same seeds. The
+# table: .venv/bin/python eval/team_house_report.py.
 set -eu
 CSWEEP=.venv/bin/csweep
 OUT=eval/team_house
@@ -23,5 +25,17 @@ for robots in 1 2 3; do
                 > "$OUT/$name.json.tmp"
             mv "$OUT/$name.json.tmp" "$OUT/$name.json"
         done
+    done
+done
+
+for robots in 2 3; do
+    for seed in 0 1 2; do
+        name="dps-team_n${robots}_s${seed}"
+        [ -f "$OUT/$name.json" ] && continue
+        $CSWEEP house eval --scene house_default --agent dps-max \
+            --policy house/house_dependent_team2 --team-channel \
+            --robots "$robots" --seed "$seed" --duration-s 1800 --threads 1 --json \
+            > "$OUT/$name.json.tmp"
+        mv "$OUT/$name.json.tmp" "$OUT/$name.json"
     done
 done

@@ -1,9 +1,10 @@
 """The house half of the team report (issue 31): team DPS and ADT against robots, under physics.
 
 Reads the runs ``sh eval/team_house.sh`` wrote (``eval/team_house/<agent>_n<N>_s<seed>.json``,
-``csweep house eval --json``) and writes ``eval/team_house/team_house.md`` (a row per agent x
-robots: team DPS and ADT as mean +- std over seeds, then each run's failed drives, obstacle
-collisions, contacts between robots, yields and blocks, summed over seeds) and
+``csweep house eval --json``; the agent is the name's first part) and writes
+``eval/team_house/team_house.md`` (a row per agent x robots: team DPS and ADT as mean +- std
+over seeds, then each run's failed drives, obstacle collisions, contacts between robots, yields
+and blocks, summed over seeds) and
 ``team_house_scaling.png`` (team DPS against robots, one line per agent).
 
 Usage (from the repository root)::
@@ -23,8 +24,11 @@ from typing import Any
 from csweep_mj.core.files import atomic_write
 
 FOLDER = Path("eval/team_house")
-AGENTS = ("adt-greedy", "coverage", "dps-max")
-"""In the table's order; dps-max is copies of the shipped house policy, one per robot."""
+AGENTS = ("adt-greedy", "coverage", "dps-max", "dps-team")
+"""In the table's order (the runs' file names start so): dps-max is copies of the shipped
+single-robot house policy, one per robot; dps-team the two-robot policy trained in the house
+model with the team channel."""
+LABELS = {"dps-max": "dps-max copies", "dps-team": "dps-max team (trained for 2)"}
 
 
 def _mean_std(values: list[float]) -> tuple[float, float]:
@@ -36,7 +40,8 @@ def table_rows() -> list[dict[str, Any]]:
     runs: dict[tuple[str, int], list[dict[str, Any]]] = {}
     for path in sorted(FOLDER.glob("*_n*_s*.json")):
         run = json.loads(path.read_text())
-        runs.setdefault((run["agent"], int(run.get("robots", 1))), []).append(run)
+        agent = path.name.split("_n")[0]
+        runs.setdefault((agent, int(run.get("robots", 1))), []).append(run)
     rows = []
     for (agent, robots), found in sorted(runs.items(), key=lambda kv: (AGENTS.index(kv[0][0]),
                                                                        kv[0][1])):
@@ -80,7 +85,7 @@ def figure(rows: list[dict[str, Any]], path: Path) -> None:
     for agent in AGENTS:
         mine = [r for r in rows if r["agent"] == agent]
         if mine:
-            label = "dps-max copies" if agent == "dps-max" else agent
+            label = LABELS.get(agent, agent)
             ax.errorbar([r["robots"] for r in mine], [r["dps"][0] for r in mine],
                         yerr=[r["dps"][1] for r in mine], marker="o", capsize=3, label=label)
     ax.set_title("house_default under physics")
