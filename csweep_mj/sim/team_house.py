@@ -219,6 +219,42 @@ class TeamHouse(TeamSeats):
         self._noises = self._team_noise()
         return obs, info
 
+    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Gives the deciding robot its goal, then runs until a decision is due again."""
+        goal = self._goal_of(action)
+        k = self._due.pop(0)
+        self.robot_decisions[k] += 1
+        start = self._planning_cell()
+        invalid = not self._mask[goal]
+        self._goals[k] = start if invalid else goal
+        self._begin_decision(k, start, goal, invalid)
+        t0 = self.time_s
+        detected: list[int] = []
+        self._sight_cells, self._sight_times_s = [], []
+        while not self._due and self.time_s < self.time_limit_s - TIME_EPS_S:
+            self._run_team(detected)
+        if not self._due:  # the time limit: the deciding robot is the first
+            self._due = [0]
+        self.robot = self._due[0]
+        reward = self._end_decision(len(detected)) if self.time_s > t0 else 0.0
+        self._mask = self._valid_goals()
+        info = self._info(
+            self.time_s - t0, detected, t0, invalid=invalid, status=self._statuses[self.robot]
+        )
+        if self.observer is not None:
+            self.observer.on_step(self, info)
+        return self._observation(), reward, False, self._truncated(), info
+
+    def _begin_decision(self, k: int, start: int, goal: int, invalid: bool) -> None:
+        """Robot ``k`` starts its decision: to drive from its planning cell ``start`` to
+        ``goal``, or (``invalid``, or its own cell) to wait a second."""
+        raise NotImplementedError
+
+    def _run_team(self, detected: list[int]) -> None:
+        """Runs the team on (at least a tick), the detections added to ``detected``, the robots
+        whose decision ends then made due."""
+        raise NotImplementedError
+
     def _drawn_starts(self) -> list[int]:
         """Seeded start cells, one per robot, far enough apart."""
         width, res = self.grid_shape[1], self.costmap.resolution_m
@@ -429,14 +465,8 @@ class TeamHouseWorld(TeamHouse, HouseWorld):
         self._touching: set[tuple[int, int]] = set()
         self._obstacle_touching = [False] * n
 
-    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        """Gives the deciding robot its goal, then runs until a decision is due again."""
-        goal = self._goal_of(action)
-        k = self._due.pop(0)
-        self.robot_decisions[k] += 1
-        start = self._planning_cell()
-        invalid = not self._mask[goal]
-        self._goals[k] = start if invalid else goal
+    def _begin_decision(self, k: int, start: int, goal: int, invalid: bool) -> None:
+        """Robot ``k`` plans to ``goal`` and starts to drive (or waits a second)."""
         self._decided_at_tick[k] = self._ticks
         self._held_by_lower_s[k] = 0.0
         self._drives[k] = None
@@ -454,26 +484,10 @@ class TeamHouseWorld(TeamHouse, HouseWorld):
         if self.observer is not None:
             xy = self.costmap.cell_to_world(*divmod(goal, self.grid_shape[1]))
             self.observer.on_decision(self.time_s, goal, xy, waypoints, robot=k)
-        t0 = self.time_s
-        detected: list[int] = []
-        self._sight_cells, self._sight_times_s = [], []
-        while not self._due and self.time_s < self.time_limit_s - TIME_EPS_S:
-            self._team_tick(detected)
-        if not self._due:  # the time limit: the deciding robot is the first
-            self._due = [0]
-        self.robot = self._due[0]
-        reward = self._end_decision(len(detected)) if self.time_s > t0 else 0.0
-        self._mask = self._valid_goals()
-        info = self._info(
-            self.time_s - t0, detected, t0, invalid=invalid, status=self._statuses[self.robot]
-        )
-        if self.observer is not None:
-            self.observer.on_step(self, info)
-        return self._observation(), reward, False, self._truncated(), info
 
     # -- every robot, one tick -----------------------------------------------------------------
 
-    def _team_tick(self, detected: list[int]) -> None:
+    def _run_team(self, detected: list[int]) -> None:
         """Commands every driving robot (the avoidance rule), runs one control period of physics,
         then checks the drives, the contacts and the once-a-second sightings."""
         data = self.scene.data

@@ -30,7 +30,6 @@ from typing import Any
 
 import numpy as np
 
-from csweep_mj.core.sweep_env import TIME_EPS_S
 from csweep_mj.sim.house_env import HouseConfig, HouseWorld
 from csweep_mj.sim.house_model import HouseModelWorld, KinematicDrive, ModelConfig, PathGeometry
 from csweep_mj.sim.planner import NoPathError
@@ -161,14 +160,9 @@ class TeamHouseModelWorld(TeamHouse, HouseModelWorld):
 
     # -- one robot's decision, then the team until the next is due ------------------------------
 
-    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        """Gives the deciding robot its goal, then runs until a decision is due again."""
-        goal = self._goal_of(action)
-        k = self._due.pop(0)
-        self.robot_decisions[k] += 1
-        start = self._planning_cell()
-        invalid = not self._mask[goal]
-        self._goals[k] = start if invalid else goal
+    def _begin_decision(self, k: int, start: int, goal: int, invalid: bool) -> None:
+        """Robot ``k``'s trip: the kinematic drive to ``goal``, or a second where it stands
+        (a wait, or a goal it cannot reach)."""
         motion = None
         if not invalid and goal != start:
             try:
@@ -177,23 +171,9 @@ class TeamHouseModelWorld(TeamHouse, HouseModelWorld):
                 path = None
             if path is not None and path.lengths_m.size:
                 motion = self._kinematic_drive(path, self._noises[k])
-        if motion is None:  # a wait, or a goal it cannot reach: one second where it stands
+        if motion is None:
             motion = _Standing(self._poses[k], self._ticks_left(round(self._ticks_per_s)))
         self._trips[k] = _Trip(self._ticks, motion)
-        t0 = self.time_s
-        detected: list[int] = []
-        self._sight_cells, self._sight_times_s = [], []
-        while not self._due and self.time_s < self.time_limit_s - TIME_EPS_S:
-            self._run_to_next_end(detected)
-        if not self._due:  # the time limit: the deciding robot is the first
-            self._due = [0]
-        self.robot = self._due[0]
-        reward = self._end_decision(len(detected)) if self.time_s > t0 else 0.0
-        self._mask = self._valid_goals()
-        info = self._info(
-            self.time_s - t0, detected, t0, invalid=invalid, status=self._statuses[self.robot]
-        )
-        return self._observation(), reward, False, self._truncated(), info
 
     def _ticks_left(self, ticks: int) -> int:
         """``ticks``, or fewer where the time limit comes first."""
@@ -201,7 +181,7 @@ class TeamHouseModelWorld(TeamHouse, HouseModelWorld):
             return ticks
         return max(min(ticks, round((self.time_limit_s - self.time_s) * self._ticks_per_s)), 0)
 
-    def _run_to_next_end(self, detected: list[int]) -> None:
+    def _run_team(self, detected: list[int]) -> None:
         """Runs to the end of the next decision to end: every robot seen where its drive puts
         it at each whole second on the way (the events run then), and the robots whose
         decision ends then made due, in index order."""
