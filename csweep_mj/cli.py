@@ -1128,6 +1128,7 @@ def _progress_bar(total: float, unit: str, what: str) -> Any:
 
 
 _MODEL_ONLY_FLAGS = (
+    "init_policy",
     "resolution_m",
     "wheel_noise",
     "stop_prob",
@@ -1243,6 +1244,7 @@ def _train_in_model(args: argparse.Namespace) -> int:
             ("buffer_size", args.buffer_size),
             ("epsilon_decay_steps", args.epsilon_decay_steps),
             ("eval_same_starts", args.eval_same_starts),
+            ("init_policy", None if args.init_policy is None else str(args.init_policy)),
         )
         if value is not None
     }
@@ -2022,6 +2024,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=_non_negative_int,
         default=None,
         help="steps of epsilon's decay from 1 to its end (default 50,000)",
+    )
+    model.add_argument(
+        "--init-policy",
+        type=_shipped("policies"),
+        default=None,
+        help="beyond the paper: start from this policy's weights and rho (a channel it lacks, "
+        "such as the team channel, at zero weight: a team from the single-robot policy)",
     )
     model.add_argument(
         "--eval-same-starts",

@@ -143,18 +143,23 @@ def csweep(*args):
                           text=True, check=False)
 
 
-TRAIN = ["house", "train", "--world", "model", "--scene", str(ROOM), "--robots", "2",
-         "--team-channel", "--resolution-m", "0.4", "--no-wait", "--branches", "1",
-         "--max-steps", "50", "--eval-interval", "50", "--eval-duration-s", "30",
-         "--eval-poses=1,1,0", "--physics-check-s", "30", "--threads", "1"]
+TRAIN = ["house", "train", "--world", "model", "--scene", str(ROOM), "--resolution-m", "0.4",
+         "--no-wait", "--branches", "1", "--max-steps", "50", "--eval-interval", "50",
+         "--eval-duration-s", "30", "--eval-poses=1,1,0", "--physics-check-s", "30",
+         "--threads", "1"]
 
 
 def test_a_team_trained_in_the_model_is_checked_with_its_team_under_physics(tmp_path):
-    out = tmp_path / "team.pt"
-    done = csweep(*TRAIN, "--out", str(out))
+    alone, out = tmp_path / "alone.pt", tmp_path / "team.pt"
+    done = csweep(*TRAIN, "--out", str(alone))
     assert done.returncode == 0, done.stderr
-    details = load_policy(out).metadata.world_details
+    done = csweep(*TRAIN, "--robots", "2", "--team-channel", "--init-policy", str(alone),
+                  "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    metadata = load_policy(out).metadata
+    details = metadata.world_details
     assert details["robots"] == 2 and details["team_channel"] is True
+    assert metadata.world.channels == load_policy(alone).metadata.world.channels + 1
     (check,) = details["physics_check"]
     assert check["decisions"] > 0 and check["pose"] == [1.0, 1.0, 0.0]
     run = csweep("house", "eval", "--scene", str(ROOM), "--agent", "dps-max", "--policy",
@@ -169,6 +174,10 @@ def test_a_team_trained_in_the_model_is_checked_with_its_team_under_physics(tmp_
 @pytest.mark.parametrize("args, fragment", [
     (["--world", "data", "--data", "x.npz", "--robots", "2"], "--robots: for --world model"),
     (["--world", "model", "--scene", str(ROOM), "--team-channel"], "needs a team"),
+    (["--world", "model", "--scene", str(ROOM), "--robots", "2", "--team-channel",
+      "--init-policy", "house/house_dependent"], "--init-policy: policy does not fit"),
+    (["--world", "data", "--data", "x.npz", "--init-policy", "house/house_dependent"],
+     "--init-policy: for --world model"),
 ])
 def test_hostile_team_training_flags_give_one_line_and_exit_2(tmp_path, args, fragment):
     done = csweep("house", "train", "--out", str(tmp_path / "p.pt"), *args)

@@ -67,6 +67,7 @@ from csweep_mj.agents.resume import (
     save_resume_state,
 )
 from csweep_mj.agents.unet import make_network
+from csweep_mj.agents.warm_start import initial_state
 from csweep_mj.core.evaluation import evaluate
 from csweep_mj.core.files import exclusive_lock
 from csweep_mj.core.gridworld import GridWorldSpec
@@ -148,6 +149,9 @@ class RLearningConfig:
             world with ``event_rate_map`` (the house): the weight of that head's loss on each
             state's rate map in line 10's pass (``r_learning``; 0: none). 1 makes its mean
             squared error on maps in [0, 1] about as large as the early TD losses.
+        init_policy: beyond the paper: a policy file the network and rho start from instead of
+            seeded weights ("": none); a world channel the policy lacks starts at zero weight
+            (``csweep_mj.agents.warm_start``: a team trained from the single-robot policy).
     """
 
     world: WorldFactory = field(default_factory=GridWorldSpec)
@@ -181,6 +185,7 @@ class RLearningConfig:
     branches: int = 0
     branch_near_sources: float = 0.0
     aux_weight: float = 0.0
+    init_policy: str = ""
 
     def __post_init__(self) -> None:
         if self.reward not in REWARD_MODES:
@@ -550,9 +555,14 @@ class GroupTrainer:
                 raise RLearningError("instances trained together need the same grid and channels")
         self.grid_shape, self.channels = identity.grid_shape, identity.channels
         self.net = self._make_net(seeds=[c.seed for c in configs])
+        self.rho = torch.zeros(len(configs), device=self.device)
+        if self.config.init_policy:
+            params, rho = initial_state(self.config.init_policy, self.net, self.instances[0].world)
+            with torch.no_grad():
+                self.net.params.copy_(params.to(self.device).expand_as(self.net.params))
+            self.rho.fill_(rho)
         self.target = self.net.params.detach().clone()
         self.optimizer = self._new_optimizer()
-        self.rho = torch.zeros(len(configs), device=self.device)
         self.members = list(self.instances)
         self.step = 0
         self.resume_path = paths[0].with_name(paths[0].name + ".resume")
