@@ -5,7 +5,9 @@ Reads the runs ``sh eval/team_house.sh`` wrote (``eval/team_house/<agent>_n<N>_s
 ``eval/team_house/team_house.md`` (a row per agent x robots: team DPS and ADT as mean +- std
 over seeds, then each run's failed drives, obstacle collisions, contacts between robots, yields
 and blocks, summed over seeds) and
-``team_house_scaling.png`` (team DPS against robots, one line per agent).
+``team_house_scaling.png`` (team DPS against robots, one line per agent), and where
+``eval/team_house/model/`` holds the same runs in the house model, a table of the model's team
+DPS beside physics'.
 
 Usage (from the repository root)::
 
@@ -35,10 +37,10 @@ def _mean_std(values: list[float]) -> tuple[float, float]:
     return statistics.fmean(values), statistics.stdev(values) if len(values) > 1 else 0.0
 
 
-def table_rows() -> list[dict[str, Any]]:
-    """One row per agent x robots found."""
+def table_rows(folder: Path = FOLDER) -> list[dict[str, Any]]:
+    """One row per agent x robots found in ``folder``."""
     runs: dict[tuple[str, int], list[dict[str, Any]]] = {}
-    for path in sorted(FOLDER.glob("*_n*_s*.json")):
+    for path in sorted(folder.glob("*_n*_s*.json")):
         run = json.loads(path.read_text())
         agent = path.name.split("_n")[0]
         runs.setdefault((agent, int(run.get("robots", 1))), []).append(run)
@@ -70,6 +72,21 @@ def markdown(rows: list[dict[str, Any]]) -> str:
             f"| {r['agent']} | {r['robots']} | {r['seeds']} | {r['dps'][0]:.4f} +- "
             f"{r['dps'][1]:.4f} | {r['adt'][0]:.0f} +- {r['adt'][1]:.0f} | {r['failures']} | "
             f"{r['collisions']} | {r['robot_contacts']} | {r['yields']} | {r['blocks']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def model_markdown(physics: list[dict[str, Any]], model: list[dict[str, Any]]) -> str:
+    """The house model against physics: team DPS of the same runs in each."""
+    under = {(r["agent"], r["robots"]): r for r in physics}
+    lines = ["| agent | robots | seeds | team DPS, model | team DPS, physics |"]
+    lines.append("|---|---|---|---|---|")
+    for r in model:
+        p = under.get((r["agent"], r["robots"]))
+        shown = "-" if p is None else f"{p['dps'][0]:.4f} +- {p['dps'][1]:.4f}"
+        lines.append(
+            f"| {r['agent']} | {r['robots']} | {r['seeds']} | {r['dps'][0]:.4f} +- "
+            f"{r['dps'][1]:.4f} | {shown} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -107,6 +124,10 @@ def main() -> int:
         print(f"error: no run under {FOLDER} (run sh eval/team_house.sh first)", file=sys.stderr)
         return 2
     text = markdown(rows)
+    model = table_rows(FOLDER / "model")
+    if model:
+        text += "\nThe same runs in the house model (`--world model`):\n\n"
+        text += model_markdown(rows, model)
     atomic_write(FOLDER / "team_house.md", lambda handle: handle.write(text.encode()))
     figure(rows, FOLDER / "team_house_scaling.png")
     print(text, end="")
