@@ -105,6 +105,8 @@ README_SHORTER = (  # (pattern, replacement): only run lengths change; names and
     (r"--duration-s (1800|600)\b", "--duration-s 20"),
     (r"--duration-s 7200 --move-every-s 600\b", "--duration-s 240 --move-every-s 80"),
     (r"--max-steps 25000\b", "--max-steps 50 --eval-interval 50 --eval-duration-s 20"),
+    (r"--max-steps 2500 --eval-interval 1250\b",
+     "--max-steps 50 --eval-interval 50 --eval-duration-s 20"),
     (r"--instances 0-7\b", "--instances 0 --max-steps 50 --eval-interval 50 --eval-duration-s "
                            "100 --steps 100 --workers 1"),
     (r"--bounds 1-6\b", "--bounds 1"),
@@ -130,7 +132,7 @@ def readme_blocks():
 README_MADE = ("runs/periodic_b1_i0.pt", "runs/periodic_b1_i0.csv", "run.mcap", "run.png",
                "runs/furniture", "runs/empty_room_dependent.pt", "runs/house_model.pt",
                "runs/paper_grid_report/paper_grid.md", "recordings/sample_house.png",
-               "team.mcap", "team.png")
+               "team.mcap", "team.png", "runs/house_team.pt")
 """Files the README's commands make, each checked after the block that names it."""
 
 
