@@ -6,9 +6,7 @@
 # repository root: sh eval/team_house.sh. A run whose JSON exists is skipped, so a cut-off run
 # goes on where it stopped. The same runs of ADT-greedy and the copies in the house model
 # (--world model: robots pass through each other there) go to eval/team_house/model/, to
-# compare the model with physics. Then the two-robot team policy trained in the house model
-# (house/house_dependent_team2, with its team channel) at N = 2 and 3, the same seeds. The
-# table: .venv/bin/python eval/team_house_report.py.
+# compare the model with physics. The table: .venv/bin/python eval/team_house_report.py.
 set -eu
 CSWEEP=.venv/bin/csweep
 OUT=eval/team_house
@@ -27,18 +25,6 @@ for robots in 1 2 3; do
                 > "$OUT/$name.json.tmp"
             mv "$OUT/$name.json.tmp" "$OUT/$name.json"
         done
-    done
-done
-
-for robots in 2 3; do
-    for seed in 0 1 2; do
-        name="dps-team_n${robots}_s${seed}"
-        [ -f "$OUT/$name.json" ] && continue
-        $CSWEEP house eval --scene house_default --agent dps-max \
-            --policy house/house_dependent_team2 --team-channel \
-            --robots "$robots" --seed "$seed" --duration-s 1800 --threads 1 --json \
-            > "$OUT/$name.json.tmp"
-        mv "$OUT/$name.json.tmp" "$OUT/$name.json"
     done
 done
 

@@ -26,11 +26,10 @@ from typing import Any
 from csweep_mj.core.files import atomic_write
 
 FOLDER = Path("eval/team_house")
-AGENTS = ("adt-greedy", "coverage", "dps-max", "dps-team")
+AGENTS = ("adt-greedy", "coverage", "dps-max")
 """In the table's order (the runs' file names start so): dps-max is copies of the shipped
-single-robot house policy, one per robot; dps-team the two-robot policy trained in the house
-model with the team channel."""
-LABELS = {"dps-max": "dps-max copies", "dps-team": "dps-max team (trained for 2)"}
+single-robot house policy, one per robot."""
+LABELS = {"dps-max": "dps-max copies"}
 
 
 def _mean_std(values: list[float]) -> tuple[float, float]:
