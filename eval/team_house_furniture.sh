@@ -7,7 +7,8 @@
 # not depend on it).
 set -eu
 CSWEEP=.venv/bin/csweep
-$CSWEEP house furniture --scene house_default --policy house/house_dependent \
+$CSWEEP house furniture --scene assets/scenes/house_default.xml \
+    --policy policies/house/house_dependent.pt \
     "--poses=-7.5,7.5,0;-11,11,0;-4,4,180;-11,4,-90;-4,11,90" --agents dps-max --robots 2 \
     --seeds 0,1,2 --duration-s 1200 --warmup-s 0 --wheel-noise 0.1 --stop-prob 0.05 --force \
     --workers "${WORKERS:-1}" --out-dir eval/house_furniture/house_dependent_copies2
