@@ -667,11 +667,15 @@ class HouseWorld(SweepEnv):
         A spawned generator leaves ``np_random``'s own stream (the events') untouched, and noise
         that is off spawns nothing.
         """
-        cfg = self.config
-        if not cfg.actuator_noise:
+        if not self.config.actuator_noise:
             return None
+        return self._noise_from(self.np_random.spawn(1)[0])
+
+    def _noise_from(self, generator: np.random.Generator) -> ActuatorNoise:
+        """A robot's drive noise, as the settings ask for it, drawn from ``generator``."""
+        cfg = self.config
         return ActuatorNoise(
-            self.np_random.spawn(1)[0],
+            generator,
             wheel_speed_noise=cfg.wheel_speed_noise,
             correlation_s=cfg.wheel_noise_correlation_s,
             control_period_s=self._substeps * self.scene.model.opt.timestep,

@@ -297,19 +297,9 @@ class TeamHouse(TeamSeats):
 
     def _team_noise(self) -> list[ActuatorNoise | None]:
         """Each robot's drive noise (None when off), from generators spawned off ``np_random``."""
-        cfg = self.config
-        if not cfg.actuator_noise:
+        if not self.config.actuator_noise:
             return [None] * self.n_robots
-        return [
-            ActuatorNoise(
-                generator,
-                wheel_speed_noise=cfg.wheel_speed_noise,
-                correlation_s=cfg.wheel_noise_correlation_s,
-                control_period_s=self._tick_s,
-                stop_prob=cfg.stop_midway_prob,
-            )
-            for generator in self.np_random.spawn(self.n_robots)
-        ]
+        return [self._noise_from(g) for g in self.np_random.spawn(self.n_robots)]
 
     def _credit(self, found: list[int]) -> None:
         """Counts each detected event (by its source's cell) for the first robot that saw it."""
