@@ -415,13 +415,16 @@ class HouseModelWorld(HouseWorld):
             duration_s *= 1.0 + max(-spread * noise.drive_error(), -0.5)
         tps = self._ticks_per_s
         ticks = max(1, math.ceil(duration_s * tps - 1e-9))
-        left = ticks
-        if math.isfinite(self.time_limit_s):
-            left = round((self.time_limit_s - self.time_s) * tps)
         status = "arrived" if stop_remaining_m is None else "stopped"
-        if left < ticks:
-            ticks, status = max(left, 0), "time-limit"
+        if self._ticks_left(ticks) < ticks:
+            ticks, status = self._ticks_left(ticks), "time-limit"
         return KinematicDrive(path, arc, ticks, status, covered_m, covered_m / (duration_s * tps))
+
+    def _ticks_left(self, ticks: int) -> int:
+        """``ticks``, or fewer where the time limit comes first."""
+        if not math.isfinite(self.time_limit_s):
+            return ticks
+        return max(min(ticks, round((self.time_limit_s - self.time_s) * self._ticks_per_s)), 0)
 
     def _wait(self, seconds: float, detected: list[int]) -> str:
         end = min(self.time_s + seconds, self.time_limit_s)

@@ -24,7 +24,6 @@ Branching (``snapshot``/``restore``) saves the team's state with the model's.
 from __future__ import annotations
 
 import copy
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -136,8 +135,6 @@ class TeamHouseModelWorld(TeamHouse, HouseModelWorld):
             (*self.costmap.cell_to_world(*divmod(cell, width)), float(yaw))
             for cell, yaw in zip(starts, yaws, strict=True)
         ]
-        self._pose = self._poses[0]
-        self._last_xy = self._pose[:2]
         self._trips: list[_Trip | None] = [None] * self.n_robots
 
     def reset(
@@ -175,12 +172,6 @@ class TeamHouseModelWorld(TeamHouse, HouseModelWorld):
             motion = _Standing(self._poses[k], self._ticks_left(round(self._ticks_per_s)))
         self._trips[k] = _Trip(self._ticks, motion)
 
-    def _ticks_left(self, ticks: int) -> int:
-        """``ticks``, or fewer where the time limit comes first."""
-        if not math.isfinite(self.time_limit_s):
-            return ticks
-        return max(min(ticks, round((self.time_limit_s - self.time_s) * self._ticks_per_s)), 0)
-
     def _run_team(self, detected: list[int]) -> None:
         """Runs to the end of the next decision to end: every robot seen where its drive puts
         it at each whole second on the way (the events run then), and the robots whose
@@ -190,11 +181,9 @@ class TeamHouseModelWorld(TeamHouse, HouseModelWorld):
         tps = self._ticks_per_s
         for second in range(self._ticks // tps + 1, end // tps + 1):
             self._move_to(second * tps)
-            if second > self._event_second:
-                self._event_second = second
-                found = self.events.advance_visits(self._sight(second), second)
-                self._credit(found)
-                detected.extend(found)
+            before = len(detected)
+            self._sight_if_due(detected)
+            self._credit(detected[before:])
         self._move_to(end)
         for k, trip in enumerate(self._trips):
             if trip is not None and trip.end_tick == end:
@@ -214,7 +203,6 @@ class TeamHouseModelWorld(TeamHouse, HouseModelWorld):
             pose if trip is None else trip.pose_at_tick(tick)
             for pose, trip in zip(self._poses, self._trips, strict=True)
         ]
-        self._pose = self._poses[0]
 
     # -- branching ------------------------------------------------------------------------------
 
