@@ -36,10 +36,10 @@ from csweep_mj.record.live import LiveView
 from csweep_mj.sim.house_agents import make_house_agent
 from csweep_mj.sim.house_env import HouseConfig, HouseWorld
 from csweep_mj.sim.house_measures import GoalTally, run_fields
-from csweep_mj.sim.house_model import CubicleDraws, HouseModelWorld, ModelConfig
+from csweep_mj.sim.house_model import CubicleDraws, ModelConfig
 from csweep_mj.sim.scene import Scene, load_scene
-from csweep_mj.sim.team_house import TeamHouseWorld
-from csweep_mj.sim.team_house_model import TeamHouseModelWorld
+from csweep_mj.sim.team_house import physics_world
+from csweep_mj.sim.team_house_model import model_world
 
 Pose = tuple[float, float, float]
 """A cubicle pose ``(x_m, y_m, yaw_rad)``."""
@@ -115,15 +115,11 @@ def make_house_world(
     Raises:
         FurnitureError: an unknown kind.
     """
-    fixed = ModelConfig(cubicle=CubicleDraws(randomize=False))
-    if robots > 1 and kind == "physics":
-        return TeamHouseWorld(scene, robots, house, event_instance=seed, team_channel=team_channel)
-    if robots > 1 and kind == "model":
-        return TeamHouseModelWorld(scene, robots, house, seed, fixed, team_channel=team_channel)
     if kind == "physics":
-        return HouseWorld(scene, house, event_instance=seed)
+        return physics_world(scene, house, seed, robots, team_channel)
     if kind == "model":
-        return HouseModelWorld(scene, house, seed, fixed)
+        fixed = ModelConfig(cubicle=CubicleDraws(randomize=False))
+        return model_world(scene, house, seed, fixed, robots, team_channel)
     raise FurnitureError(f"unknown world {kind!r} (choose {', '.join(WORLDS)})")
 
 

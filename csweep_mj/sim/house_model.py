@@ -514,12 +514,10 @@ class HouseModelSpec:
 
     def _world(self, scene: Scene, model: ModelConfig) -> HouseModelWorld:
         """The model world of ``scene`` (a team's where ``robots`` > 1)."""
-        if self.robots == 1:
-            return HouseModelWorld(scene, self.house, self.event_instance, model)
-        from csweep_mj.sim.team_house_model import TeamHouseModelWorld  # it builds on this module
+        from csweep_mj.sim.team_house_model import model_world  # it builds on this module
 
-        return TeamHouseModelWorld(
-            scene, self.robots, self.house, self.event_instance, model, self.team_channel
+        return model_world(
+            scene, self.house, self.event_instance, model, self.robots, self.team_channel
         )
 
     def details(self, world: HouseModelWorld) -> dict[str, Any]:

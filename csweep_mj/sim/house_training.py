@@ -214,18 +214,13 @@ def check_under_physics(
     from csweep_mj.agents.dps_max import DpsMaxAgent
     from csweep_mj.core.evaluation import evaluate
     from csweep_mj.sim.house_measures import source_results
-    from csweep_mj.sim.team_house import TeamHouseWorld
+    from csweep_mj.sim.team_house import physics_world
 
     policy = load_policy(policy_path)
     checks = []
-    robots = getattr(spec, "robots", 1)
     for pose in spec.eval_poses:
-        scene = load_scene(spec.scene, cubicle_pose=pose, robots=robots)
-        world: HouseWorld = (
-            HouseWorld(scene, spec.house)
-            if robots == 1
-            else TeamHouseWorld(scene, robots, spec.house, team_channel=spec.team_channel)
-        )
+        scene = load_scene(spec.scene, cubicle_pose=pose, robots=spec.robots)
+        world = physics_world(scene, spec.house, 0, spec.robots, spec.team_channel)
         measure = evaluate(
             world, DpsMaxAgent.from_policy(world, policy), seed=seed, steps_s=duration_s
         )

@@ -620,6 +620,16 @@ class TeamHouseWorld(TeamHouse, HouseWorld):
         self._obstacle_touching = touching
 
 
+def physics_world(
+    scene: Scene, house: HouseConfig, event_instance: int, robots: int, team_channel: bool
+) -> HouseWorld:
+    """The house under physics for ``robots`` robots: ``HouseWorld`` for one, else a
+    ``TeamHouseWorld`` (``scene`` loaded with as many)."""
+    if robots == 1:
+        return HouseWorld(scene, house, event_instance=event_instance)
+    return TeamHouseWorld(scene, robots, house, event_instance, team_channel=team_channel)
+
+
 def footprint_radius_m(scene: Scene, robot: Any) -> float:
     """The radius, about the robot's centre, of the disc holding its collision geoms seen from
     above (after ``mj_forward``)."""

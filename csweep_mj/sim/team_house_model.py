@@ -135,6 +135,7 @@ class TeamHouseModelWorld(TeamHouse, HouseModelWorld):
             (*self.costmap.cell_to_world(*divmod(cell, width)), float(yaw))
             for cell, yaw in zip(starts, yaws, strict=True)
         ]
+        self._last_xy = self._poses[0][:2]  # part of the model's snapshot
         self._trips: list[_Trip | None] = [None] * self.n_robots
 
     def reset(
@@ -216,3 +217,18 @@ class TeamHouseModelWorld(TeamHouse, HouseModelWorld):
         super().restore(model_state)
         for name, value in copy.deepcopy(team_state).items():
             setattr(self, name, value)
+
+
+def model_world(
+    scene: Scene,
+    house: HouseConfig,
+    event_instance: int,
+    model: ModelConfig,
+    robots: int,
+    team_channel: bool,
+) -> HouseModelWorld:
+    """The house model for ``robots`` robots: ``HouseModelWorld`` for one, else a
+    ``TeamHouseModelWorld``."""
+    if robots == 1:
+        return HouseModelWorld(scene, house, event_instance, model)
+    return TeamHouseModelWorld(scene, robots, house, event_instance, model, team_channel)
