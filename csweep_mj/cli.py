@@ -220,6 +220,18 @@ def _add_team_args(p: argparse.ArgumentParser, module: str) -> None:
     )
 
 
+def _add_team_transitions_arg(p: Any) -> None:
+    """``--team-transitions`` on a parser or argument group."""
+    p.add_argument(
+        "--team-transitions",
+        choices=["joint", "own"],
+        default=None,
+        help="a team's stored transitions: joint (the paper's, one team decision to the next) "
+        "or own (beyond the paper: each robot's decision to its own next, with the detections "
+        "credited to it; needs --reward smdp-rate and no branches)",
+    )
+
+
 def _grid_spec(args: argparse.Namespace, instance: int | None = None) -> Any:
     """The gridworld recipe (``GridWorldSpec``) the flags describe, for ``instance`` when given."""
     from csweep_mj.core.gridworld import GridWorldConfig, GridWorldSpec
@@ -498,6 +510,7 @@ def _cmd_grid_train(args: argparse.Namespace) -> int:
                 ("eval_interval_steps", args.eval_interval),
                 ("patience", args.patience),
                 ("threads", args.threads),
+                ("team_transitions", args.team_transitions),
             )
             if value is not None
         }
@@ -1129,6 +1142,7 @@ def _progress_bar(total: float, unit: str, what: str) -> Any:
 
 _MODEL_ONLY_FLAGS = (
     "init_policy",
+    "team_transitions",
     "resolution_m",
     "wheel_noise",
     "stop_prob",
@@ -1152,6 +1166,8 @@ def _cmd_house_train(args: argparse.Namespace) -> int:
     _check_policy_path(args.out)
     if args.team_channel and args.robots == 1:
         raise UsageError("--team-channel needs a team (--robots 2 or more)")
+    if args.team_transitions == "own" and args.robots == 1:
+        raise UsageError("--team-transitions own needs a team (--robots 2 or more)")
     if args.world == "model":
         given = [f for f in _DATA_ONLY_FLAGS if getattr(args, f) not in (None, 0, 0.0)]
         given += [f for f in ("relabel_every_s", "relabel_horizon_s") if getattr(args, f)]
@@ -1245,6 +1261,7 @@ def _train_in_model(args: argparse.Namespace) -> int:
             ("epsilon_decay_steps", args.epsilon_decay_steps),
             ("eval_same_starts", args.eval_same_starts),
             ("init_policy", None if args.init_policy is None else str(args.init_policy)),
+            ("team_transitions", args.team_transitions),
         )
         if value is not None
     }
@@ -1848,6 +1865,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--threads", type=_positive_int, default=None, help="CPU threads (default 2; same weights)"
     )
     tr.add_argument("--device", default="cpu", help="cpu or cuda")
+    _add_team_transitions_arg(tr)
     _add_force_arg(tr)
     tr.set_defaults(func=_cmd_grid_train)
 
@@ -2032,6 +2050,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="beyond the paper: start from this policy's weights and rho (a channel it lacks, "
         "such as the team channel, at zero weight: a team from the single-robot policy)",
     )
+    _add_team_transitions_arg(model)
     model.add_argument(
         "--eval-same-starts",
         action="store_const",

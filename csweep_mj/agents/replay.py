@@ -402,8 +402,30 @@ class ReplayBuffer:
         if self._current < 0:
             raise RLearningError("ReplayBuffer.add before begin: no current state")
         next_id = self._store_obs(next_obs, next_free, next_rate_map)
+        self.add_between(self._current, next_id, action, reward, detections, duration_s)
+        return next_id
+
+    def add_state(
+        self, obs: np.ndarray, free: np.ndarray, rate_map: np.ndarray | None = None
+    ) -> int:
+        """Stores a state for ``add_between`` (no transition yet) and returns its id."""
+        return self._store_obs(obs, free, rate_map)
+
+    def add_between(
+        self,
+        obs_id: int,
+        next_id: int,
+        action: int,
+        reward: float,
+        detections: float,
+        duration_s: float,
+    ) -> None:
+        """Stores the transition from stored state ``obs_id`` by ``action`` to stored state
+        ``next_id``, which need not follow it (beyond the paper: a team robot's transition from
+        its decision to its next, ``csweep_mj.agents.own_transitions``). The states' ring must
+        hold every state a kept transition names (``own_transitions.obs_capacity``)."""
         slot = self._n_transitions % self.capacity
-        self._obs_id[slot] = self._current
+        self._obs_id[slot] = obs_id
         self._next_id[slot] = next_id
         self._action[slot] = action
         self._reward[slot] = reward
@@ -411,7 +433,6 @@ class ReplayBuffer:
         self._duration[slot] = duration_s
         self._n_transitions += 1
         self._tail = max(self._tail, self._n_transitions - self.capacity)
-        return next_id
 
     def _store_obs(
         self, obs: np.ndarray, free: np.ndarray, rate_map: np.ndarray | None = None

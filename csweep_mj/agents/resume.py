@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -104,6 +104,18 @@ class ResumeState:
 def config_text(config: Any) -> str:
     """A trainer config (a dataclass) as the resume file records it."""
     return json.dumps(asdict(config), sort_keys=True)
+
+
+def same_config(recorded: str, config: Any) -> bool:
+    """Whether ``config_text`` output ``recorded`` was written for ``config``: a setting the
+    record lacks (added to the trainer after it was written) must be at its default."""
+    was, now = json.loads(recorded), json.loads(config_text(config))
+    for f in fields(config):
+        if f.name not in was and f.name in now and f.default is not MISSING:
+            if now[f.name] != json.loads(json.dumps(f.default)):
+                return False
+            del now[f.name]
+    return was == now
 
 
 def save_resume_state(
@@ -198,7 +210,7 @@ def load_resume_state(
     try:
         records = state["instances"]
         if len(records) != len(policy_paths) or any(
-            r["policy_path"] != str(policy_path) or r["config"] != config_text(config)
+            r["policy_path"] != str(policy_path) or not same_config(r["config"], config)
             for r, policy_path, config in zip(records, policy_paths, configs, strict=False)
         ):
             raise RLearningError(

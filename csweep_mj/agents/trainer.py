@@ -43,6 +43,7 @@ import torch
 from torch import Tensor
 
 from csweep_mj import __version__
+from csweep_mj.agents import own_transitions
 from csweep_mj.agents.checkpoint import (
     PolicyMetadata,
     WorldIdentity,
@@ -75,6 +76,9 @@ from csweep_mj.core.world import WorldFactory
 
 # Independent random streams of one instance, keyed by its seed and one of these tags.
 _TRAIN_STREAM, _SEGMENT_STREAM, _EVAL_STREAM = 0x7A1, 0x5E6, 0xE7A
+
+TEAM_TRANSITIONS: tuple[str, ...] = ("joint", "own")
+"""What a team's stored transition spans (``RLearningConfig.team_transitions``)."""
 
 
 # -- configuration --------------------------------------------------------------------------------
@@ -152,6 +156,10 @@ class RLearningConfig:
         init_policy: beyond the paper: a policy file the network and rho start from instead of
             seeded weights ("": none); a world channel the policy lacks starts at zero weight
             (``csweep_mj.agents.warm_start``: a team trained from the single-robot policy).
+        team_transitions: in a team world, what a stored transition spans: "joint" (Algorithm
+            1's, one team decision to the next, whoever takes it) or, beyond the paper, "own"
+            (each robot's decision to its own next, with the detections credited to it; the
+            smdp-rate reward, no branches; ``csweep_mj.agents.own_transitions``).
     """
 
     world: WorldFactory = field(default_factory=GridWorldSpec)
@@ -186,6 +194,7 @@ class RLearningConfig:
     branch_near_sources: float = 0.0
     aux_weight: float = 0.0
     init_policy: str = ""
+    team_transitions: str = "joint"
 
     def __post_init__(self) -> None:
         if self.reward not in REWARD_MODES:
@@ -226,6 +235,15 @@ class RLearningConfig:
             )
         if self.branch_near_sources > 0 and self.branches == 0:
             raise RLearningError("branch_near_sources needs branches")
+        if self.team_transitions not in TEAM_TRANSITIONS:
+            raise RLearningError(
+                f"unknown team transitions {self.team_transitions!r} (choose "
+                f"{', '.join(TEAM_TRANSITIONS)})"
+            )
+        if self.team_transitions == "own" and (self.reward != "smdp-rate" or self.branches):
+            raise RLearningError(
+                "a robot's own transitions need the smdp-rate reward and no branches"
+            )
         if not self.aux_weight >= 0:
             raise RLearningError(f"aux_weight must be >= 0, got {self.aux_weight}")
         if self.aux_weight > 0 and self.network != "unet-aux":
@@ -346,14 +364,28 @@ class _Instance:
         if config.branches and not hasattr(self.world, "snapshot"):
             raise RLearningError(f"a {type(self.world).__name__} cannot branch (no snapshot)")
         self.rng = np.random.default_rng([config.seed, _TRAIN_STREAM])
+        n_robots = getattr(self.world, "n_robots", 1)
+        if config.team_transitions == "own" and n_robots < 2:
+            raise RLearningError("a robot's own transitions need a team (2 robots or more)")
         resets = config.buffer_size // ((1 + config.branches) * config.decisions_per_reset)
         self.buffer = ReplayBuffer(
             config.buffer_size,
             self.identity.grid_shape,
             self.identity.channels,
-            obs_capacity=config.buffer_size + resets + 2,
+            obs_capacity=(
+                own_transitions.obs_capacity(
+                    config.buffer_size, config.decisions_per_reset, n_robots
+                )
+                if config.team_transitions == "own"
+                else config.buffer_size + resets + 2
+            ),
             dtype=REPLAY_DTYPES[config.replay_dtype],
             rate_maps=config.aux_weight > 0,
+        )
+        self.own = (
+            own_transitions.OwnTransitions(self.buffer)
+            if config.team_transitions == "own"
+            else None
         )
         uses_rates = config.aux_weight > 0 or config.branch_near_sources > 0
         if uses_rates and not hasattr(self.world, "event_rate_map"):
@@ -380,7 +412,10 @@ class _Instance:
         else:
             start = int(self.free_cells[self.rng.integers(self.free_cells.size)])
             self.obs, self.info = self.world.reset(seed=seed, options={"start_cell": start})
-        self.buffer.begin(self.obs, self.info["action_mask"], self.rate_map())
+        if self.own is not None:
+            self.own.begin(self.obs, self.info, self.rate_map())
+        else:
+            self.buffer.begin(self.obs, self.info["action_mask"], self.rate_map())
         self.segments += 1
         self.segment_step = 0
 
@@ -394,8 +429,13 @@ class _Instance:
             action = int(valid[self.rng.integers(valid.size)])
         else:
             action = greedy_action
+        if self.own is not None:
+            self.own.decided(action)
         obs, reward, _, _, info = self.world.step(action)
-        self.store(self.buffer.add, action, reward, obs, info)
+        if self.own is not None:
+            self.own.stepped(obs, info, self.rate_map())
+        else:
+            self.store(self.buffer.add, action, reward, obs, info)
         self.obs, self.info = obs, info
         self.segment_step += 1
         if self.segment_step == self.config.decisions_per_reset:

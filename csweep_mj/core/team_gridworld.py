@@ -271,9 +271,11 @@ class TeamGridWorld(TeamSeats, GridBase):
 
     def _info(self, *args: Any) -> dict[str, Any]:
         """The grid's info (``GridBase._info``: every cell the team saw) and who decides now,
-        where every robot stands and where each is heading."""
+        where every robot stands and where each is heading, and the events credited to each
+        since reset."""
         info = super()._info(*args)
         info["robot"] = self.robot
         info["robot_cells"] = self.robot_cells
         info["robot_goals"] = np.array(self._goals, dtype=np.int64)
+        info["robot_detections"] = np.array(self.robot_detections, dtype=np.int64)
         return info

@@ -216,6 +216,7 @@ class TeamHouse(TeamSeats):
         for i, location in enumerate(self.locations):
             self._source_of_cell.setdefault(location.cell, i)
         self._credit(info["detected_cells"].tolist())
+        info["robot_detections"] = np.array(self.robot_detections, dtype=np.int64)
         self._noises = self._team_noise()
         return obs, info
 
@@ -372,11 +373,13 @@ class TeamHouse(TeamSeats):
 
     def _info(self, *args: Any, **kwargs: Any) -> dict[str, Any]:
         """The house's info (``HouseWorld._info``: every cell the team saw) and who decides now,
-        where every robot stands and where each is heading, and the robot contacts."""
+        where every robot stands and where each is heading, the events credited to each since
+        reset, and the robot contacts."""
         info = super()._info(*args, **kwargs)
         info["robot"] = self.robot
         info["robot_cells"] = self.robot_cells
         info["robot_goals"] = np.array(self._goals, dtype=np.int64)
+        info["robot_detections"] = np.array(self.robot_detections, dtype=np.int64)
         info["robot_contacts"] = self.robot_contacts
         return info
 
