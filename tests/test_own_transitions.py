@@ -1,6 +1,7 @@
 """A team robot's own transitions (``csweep_mj.agents.own_transitions``, beyond the paper): each
 robot's decision to its own next, with its own detections, in a buffer that keeps their states."""
 
+import itertools
 import json
 import subprocess
 import sys
@@ -60,7 +61,7 @@ def test_each_robot_s_transition_runs_from_its_decision_to_its_next_with_its_own
     expected = set()
     for k in range(3):
         mine = [s for s in range(301) if deciders[s] == k]
-        for a, b in zip(mine, mine[1:]):
+        for a, b in itertools.pairwise(mine):
             found = int(credited[b][k] - credited[a][k])
             expected.add((a, b, actions[a], float(found), float(np.float32(clock[b] - clock[a]))))
     assert set(stored(buffer)) == expected
