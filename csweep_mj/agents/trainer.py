@@ -365,7 +365,8 @@ class _Instance:
             raise RLearningError(f"a {type(self.world).__name__} cannot branch (no snapshot)")
         self.rng = np.random.default_rng([config.seed, _TRAIN_STREAM])
         n_robots = getattr(self.world, "n_robots", 1)
-        if config.team_transitions == "own" and n_robots < 2:
+        own = config.team_transitions == "own"
+        if own and n_robots < 2:
             raise RLearningError("a robot's own transitions need a team (2 robots or more)")
         resets = config.buffer_size // ((1 + config.branches) * config.decisions_per_reset)
         self.buffer = ReplayBuffer(
@@ -376,17 +377,13 @@ class _Instance:
                 own_transitions.obs_capacity(
                     config.buffer_size, config.decisions_per_reset, n_robots
                 )
-                if config.team_transitions == "own"
+                if own
                 else config.buffer_size + resets + 2
             ),
             dtype=REPLAY_DTYPES[config.replay_dtype],
             rate_maps=config.aux_weight > 0,
         )
-        self.own = (
-            own_transitions.OwnTransitions(self.buffer)
-            if config.team_transitions == "own"
-            else None
-        )
+        self.own = own_transitions.OwnTransitions(self.buffer) if own else None
         uses_rates = config.aux_weight > 0 or config.branch_near_sources > 0
         if uses_rates and not hasattr(self.world, "event_rate_map"):
             raise RLearningError(f"a {type(self.world).__name__} has no event_rate_map")

@@ -416,8 +416,9 @@ class HouseModelWorld(HouseWorld):
         tps = self._ticks_per_s
         ticks = max(1, math.ceil(duration_s * tps - 1e-9))
         status = "arrived" if stop_remaining_m is None else "stopped"
-        if self._ticks_left(ticks) < ticks:
-            ticks, status = self._ticks_left(ticks), "time-limit"
+        left = self._ticks_left(ticks)
+        if left < ticks:
+            ticks, status = left, "time-limit"
         return KinematicDrive(path, arc, ticks, status, covered_m, covered_m / (duration_s * tps))
 
     def _ticks_left(self, ticks: int) -> int:
