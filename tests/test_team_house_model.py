@@ -183,3 +183,24 @@ def test_hostile_team_training_flags_give_one_line_and_exit_2(tmp_path, args, fr
     done = csweep("house", "train", "--out", str(tmp_path / "p.pt"), *args)
     assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
     assert fragment in done.stderr and not (tmp_path / "p.pt").exists()
+
+
+@pytest.mark.parametrize("robots", [1, 2])
+def test_the_physics_world_of_a_model_spec_has_the_models_drawn_sources(robots):
+    """A scene without sources draws them from the spec's event instance in both worlds (the
+    physics check runs a policy where its training's sources were)."""
+    room = str(Path(__file__).parents[1] / "assets" / "scenes" / "house_cubicle_a.xml")
+    house = HouseConfig(costmap=CostmapConfig(resolution_m=0.5))
+    pose = (-7.5, 7.5, 0.0)
+    spec = HouseModelSpec(scene=room, house=house, eval_poses=(pose,), event_instance=5,
+                          robots=robots)
+    (model,) = spec.make_eval_worlds()
+    physics = spec.physics_world(pose)
+    model.reset(seed=0)
+    physics.reset(seed=0)
+    np.testing.assert_array_equal(physics.source_positions_m, model.source_positions_m)
+    assert getattr(physics, "n_robots", 1) == robots
+    other = HouseModelSpec(scene=room, house=house, eval_poses=(pose,), robots=robots)
+    elsewhere = other.physics_world(pose)
+    elsewhere.reset(seed=0)
+    assert not np.array_equal(elsewhere.source_positions_m, physics.source_positions_m)

@@ -513,6 +513,14 @@ class HouseModelSpec:
             for pose in self.eval_poses
         ]
 
+    def physics_world(self, pose: Pose) -> HouseWorld:
+        """The physics world the model stands for, the cubicle at ``pose``: the same scene,
+        settings, sources (the scene's own, or those ``event_instance`` draws) and team."""
+        from csweep_mj.sim.team_house import physics_world  # it builds on this module
+
+        scene = load_scene(self.scene, cubicle_pose=Pose2D(*pose), robots=self.robots)
+        return physics_world(scene, self.house, self.event_instance, self.robots, self.team_channel)
+
     def _world(self, scene: Scene, model: ModelConfig) -> HouseModelWorld:
         """The model world of ``scene`` (a team's where ``robots`` > 1)."""
         from csweep_mj.sim.team_house_model import model_world  # it builds on this module

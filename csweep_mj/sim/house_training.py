@@ -201,7 +201,8 @@ def check_under_physics(
     policy_path: str | Path, spec: Any, duration_s: float, seed: int = 0
 ) -> list[PhysicsCheck]:
     """Runs a policy trained in the house model (``spec``, a ``HouseModelSpec``) under physics
-    at each of its evaluation poses, for ``duration_s`` from ``seed``'s start, and writes the
+    at each of its evaluation poses (with the spec's sources: a scene's own, or those its
+    ``event_instance`` draws), for ``duration_s`` from ``seed``'s start, and writes the
     results into the policy's metadata (``world_details["physics_check"]``). A team's policy
     runs with its team under physics (``TeamHouseWorld``), every robot deciding with it.
 
@@ -214,13 +215,11 @@ def check_under_physics(
     from csweep_mj.agents.dps_max import DpsMaxAgent
     from csweep_mj.core.evaluation import evaluate
     from csweep_mj.sim.house_measures import source_results
-    from csweep_mj.sim.team_house import physics_world
 
     policy = load_policy(policy_path)
     checks = []
     for pose in spec.eval_poses:
-        scene = load_scene(spec.scene, cubicle_pose=pose, robots=spec.robots)
-        world = physics_world(scene, spec.house, 0, spec.robots, spec.team_channel)
+        world = spec.physics_world(pose)
         measure = evaluate(
             world, DpsMaxAgent.from_policy(world, policy), seed=seed, steps_s=duration_s
         )
