@@ -711,10 +711,10 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
 
     if args.start is not None and len(args.start) != args.robots:
         raise UsageError(f"--start gives {len(args.start)} starts for {args.robots} robots")
-    if args.robots > 1 and args.live is not None:
-        raise UsageError("--live shows one robot: a team's run is watched from --record")
-    if args.robots > 1 and args.world == "model" and (args.record or args.image):
-        raise UsageError("a team in the house model is not recorded (record it under physics)")
+    if args.robots > 1 and args.world == "model" and (args.record or args.image or args.live):
+        raise UsageError(
+            "a team in the house model is not recorded or shown live (run it under physics)"
+        )
     if args.trace is not None:
         _check_new_output(args.trace, ".jsonl", args.force)
     if args.record is not None:
@@ -734,7 +734,7 @@ def _cmd_house_eval(args: argparse.Namespace) -> int:
     trace = RunTrace() if args.trace is not None else None
     pose_rate_hz = POSE_RATE_HZ if args.pose_rate_hz is None else args.pose_rate_hz
     with contextlib.ExitStack() as scratch:
-        live = scratch.enter_context(_live_view(args))
+        live = scratch.enter_context(_live_view(args, args.robots))
         needed = args.image is not None or live is not None
         record = recording_path(scratch, args.record, needed)
         with contextlib.ExitStack() as stack:
@@ -1103,9 +1103,9 @@ def _speed_text(speed: float) -> str:
 
 
 @contextlib.contextmanager
-def _live_view(args: argparse.Namespace) -> Any:
-    """The ``--live`` server for the command's runs (None without ``--live``), waiting for a
-    client before the first run; stopped at the end."""
+def _live_view(args: argparse.Namespace, robots: int = 1) -> Any:
+    """The ``--live`` server for the command's runs of ``robots`` robots (None without
+    ``--live``), waiting for a client before the first run; stopped at the end."""
     if args.live is None:
         if args.live_speed is not None:
             raise UsageError("--live-speed paces --live: add --live [HOST:]PORT")
@@ -1114,7 +1114,7 @@ def _live_view(args: argparse.Namespace) -> Any:
     from csweep_mj.record.live import LiveView
 
     speed = 1.0 if args.live_speed is None else args.live_speed
-    view = LiveView(*args.live, speed=None if math.isinf(speed) else speed)
+    view = LiveView(*args.live, speed=None if math.isinf(speed) else speed, robots=robots)
     try:
         print(
             f"live: open Foxglove and connect to {view.url}; the run starts when it subscribes",
@@ -1358,11 +1358,9 @@ def _cmd_house_furniture(args: argparse.Namespace) -> int:
         team_channel=args.team_channel,
     )
     _check_agents(grid)
-    if args.live is not None and args.robots > 1:
-        raise UsageError("--live shows one robot: a team's runs are watched from --record")
     if args.live is not None and args.workers not in (None, 1):
         raise UsageError("--live shows one run at a time: leave out --workers or give 1")
-    with _live_view(args) as live:
+    with _live_view(args, grid.robots) as live:
         rows = run_grid(grid, args.workers or os.cpu_count() or 1, _runs_progress(), live)
     paths = write_outputs(grid, rows)
     print(paths["results.md"].read_text())

@@ -29,14 +29,14 @@ def message_class(channel):
     return message_factory.GetMessageClass(pool.FindMessageTypeByName(channel["schemaName"]))
 
 
-async def first_pose(url):
+async def first_pose(url, topic="/robot/pose"):
     async with websockets.connect(url, subprotocols=SUBPROTOCOLS) as ws:
         channels = {}
-        while "/robot/pose" not in channels:
+        while topic not in channels:
             message = json.loads(await ws.recv())
             if message["op"] == "advertise":
                 channels.update({c["topic"]: c for c in message["channels"]})
-        pose = channels["/robot/pose"]
+        pose = channels[topic]
         assert (pose["encoding"], pose["schemaEncoding"]) == ("protobuf", "protobuf")
         await ws.send(json.dumps({"op": "subscribe",
                                   "subscriptions": [{"id": 3, "channelId": pose["id"]}]}))
@@ -48,20 +48,26 @@ async def first_pose(url):
                 return log_time_ns, message_class(pose).FromString(data[13:])
 
 
-def test_a_live_run_serves_poses_that_decode_with_the_advertised_schema_and_match_the_run():
-    proc = subprocess.Popen([sys.executable, "-m", "csweep_mj.cli", *RUN, "--duration-s", "120",
+@pytest.mark.parametrize("team, topic", [([], "/robot/pose"),
+                                         (["--robots", "2"], "/robot1/pose")],
+                         ids=["one-robot", "team"])
+def test_a_live_run_serves_poses_that_decode_with_the_advertised_schema_and_match_the_run(
+    team, topic
+):
+    run = [*RUN, *team, "--duration-s", "120"]
+    proc = subprocess.Popen([sys.executable, "-m", "csweep_mj.cli", *run,
                              "--live", "127.0.0.1:0", "--live-speed", "20"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = proc.stderr.readline()  # the server is up once it says where
         url = re.search(r"ws://\S+", line).group(0).rstrip(";")
-        log_time_ns, pose = asyncio.run(asyncio.wait_for(first_pose(url), timeout=120))
+        log_time_ns, pose = asyncio.run(asyncio.wait_for(first_pose(url, topic), timeout=120))
         out, err = proc.communicate(timeout=300)
     finally:
         proc.kill()
     assert proc.returncode == 0, err
     assert pose.frame_id == "world" and abs(pose.pose.position.x) < 8 and log_time_ns >= 0
-    plain = subprocess.run([sys.executable, "-m", "csweep_mj.cli", *RUN, "--duration-s", "120"],
+    plain = subprocess.run([sys.executable, "-m", "csweep_mj.cli", *run],
                            capture_output=True, text=True, check=True)
     assert json.loads(out) == json.loads(plain.stdout)  # the live view changes nothing
 

@@ -159,11 +159,11 @@ def test_a_team_house_eval_reports_each_robots_share():
 
 @pytest.mark.parametrize("args, fragment", [
     (["--robots", "0"], "positive integer"),
-    (["--robots", "2", "--world", "model", "--record", "team.mcap"], "record it under physics"),
+    (["--robots", "2", "--world", "model", "--record", "team.mcap"], "run it under physics"),
     (["--robots", "2", "--start", "0,0"], "1 starts for 2 robots"),
     (["--robots", "2", "--start", "1,1;1,1"], "repeat"),
     (["--robots", "2", "--start", "1,1;1.3,1"], "overlap"),
-    (["--robots", "2", "--live", "8765", "--record", "team.mcap"], "watched from --record"),
+    (["--robots", "2", "--world", "model", "--live", "8765"], "shown live"),
 ])
 def test_hostile_team_house_flags_give_one_line_and_exit_2(args, fragment):
     done = run_cli(*args)

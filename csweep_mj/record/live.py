@@ -4,7 +4,7 @@
 with the same topic, encoding and schema (``writer.topic_schema``), is logged on a channel of a
 ``foxglove-sdk`` WebSocket server (the optional ``live`` extra), so that Foxglove, connected to
 ``ws://HOST:PORT``, shows the run as it happens. Every topic is advertised when the server
-starts, and the run waits until a client subscribes to one (the messages sent before would
+starts (a team's too: each robot's own pose, plan and goal, ``writer.robot_topic``), and the run waits until a client subscribes to one (the messages sent before would
 reach nobody: the scene and the costmap are sent once, at the start). ``speed`` paces
 simulated time at that many times real time (None: unpaced); pacing only waits, so the run and
 its recording are the same with or without a live view.
@@ -16,7 +16,13 @@ import threading
 import time
 from typing import Any
 
-from csweep_mj.record.writer import NS_PER_S, TOPIC_SCHEMAS, topic_schema
+from csweep_mj.record.writer import (
+    NS_PER_S,
+    ROBOT_TOPICS,
+    TOPIC_SCHEMAS,
+    robot_topic,
+    topic_schema,
+)
 
 
 class LiveError(ValueError):
@@ -43,12 +49,15 @@ class LiveView:
         host: the address to listen on.
         port: the port (0: any free one; ``port`` tells which).
         speed: simulated seconds per real second (None: unpaced).
+        robots: the robots of the runs shown (their own topics are advertised too).
 
     Raises:
         LiveError: foxglove-sdk is missing, or the server cannot listen there.
     """
 
-    def __init__(self, host: str, port: int, speed: float | None = 1.0) -> None:
+    def __init__(
+        self, host: str, port: int, speed: float | None = 1.0, robots: int = 1
+    ) -> None:
         try:
             import foxglove
         except ImportError:
@@ -59,7 +68,8 @@ class LiveView:
         self._subscribed = threading.Event()
         self._context = foxglove.Context()
         self._channels: dict[str, Any] = {}
-        for topic in TOPIC_SCHEMAS:
+        team = [robot_topic(t, k) for k in range(1, robots) for t in ROBOT_TOPICS]
+        for topic in [*TOPIC_SCHEMAS, *team]:
             schema = topic_schema(topic)
             self._channels[topic] = foxglove.Channel(
                 topic,
