@@ -4,10 +4,11 @@
 with the same topic, encoding and schema (``writer.topic_schema``), is logged on a channel of a
 ``foxglove-sdk`` WebSocket server (the optional ``live`` extra), so that Foxglove, connected to
 ``ws://HOST:PORT``, shows the run as it happens. Every topic is advertised when the server
-starts (a team's too: each robot's own pose, plan and goal, ``writer.robot_topic``), and the run waits until a client subscribes to one (the messages sent before would
-reach nobody: the scene and the costmap are sent once, at the start). ``speed`` paces
-simulated time at that many times real time (None: unpaced); pacing only waits, so the run and
-its recording are the same with or without a live view.
+starts (a team's too: each robot's own pose, plan and goal, ``writer.robot_topic``), and the
+run waits until a client subscribes to one (the messages sent before would reach nobody: the
+scene and the costmap are sent once, at the start). ``speed`` paces simulated time at that many
+times real time (None: unpaced); pacing only waits, so the run and its recording are the same
+with or without a live view.
 """
 
 from __future__ import annotations
