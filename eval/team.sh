@@ -29,9 +29,9 @@ done
 
 # DPS-max. Copies: the instance's shipped single-robot policy decides for every robot, each from
 # its own seat (its cell in the robot channel; the shared uncertainty channel shows where the
-# others have looked). Team: the two-robot policy trained with one network and one replay buffer
-# and the team channel (policies/grid/periodic_b1_i*_team2.md). Each beside team ADT-greedy on
-# the same seeds.
+# others have looked). Team: the policy trained for N robots with one network and one replay
+# buffer and the team channel (policies/grid/periodic_b1_i*_team<N>.md). Each beside team
+# ADT-greedy on the same seeds.
 run_dps() {  # name robots policy [extra flags]
     name="$1"; robots="$2"; policy="$3"; shift 3
     [ -f "$OUT/$name.json" ] && return 0
@@ -46,4 +46,7 @@ for events in periodic binomial; do
         run_dps "${events}_b1_n${robots}_dps-copies" "$robots" "grid/${events}_b1_i{instance}"
     done
 done
-run_dps periodic_b1_n2_dps-team 2 "grid/periodic_b1_i{instance}_team2" --team-channel
+for robots in 2 3 4; do
+    run_dps "periodic_b1_n${robots}_dps-team" "$robots" "grid/periodic_b1_i{instance}_team${robots}" \
+        --team-channel
+done
