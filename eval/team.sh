@@ -30,7 +30,7 @@ done
 # DPS-max. Copies: the instance's shipped single-robot policy decides for every robot, each from
 # its own seat (its cell in the robot channel; the shared uncertainty channel shows where the
 # others have looked). Team: the policy trained for N robots with one network and one replay
-# buffer and the team channel (policies/grid/periodic_b1_i*_team<N>.md). Each beside team
+# buffer and the team channel (policies/grid/<events>_b1_i*_team<N>.md). Each beside team
 # ADT-greedy on the same seeds.
 run_dps() {  # name robots policy [extra flags]
     name="$1"; robots="$2"; policy="$3"; shift 3
@@ -46,7 +46,8 @@ for events in periodic binomial; do
         run_dps "${events}_b1_n${robots}_dps-copies" "$robots" "grid/${events}_b1_i{instance}"
     done
 done
-for robots in 2 3 4; do
-    run_dps "periodic_b1_n${robots}_dps-team" "$robots" "grid/periodic_b1_i{instance}_team${robots}" \
-        --team-channel
+for team in periodic:2 periodic:3 periodic:4 binomial:2; do  # the trained teams
+    events="${team%:*}"; robots="${team#*:}"
+    run_dps "${events}_b1_n${robots}_dps-team" "$robots" \
+        "grid/${events}_b1_i{instance}_team${robots}" --team-channel
 done
