@@ -196,6 +196,12 @@ def _add_grid_world_args(
     p.add_argument("--person-channel", action="store_true", help="observe the person's cell")
     _add_team_args(p, "csweep_mj/core/team_gridworld.py")
     p.add_argument(
+        "--team-exclusion",
+        action="store_true",
+        help="a team's valid goals leave out the other robots' cells and goals (beyond the "
+        "paper; the rule team ADT-greedy keeps for itself)",
+    )
+    p.add_argument(
         "--person-step",
         choices=["second", "decision"],
         default="second",
@@ -236,6 +242,9 @@ def _grid_spec(args: argparse.Namespace, instance: int | None = None) -> Any:
     """The gridworld recipe (``GridWorldSpec``) the flags describe, for ``instance`` when given."""
     from csweep_mj.core.gridworld import GridWorldConfig, GridWorldSpec
 
+    for flag in ("team_channel", "team_exclusion"):
+        if getattr(args, flag) and args.robots == 1:
+            raise UsageError(f"--{flag.replace('_', '-')} needs a team (--robots 2 or more)")
     return GridWorldSpec(
         events=args.events,
         bound=args.bound,
@@ -249,6 +258,7 @@ def _grid_spec(args: argparse.Namespace, instance: int | None = None) -> Any:
         adt_missed=args.adt_missed,
         robots=args.robots,
         team_channel=args.team_channel,
+        team_exclusion=args.team_exclusion,
     )
 
 

@@ -31,10 +31,11 @@ class CheckedTeam(TeamGridWorld):
         self.seconds_checked += 1
 
 
-def team(events="periodic", robots=3, instance=0, grid_map=None):
+def team(events="periodic", robots=3, instance=0, grid_map=None, team_exclusion=False):
     spec = GridWorldSpec(events=events, bound=1, instance=instance)
     base = spec.make()
-    return CheckedTeam(grid_map or base.grid_map, base.event_spec, robots)
+    return CheckedTeam(grid_map or base.grid_map, base.event_spec, robots,
+                       team_exclusion=team_exclusion)
 
 
 @pytest.mark.parametrize("agent", ["adt-greedy", "adt-greedy-total", "coverage"])
@@ -78,6 +79,36 @@ def test_team_adt_greedy_never_picks_another_robots_cell_or_goal():
         agent.observe(action, reward, obs, info)
 
 
+def test_team_exclusion_leaves_the_other_robots_cells_and_goals_out_of_the_valid_goals():
+    world = team(robots=4, team_exclusion=True)
+    rng = np.random.default_rng(0)
+    _, info = world.reset(seed=2)
+    excluded = invalid = 0
+    for _ in range(400):
+        robot, mask = info["robot"], info["action_mask"]
+        others = [j for j in range(4) if j != robot]
+        taken = {*info["robot_cells"][others].tolist(), *info["robot_goals"][others].tolist()}
+        assert mask[info["robot_cells"][robot]]
+        expected = world.free_cells[~np.isin(world.free_cells, list(taken - {-1}))]
+        expected = np.union1d(expected, [info["robot_cells"][robot]])
+        assert np.array_equal(np.flatnonzero(mask), expected)
+        excluded += int(world._mask.sum() - mask.sum())
+        goal = int(rng.choice(np.flatnonzero(mask))) if rng.random() < 0.8 else int(
+            rng.choice(list(taken - {-1})))
+        *_, info = world.step(goal)
+        assert info["invalid_action"] == (not mask[goal])
+        invalid += int(info["invalid_action"])
+    assert excluded > 0 and invalid > 0
+
+
+def test_without_team_exclusion_every_free_cell_stays_a_valid_goal():
+    world = team(robots=4)
+    _, info = world.reset(seed=2)
+    for _ in range(50):
+        assert np.array_equal(info["action_mask"], world._mask)
+        *_, info = world.step(int(world.free_cells[info["robot"]]))
+
+
 def test_team_coverage_splits_the_patrol_into_parts_of_equal_length():
     world = team(robots=3)
     agent = make_agent("coverage", world, seed=0)
@@ -105,7 +136,7 @@ def run_cli(*args):
 def test_one_robot_gives_the_same_bytes_as_before_teams():
     assert run_cli("--robots", "1").stdout == run_cli().stdout
     record = GridWorldSpec(events="periodic", bound=1).as_record()
-    assert {"robots", "team_channel", "adt_missed"}.isdisjoint(record)
+    assert {"robots", "team_channel", "team_exclusion", "adt_missed"}.isdisjoint(record)
 
 
 def test_a_team_eval_reports_each_robots_share():
@@ -122,6 +153,8 @@ def test_a_team_eval_reports_each_robots_share():
     (["--robots", "2", "--start-cells", "21,21"], "given twice"),
     (["--robots", "2", "--start-cells", "21"], "1 cells for 2 robots"),
     (["--robots", "2", "--start-cells", "0,21"], "not a free cell"),
+    (["--team-exclusion"], "--team-exclusion needs a team"),
+    (["--team-channel"], "--team-channel needs a team"),
 ])
 def test_hostile_team_flags_give_one_line_and_exit_2(args, fragment):
     done = run_cli(*args)

@@ -304,6 +304,7 @@ class GridWorldSpec:
         robots: robots sweeping together (1: ``GridWorld``; more: ``TeamGridWorld``, beyond the
             paper).
         team_channel: a team's observation channel of the other robots' cells and goals.
+        team_exclusion: a team's valid goals leave out the other robots' cells and goals.
     """
 
     events: str = "periodic"
@@ -321,6 +322,7 @@ class GridWorldSpec:
     adt_missed: str = "now"
     robots: int = 1
     team_channel: bool = False
+    team_exclusion: bool = False
 
     def make(self) -> GridWorld:
         """A fresh world (a ``TeamGridWorld`` for more than one robot)."""
@@ -344,7 +346,9 @@ class GridWorldSpec:
         if self.robots != 1:
             from csweep_mj.core.team_gridworld import TeamGridWorld
 
-            return TeamGridWorld(grid_map, events, self.robots, config, self.team_channel)
+            return TeamGridWorld(
+                grid_map, events, self.robots, config, self.team_channel, self.team_exclusion
+            )
         return GridWorld(grid_map, events, config)
 
     def make_eval_worlds(self) -> list[GridWorld]:
@@ -367,7 +371,12 @@ class GridWorldSpec:
         return {**self.as_record(), "map": world.grid_map.name}
 
 
-LATER_FIELDS: dict[str, Any] = {"adt_missed": "now", "robots": 1, "team_channel": False}
+LATER_FIELDS: dict[str, Any] = {
+    "adt_missed": "now",
+    "robots": 1,
+    "team_channel": False,
+    "team_exclusion": False,
+}
 """``GridWorldSpec`` fields added after results were first written, with their defaults."""
 
 

@@ -13,6 +13,10 @@ The contract is the world contract (``core.world``) with a robot index:
   asked for one after another, robot by robot, with no time passing in between.
 * The observation's robot channel holds the deciding robot's cell; with ``team_channel``
   (beyond the paper) a last channel holds the other robots' cells and their goals.
+* ``info["action_mask"]`` is every free cell; with ``team_exclusion`` (beyond the paper, the
+  rule team ADT-greedy keeps for itself) it leaves out the cells the other robots stand on or
+  drive to, the deciding robot's own cell always valid (to stay is a choice), and a goal outside
+  it is invalid as any other invalid goal is.
 * The infos list everything the team saw since the previous step (every robot's sightings and
   detections), so a shared model stays whole, plus ``robot`` (who decides now), ``robot_cells``
   (N,) and ``robot_goals`` (N,) (-1: no goal yet).
@@ -79,6 +83,7 @@ class TeamGridWorld(TeamSeats, GridBase):
         n_robots: robots, at least 2 (one robot is ``GridWorld``).
         config: other settings (fresh defaults when None).
         team_channel: add the other robots' cells and goals as a last observation channel.
+        team_exclusion: leave the other robots' cells and goals out of the valid goals.
 
     Raises:
         TeamError: fewer than 2 robots, more robots than free cells, or person events.
@@ -93,6 +98,7 @@ class TeamGridWorld(TeamSeats, GridBase):
         n_robots: int,
         config: GridWorldConfig | None = None,
         team_channel: bool = False,
+        team_exclusion: bool = False,
     ) -> None:
         if n_robots < 2:
             raise TeamError(f"a team needs at least 2 robots, got {n_robots} (1: GridWorld)")
@@ -100,6 +106,7 @@ class TeamGridWorld(TeamSeats, GridBase):
             raise TeamError("a team sweeps binomial or periodic events (not person events)")
         self.n_robots = n_robots
         self.team_channel = team_channel
+        self.team_exclusion = team_exclusion
         self._init_grid(grid_map, events, config or GridWorldConfig(), 4 if team_channel else 3)
         if n_robots > self._free.size:
             raise TeamError(f"{n_robots} robots do not fit in {self._free.size} free cells")
@@ -171,7 +178,7 @@ class TeamGridWorld(TeamSeats, GridBase):
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Gives the deciding robot its goal, then runs until a decision is due again."""
         goal = self._goal_of(action)
-        invalid = not self._mask[goal]
+        invalid = not self._goal_mask()[goal]
         k = self._due.pop(0)
         self.robot_decisions[k] += 1
         here = self._cells[k]
@@ -261,6 +268,16 @@ class TeamGridWorld(TeamSeats, GridBase):
                 return int(cell)
         return None
 
+    def _goal_mask(self) -> np.ndarray:
+        """(H*W,) bool the deciding robot's valid goals (the module docstring)."""
+        mask = self._mask.copy()
+        if self.team_exclusion:
+            others = [j for j in range(self.n_robots) if j != self.robot]
+            mask[[self._cells[j] for j in others]] = False
+            mask[[self._goals[j] for j in others if self._goals[j] >= 0]] = False
+            mask[self._cells[self.robot]] = True
+        return mask
+
     def _draw_extra_channels(self, obs: np.ndarray) -> None:
         if self.team_channel:
             others = [j for j in range(self.n_robots) if j != self.robot]
@@ -274,6 +291,7 @@ class TeamGridWorld(TeamSeats, GridBase):
         where every robot stands and where each is heading, and the events credited to each
         since reset."""
         info = super()._info(*args)
+        info["action_mask"] = self._goal_mask()
         info["robot"] = self.robot
         info["robot_cells"] = self.robot_cells
         info["robot_goals"] = np.array(self._goals, dtype=np.int64)
