@@ -46,8 +46,16 @@ for events in periodic binomial; do
         run_dps "${events}_b1_n${robots}_dps-copies" "$robots" "grid/${events}_b1_i{instance}"
     done
 done
-for team in periodic:2 periodic:3 periodic:4 binomial:2; do  # the trained teams
+for team in periodic:2 periodic:3 periodic:4 binomial:2 binomial:3 binomial:4; do  # trained
     events="${team%:*}"; robots="${team#*:}"
     run_dps "${events}_b1_n${robots}_dps-team" "$robots" \
         "grid/${events}_b1_i{instance}_team${robots}" --team-channel
+done
+# The same trained teams with --team-exclusion (beyond the paper): each robot's valid goals
+# leave out the others' cells and goals, the rule team ADT-greedy keeps for itself (so team
+# ADT-greedy's runs are the same with it or without). The policies were trained without it.
+for team in periodic:3 periodic:4; do
+    events="${team%:*}"; robots="${team#*:}"
+    run_dps "${events}_b1_n${robots}_dps-team-exclusion" "$robots" \
+        "grid/${events}_b1_i{instance}_team${robots}" --team-channel --team-exclusion
 done

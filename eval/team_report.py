@@ -8,7 +8,9 @@ comparison, on how many instances it beats team ADT-greedy run on the same seeds
 one robot the partition rule is ADT-greedy itself, and is drawn so. DPS-max comes in two forms:
 ``dps-max copies`` (the shipped single-robot policy of the instance on every robot, file suffix
 ``dps-copies``) and ``dps-max team`` (a policy trained for the team, one network and one replay
-buffer for both robots, with the team channel; suffix ``dps-team``).
+buffer for both robots, with the team channel; suffix ``dps-team``), the latter also run with
+``--team-exclusion`` (``dps-max team excl.``, suffix ``dps-team-exclusion``: each robot's valid
+goals leave out the other robots' cells and goals).
 
 Usage (from the repository root)::
 
@@ -29,9 +31,13 @@ from csweep_mj.core.files import atomic_write
 FOLDER = Path("eval/team")
 STRATEGIES = (
     "adt-greedy", "adt-partition", "adt-greedy-total", "coverage", "dps-max copies",
-    "dps-max team",
+    "dps-max team", "dps-max team excl.",
 )
-DPS_MAX_FILES = {"dps-copies": "dps-max copies", "dps-team": "dps-max team"}
+DPS_MAX_FILES = {
+    "dps-copies": "dps-max copies",
+    "dps-team": "dps-max team",
+    "dps-team-exclusion": "dps-max team excl.",
+}
 """File suffix of a DPS-max comparison, and the strategy it measures."""
 
 
