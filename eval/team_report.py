@@ -10,7 +10,9 @@ one robot the partition rule is ADT-greedy itself, and is drawn so. DPS-max come
 ``dps-copies``) and ``dps-max team`` (a policy trained for the team, one network and one replay
 buffer for both robots, with the team channel; suffix ``dps-team``), the latter also run with
 ``--team-exclusion`` (``dps-max team excl.``, suffix ``dps-team-exclusion``: each robot's valid
-goals leave out the other robots' cells and goals).
+goals leave out the other robots' cells and goals), and a team trained and run with it
+(``dps-max team trained excl.``, suffix ``dps-team-trained-exclusion``; not shipped, its
+training command in ``eval/team.md``).
 
 Usage (from the repository root)::
 
@@ -31,12 +33,13 @@ from csweep_mj.core.files import atomic_write
 FOLDER = Path("eval/team")
 STRATEGIES = (
     "adt-greedy", "adt-partition", "adt-greedy-total", "coverage", "dps-max copies",
-    "dps-max team", "dps-max team excl.",
+    "dps-max team", "dps-max team excl.", "dps-max team trained excl.",
 )
 DPS_MAX_FILES = {
     "dps-copies": "dps-max copies",
     "dps-team": "dps-max team",
     "dps-team-exclusion": "dps-max team excl.",
+    "dps-team-trained-exclusion": "dps-max team trained excl.",
 }
 """File suffix of a DPS-max comparison, and the strategy it measures."""
 

@@ -54,18 +54,19 @@ def _team_table(path: Path) -> dict[tuple[str, str], list[str]]:
     rows = {}
     for line in path.read_text().splitlines():
         cells = [c.strip().strip("*") for c in line.strip().strip("|").split("|")]
-        if len(cells) == 8 and cells[0] in ("binomial", "periodic") and cells[1].isdigit():
+        if len(cells) >= 8 and cells[0] in ("binomial", "periodic") and cells[1].isdigit():
             rows[(cells[0], cells[1])] = cells[2:]
     return rows
 
 
 def test_the_team_report_quotes_the_team_comparisons():
-    """eval/team.md's table of every comparison is eval/team/team_scaling.md's (the means)."""
+    """eval/team.md's table of every comparison is eval/team/team_scaling.md's (the means; the
+    report's columns past eval/team.md's, the --team-exclusion runs, are quoted in the text)."""
     written = _team_table(ROOT / "eval" / "team" / "team_scaling.md")
     quoted = _team_table(ROOT / "eval" / "team.md")
     assert quoted.keys() == written.keys() and len(quoted) == 8
     for key, cells in quoted.items():
-        for mine, theirs in zip(cells, written[key], strict=True):
+        for mine, theirs in zip(cells, written[key][: len(cells)], strict=True):
             if mine.startswith("(="):  # one robot's partition rule is ADT-greedy itself
                 assert theirs == written[key][0]
                 continue
