@@ -173,7 +173,7 @@ def test_a_spec_makes_the_world_make_gridworld_makes_and_records_how():
     assert world.config == same.config and world.grid_map.sha256 == same.grid_map.sha256
     assert spec.make() is not world
     details = spec.details(world)
-    later = ("adt_missed", "robots", "team_channel")  # at their defaults: left out, as before
+    later = ("adt_missed", "robots", "team_channel", "team_exclusion")  # left out at defaults
     assert details == {**{k: v for k, v in dataclasses.asdict(spec).items() if k not in later},
                        "map": world.grid_map.name}
     assert json.loads(json.dumps(details))["map"] == "house20.txt"
