@@ -242,9 +242,6 @@ def _grid_spec(args: argparse.Namespace, instance: int | None = None) -> Any:
     """The gridworld recipe (``GridWorldSpec``) the flags describe, for ``instance`` when given."""
     from csweep_mj.core.gridworld import GridWorldConfig, GridWorldSpec
 
-    for flag in ("team_channel", "team_exclusion"):
-        if getattr(args, flag) and args.robots == 1:
-            raise UsageError(f"--{flag.replace('_', '-')} needs a team (--robots 2 or more)")
     return GridWorldSpec(
         events=args.events,
         bound=args.bound,
@@ -1174,8 +1171,6 @@ _DATA_ONLY_FLAGS = ("data", "online_steps", "online_epsilon", "conservative_weig
 
 def _cmd_house_train(args: argparse.Namespace) -> int:
     _check_policy_path(args.out)
-    if args.team_channel and args.robots == 1:
-        raise UsageError("--team-channel needs a team (--robots 2 or more)")
     if args.team_transitions == "own" and args.robots == 1:
         raise UsageError("--team-transitions own needs a team (--robots 2 or more)")
     if args.world == "model":
@@ -2185,11 +2180,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _check_team_flags(args: argparse.Namespace) -> None:
+    """Refuses a team's flag (``_add_team_args``, ``--team-exclusion``) given without a team, on
+    every command that has them."""
+    for flag in ("team_channel", "team_exclusion"):
+        if getattr(args, flag, False) and args.robots == 1:
+            raise UsageError(f"--{flag.replace('_', '-')} needs a team (--robots 2 or more)")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``csweep``."""
     args = build_parser().parse_args(argv)
     func: Callable[[argparse.Namespace], int] = args.func
     try:
+        _check_team_flags(args)
         return func(args)
     except (ValueError, OSError) as exc:
         if os.environ.get("CSWEEP_DEBUG"):

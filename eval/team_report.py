@@ -31,10 +31,6 @@ from typing import Any
 from csweep_mj.core.files import atomic_write
 
 FOLDER = Path("eval/team")
-STRATEGIES = (
-    "adt-greedy", "adt-partition", "adt-greedy-total", "coverage", "dps-max copies",
-    "dps-max team", "dps-max team excl.", "dps-max team trained excl.",
-)
 DPS_MAX_FILES = {
     "dps-copies": "dps-max copies",
     "dps-team": "dps-max team",
@@ -42,6 +38,8 @@ DPS_MAX_FILES = {
     "dps-team-trained-exclusion": "dps-max team trained excl.",
 }
 """File suffix of a DPS-max comparison, and the strategy it measures."""
+STRATEGIES = ("adt-greedy", "adt-partition", "adt-greedy-total", "coverage",
+              *DPS_MAX_FILES.values())
 
 
 def _per_instance(rows: list[dict[str, Any]], agent: str, key: str) -> list[float]:

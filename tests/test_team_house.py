@@ -164,6 +164,7 @@ def test_a_team_house_eval_reports_each_robots_share():
     (["--robots", "2", "--start", "1,1;1,1"], "repeat"),
     (["--robots", "2", "--start", "1,1;1.3,1"], "overlap"),
     (["--robots", "2", "--world", "model", "--live", "8765"], "shown live"),
+    (["--team-channel"], "--team-channel needs a team"),
 ])
 def test_hostile_team_house_flags_give_one_line_and_exit_2(args, fragment):
     done = run_cli(*args)

@@ -269,13 +269,15 @@ class TeamGridWorld(TeamSeats, GridBase):
         return None
 
     def _goal_mask(self) -> np.ndarray:
-        """(H*W,) bool the deciding robot's valid goals (the module docstring)."""
+        """(H*W,) bool the deciding robot's valid goals (the module docstring): the free cells
+        themselves (not to be written) without ``team_exclusion``, else a fresh array."""
+        if not self.team_exclusion:
+            return self._mask
         mask = self._mask.copy()
-        if self.team_exclusion:
-            others = [j for j in range(self.n_robots) if j != self.robot]
-            mask[[self._cells[j] for j in others]] = False
-            mask[[self._goals[j] for j in others if self._goals[j] >= 0]] = False
-            mask[self._cells[self.robot]] = True
+        others = [j for j in range(self.n_robots) if j != self.robot]
+        mask[[self._cells[j] for j in others]] = False
+        mask[[self._goals[j] for j in others if self._goals[j] >= 0]] = False
+        mask[self._cells[self.robot]] = True
         return mask
 
     def _draw_extra_channels(self, obs: np.ndarray) -> None:
@@ -290,8 +292,9 @@ class TeamGridWorld(TeamSeats, GridBase):
         """The grid's info (``GridBase._info``: every cell the team saw) and who decides now,
         where every robot stands and where each is heading, and the events credited to each
         since reset."""
-        info = super()._info(*args)
-        info["action_mask"] = self._goal_mask()
+        info = super()._info(*args)  # its action_mask: a copy of the free cells
+        if self.team_exclusion:
+            info["action_mask"] = self._goal_mask()
         info["robot"] = self.robot
         info["robot_cells"] = self.robot_cells
         info["robot_goals"] = np.array(self._goals, dtype=np.int64)
