@@ -118,6 +118,19 @@ def test_a_resume_file_written_before_a_setting_existed_resumes_only_at_its_defa
     assert not same_config(json.dumps(before), replace(config, learning_rate=1e-3))
 
 
+def test_a_resume_file_written_before_a_world_setting_existed_resumes_only_at_its_default():
+    config = RLearningConfig(world=GridWorldSpec(events="binomial", bound=6))
+    before = json.loads(config_text(config))
+    del before["world"]["team_exclusion"]
+    assert same_config(json.dumps(before), config)
+    world = replace(config.world, robots=2, team_exclusion=True)
+    assert not same_config(json.dumps(before), replace(config, world=world))
+    other_bound = replace(config, world=replace(config.world, bound=3))
+    assert not same_config(json.dumps(before), other_bound)
+    before["world"]["unknown_setting"] = 1
+    assert not same_config(json.dumps(before), config)
+
+
 def test_own_transitions_need_the_smdp_rate_reward_a_team_and_no_branches():
     with pytest.raises(RLearningError, match="smdp-rate"):
         RLearningConfig(team_transitions="own")

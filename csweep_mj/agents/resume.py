@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from dataclasses import MISSING, asdict, dataclass, fields
+from dataclasses import MISSING, asdict, dataclass, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
@@ -108,14 +108,28 @@ def config_text(config: Any) -> str:
 
 def same_config(recorded: str, config: Any) -> bool:
     """Whether ``config_text`` output ``recorded`` was written for ``config``: a setting the
-    record lacks (added to the trainer after it was written) must be at its default."""
-    was, now = json.loads(recorded), json.loads(config_text(config))
+    record lacks (added to the trainer, or to a settings dataclass inside it such as the
+    world's recipe, after it was written) must be at its default."""
+    return _same_settings(json.loads(recorded), json.loads(config_text(config)), config)
+
+
+def _same_settings(was: dict[str, Any], now: dict[str, Any], config: Any) -> bool:
+    """``same_config`` on the JSON of one dataclass ``config`` and of its nested ones."""
     for f in fields(config):
-        if f.name not in was and f.name in now and f.default is not MISSING:
-            if now[f.name] != json.loads(json.dumps(f.default)):
+        if f.name not in now:
+            continue
+        value = getattr(config, f.name)
+        if f.name not in was:
+            if f.default is MISSING or now[f.name] != json.loads(json.dumps(f.default)):
                 return False
-            del now[f.name]
-    return was == now
+        elif is_dataclass(value):
+            if not isinstance(was[f.name], dict) or not _same_settings(
+                was[f.name], now[f.name], value
+            ):
+                return False
+        elif was[f.name] != now[f.name]:
+            return False
+    return set(was) <= set(now)
 
 
 def save_resume_state(
