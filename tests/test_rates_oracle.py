@@ -1,6 +1,8 @@
 """The rates oracle: its expectations, checked against the event processes, and its runs."""
 
 import itertools
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -60,3 +62,13 @@ def test_the_oracle_beats_both_adt_greedy_readings_and_stays_under_the_rates(eve
 def test_the_oracle_refuses_worlds_it_cannot_model(spec, fragment):
     with pytest.raises(ValueError, match=fragment):
         RatesOracleAgent(spec.make())
+
+
+def test_the_oracle_is_made_by_name_and_imported_only_when_made():
+    world = GridWorldSpec(events="binomial", bound=6).make()
+    assert isinstance(make_agent(RatesOracleAgent.name, world, seed=0), RatesOracleAgent)
+    check = ("import sys, csweep_mj.agents.trainer, csweep_mj.cli; "
+             "print('scipy.stats' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True,
+                          check=True)
+    assert done.stdout == "False\n"

@@ -9,7 +9,6 @@ from csweep_mj.agents.adt_greedy import AdtGreedyAgent, AdtGreedyTotalAgent
 from csweep_mj.agents.coverage import CoverageAgent
 from csweep_mj.agents.person_follower import PersonFollowerAgent
 from csweep_mj.agents.random_agent import RandomAgent
-from csweep_mj.agents.rates_oracle import RatesOracleAgent
 from csweep_mj.core.world import Agent, SweepWorld
 
 BASELINES = {
@@ -19,7 +18,10 @@ BASELINES = {
     RandomAgent.name: RandomAgent,
 }
 AGENT_NAMES = tuple(BASELINES)
-ORACLES = {PersonFollowerAgent.name: PersonFollowerAgent, RatesOracleAgent.name: RatesOracleAgent}
+RATES_ORACLE = "rates-oracle"
+"""``RatesOracleAgent.name``, imported only when made (its ``scipy.stats`` takes about a second
+to import, in every command that imports an agent)."""
+ORACLES = (PersonFollowerAgent.name, RATES_ORACLE)
 """Agents that read what no agent may know (the world's event process): ceilings only."""
 LEARNED = ("dps-max",)
 
@@ -45,13 +47,18 @@ def make_agent(name: str, world: SweepWorld, seed: int, policy: Path | None = No
         from csweep_mj.agents.dps_max import DpsMaxAgent
 
         return DpsMaxAgent.from_policy(world, load_policy(policy))
-    agents = {**BASELINES, **ORACLES}
-    if name not in agents:
-        names = ", ".join((*agents, *LEARNED))
+    if name not in (*BASELINES, *ORACLES):
+        names = ", ".join((*BASELINES, *ORACLES, *LEARNED))
         raise ValueError(f"unknown agent {name!r} (choose {names})")
     if policy is not None:
         raise ValueError(f"agent {name} takes no --policy")
-    return agents[name](world, seed)
+    if name == PersonFollowerAgent.name:
+        return PersonFollowerAgent(world, seed)
+    if name == RATES_ORACLE:
+        from csweep_mj.agents.rates_oracle import RatesOracleAgent
+
+        return RatesOracleAgent(world, seed)
+    return BASELINES[name](world, seed)
 
 
 def _team_agent(name: str, world: SweepWorld, seed: int, policy: Path | None) -> Agent:
