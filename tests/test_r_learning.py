@@ -716,8 +716,11 @@ def test_instances_trained_together_may_differ_only_in_world_and_seed(tmp_path):
     assert all(r.policy_path.exists() for r in results)
 
 
-@pytest.mark.parametrize("backend", ["im2col", "conv"])
-def test_overlap_on_and_off_train_to_the_same_bits(tmp_path, backend):
+# The compiled backend's passes overlap on its second thread; torch's convolutions overlap
+# nothing (they run before ``meanwhile``), and two intra-op threads beside another busy process
+# make them about five times slower.
+@pytest.mark.parametrize("backend, threads", [("im2col", 2), ("conv", 1)])
+def test_overlap_on_and_off_train_to_the_same_bits(tmp_path, backend, threads):
     configs = [
         _tiny_config(tmp_path, seed=s, learning_starts=50, target_sync_steps=40, backend=backend)
         for s in (1, 2, 3)
@@ -725,7 +728,7 @@ def test_overlap_on_and_off_train_to_the_same_bits(tmp_path, backend):
     trainers = []
     for overlap in (True, False):
         trainer = GroupTrainer(
-            [dataclasses.replace(c, overlap=overlap, threads=2) for c in configs],
+            [dataclasses.replace(c, overlap=overlap, threads=threads) for c in configs],
             [tmp_path / f"overlap{overlap}_{s}.pt" for s in (1, 2, 3)],
         )
         with trainer.cpu_threads():
