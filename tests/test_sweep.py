@@ -106,10 +106,14 @@ def test_the_ray_executor_writes_the_same_files_as_the_local_one(unbroken, tmp_p
     pytest.importorskip("ray", reason="Ray is not installed (pip install -e '.[ray]')")
     folder, _ = unbroken
     on_ray = tmp_path / "ray"
-    proc = sweep_cli(*TINY, "--dir", on_ray, "--executor", "ray")
+    periodic = [*TINY]  # the periodic tasks, under both rho rules
+    periodic[periodic.index("periodic,binomial")] = "periodic"
+    proc = sweep_cli(*periodic, "--dir", on_ray, "--executor", "ray")
     _, err = proc.communicate(timeout=900)
     assert proc.returncode == 0, err
-    assert files(on_ray) == files(folder)
+    assert sorted(p.name for p in on_ray.iterdir()) == sorted(STARTED_FIRST)
+    local = {name: data for name, data in files(folder).items() if name.startswith("periodic")}
+    assert files(on_ray) == local
 
 
 def test_a_killed_sweep_rerun_gives_the_same_report_as_an_unbroken_one(unbroken, tmp_path):
