@@ -72,3 +72,31 @@ def test_the_team_report_quotes_the_team_comparisons():
                 continue
             means = [part.split(" +- ")[0] for part in theirs.split(" / ")]
             assert mine == " / ".join(means), (key, mine, theirs)
+
+
+def _paper_grid_table() -> dict[str, list[str]]:
+    """eval/paper_grid/README.md's table: task label -> its first three quoted figures."""
+    rows = {}
+    for line in (ROOT / "eval" / "paper_grid" / "README.md").read_text().splitlines():
+        cells = [c.strip().strip("*") for c in line.strip().strip("|").split("|")]
+        if len(cells) == 5 and re.fullmatch(r"(periodic|binomial), bound \d.*", cells[0]):
+            rows[cells[0]] = cells[1:4]
+    return rows
+
+
+def test_the_paper_grid_summary_quotes_every_task_of_its_report():
+    report = json.loads((ROOT / "eval" / "paper_grid" / "paper_grid.json").read_text())
+    expected = {}
+    for row in report["rows"]:
+        label = ", ".join(
+            [f"{row['events']}, bound {row['bound']}"]
+            + ([row["reward"]] if row["reward"] != "telescoping" else [])
+            + ([f"rho {row['rho_rule']}"] if row["rho_rule"] != "auto" else [])
+        )
+        d = row["differences"]
+        expected[label] = [
+            _quoted(d[key])
+            for key in ("dps-max.dps.adt-greedy", "dps-max.adt.adt-greedy",
+                        "dps-max.dps.adt-greedy-total")
+        ]
+    assert _paper_grid_table() == expected
