@@ -30,10 +30,12 @@ NO_EXT_TESTS := tests/test_no_extensions.py tests/test_planner.py tests/test_gri
 	tests/test_agents.py tests/test_qnet.py tests/test_dm_env.py
 
 # The tests run on every core (pytest-xdist); each test stands alone, so the split is free.
+# worksteal: a worker that runs out takes queued tests from the other, so the long tests near
+# the end of the suite do not leave a core idle (here: 681 s of wall for 1,318 s of tests on 2).
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -n auto --durations=15
-	CSWEEP_NO_EXT=1 $(BIN)/python -m pytest -n auto $(NO_EXT_TESTS)
+	$(BIN)/python -m pytest -n auto --dist worksteal --durations=15
+	CSWEEP_NO_EXT=1 $(BIN)/python -m pytest -n auto --dist worksteal $(NO_EXT_TESTS)
 
 bench: $(STAMP)
 	$(BIN)/csweep bench
