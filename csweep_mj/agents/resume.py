@@ -116,8 +116,6 @@ def same_config(recorded: str, config: Any) -> bool:
 def _same_settings(was: dict[str, Any], now: dict[str, Any], config: Any) -> bool:
     """``same_config`` on the JSON of one dataclass ``config`` and of its nested ones."""
     for f in fields(config):
-        if f.name not in now:
-            continue
         value = getattr(config, f.name)
         if f.name not in was:
             if f.default is MISSING or now[f.name] != json.loads(json.dumps(f.default)):
