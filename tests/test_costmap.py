@@ -274,8 +274,9 @@ def _band_section_of_box(
         for j in range(i + 1, 8):
             for k in range(j + 1, 8):
                 matrix = planes[[i, j, k]]
-                if abs(np.linalg.det(matrix)) < 1e-9:
-                    continue
+                with np.errstate(divide="ignore"):  # parallel planes: a zero pivot, det 0
+                    if abs(np.linalg.det(matrix)) < 1e-9:
+                        continue
                 point = np.linalg.solve(matrix, bounds[[i, j, k]])
                 if np.all(planes @ point <= bounds + 1e-9):
                     vertices.append(point[:2])
