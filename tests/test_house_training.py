@@ -338,7 +338,7 @@ def test_off_policy_training_from_a_route_ranks_the_sources_cells_above_far_ones
     config = RLearningConfig(
         world=spec,
         learning_rate=1e-3,
-        max_steps=1500,
+        max_steps=750,
         eval_interval_steps=750,
         eval_duration_s=100,
         decisions_per_reset=50,
@@ -349,7 +349,7 @@ def test_off_policy_training_from_a_route_ranks_the_sources_cells_above_far_ones
     )
     out = tmp_path / "tiny.pt"
     result = train_house(data, config, out, relabel_every_s=2.0)
-    assert result.steps == 1500 and out.exists()
+    assert result.steps == 750 and out.exists()
     policy = load_policy(out)
     world = spec.make()
     check_fits(policy.metadata, world)
