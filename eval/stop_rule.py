@@ -24,6 +24,7 @@ import sys
 from pathlib import Path
 
 from csweep_mj.core.files import atomic_write
+from csweep_mj.experiments.grid_compare import percent_difference
 
 BASELINE = "adt-greedy"
 
@@ -53,7 +54,24 @@ def same_baseline(a: dict, b: dict) -> bool:
 
 
 def pct(new: float, old: float) -> str:
-    return f"{100.0 * (new - old) / old:+.1f}%" if old else "n/a"
+    """``percent_difference`` of ``new`` against ``old`` as the table writes it."""
+    diff = percent_difference(new, old)
+    return "n/a" if diff is None else f"{diff:+.1f}%"
+
+
+def read_result(path: Path) -> dict:
+    """A sweep task's ``result.json``.
+
+    Raises:
+        ValueError: the file cannot be read or is not a task's result.
+    """
+    try:
+        result = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path} cannot be read as JSON ({exc})") from None
+    if not isinstance(result, dict) or not {"task", "training", "comparison"} <= result.keys():
+        raise ValueError(f"{path} is not a sweep task's result.json")
+    return result
 
 
 def report(rule: dict, capped: dict) -> str:
@@ -108,8 +126,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"stop_rule: error: {args.out.parent} is not a folder", file=sys.stderr)
         return 2
     try:
-        text = report(*(json.loads(p.read_text()) for p in (args.rule, args.capped)))
-    except (OSError, ValueError, KeyError) as exc:
+        text = report(read_result(args.rule), read_result(args.capped))
+    except ValueError as exc:
         print(f"stop_rule: error: {exc}", file=sys.stderr)
         return 2
     atomic_write(args.out, lambda f: f.write(text.encode()))

@@ -32,3 +32,13 @@ def test_results_of_two_tasks_are_refused_in_one_line_and_nothing_is_written(tmp
                SWEEP / "binomial_b1_telescoping" / "result.json", "--out", out)
     assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
     assert "adt-greedy runs differ" in done.stderr and not out.exists()
+
+
+def test_a_file_that_is_not_a_task_result_is_named_in_one_line(tmp_path):
+    out = tmp_path / "stop_rule.md"
+    for text in ("{not json", '{"rows": []}'):
+        bad = tmp_path / "result.json"
+        bad.write_text(text)
+        done = run(bad, SWEEP / "periodic_b1_telescoping" / "result.json", "--out", out)
+        assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+        assert str(bad) in done.stderr and "Traceback" not in done.stderr and not out.exists()
